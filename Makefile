@@ -1,0 +1,35 @@
+# Two commands for a new user: `make demo` and `make test`. Both set up .venv first.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+DATAGEN := $(VENV)/bin/datagen
+DEMO ?= demo-out
+# torch is pinned here: a bare `torch` would pull a multi-GB CUDA build.
+TORCH ?= torch==2.13.0
+
+.PHONY: install demo demo-train test bench clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check "$(TORCH)" -e ".[test,bench]"
+	touch $@
+
+demo: install
+	$(DATAGEN) demo --out $(DEMO) --overwrite
+
+demo-train: install
+	$(DATAGEN) demo-train --out $(DEMO)-train --overwrite
+
+test: install
+	$(PY) -m pytest -q
+
+bench: install
+	$(PY) bench/render.py
+	$(PY) bench/pair.py
+	$(PY) bench/loader.py
+	$(PY) bench/scale.py
+
+clean:
+	rm -rf $(DEMO) $(DEMO)-train .pytest_cache
