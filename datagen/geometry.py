@@ -233,7 +233,7 @@ REFERENCE_TO_OPENCV = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.
 def reference_matrix(x_rad, y_rad) -> np.ndarray:
     """The reference code's per-view matrix M = Ry(-y) Rx(x), x = yaw and y = pitch in radians.
 
-    Its relative rotation M2 M1^T equals REFERENCE_TO_OPENCV^T-conjugate of ours:
+    Its relative rotation M2 M1^T is ours expressed in its frame:
     R_rel = P (M2 M1^T) P^T with P = REFERENCE_TO_OPENCV.
     """
     x, y = np.broadcast_arrays(np.asarray(x_rad, float), np.asarray(y_rad, float))
@@ -246,3 +246,11 @@ def reference_to_opencv(m: np.ndarray) -> np.ndarray:
     """Express a reference-frame rotation in OpenCV camera axes."""
     p = REFERENCE_TO_OPENCV
     return p @ m @ p.T
+
+
+def rotation_from_labels(rel_yaw_deg, pitch1_deg, pitch2_deg) -> np.ndarray:
+    """R_rel of two zero-roll views from the reference model's three targets.
+
+    R_rel = R2 R1^T = Rx(-pitch2) Ry(-rel_yaw) Rx(pitch1); only the yaw difference matters.
+    """
+    return world_to_camera(rel_yaw_deg, pitch2_deg) @ camera_to_world(0.0, pitch1_deg)

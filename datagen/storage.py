@@ -67,3 +67,37 @@ def read_range(path: str | os.PathLike, offset: int, size: int) -> bytes:
     if len(data) != size:
         raise DatagenError(f"{path}: truncated: wanted {size} bytes at {offset}, got {len(data)}")
     return data
+
+
+def join(base: str | os.PathLike, *parts: str) -> str:
+    """Join path parts (a local path now; URLs later keep their scheme)."""
+    return str(Path(base, *parts))
+
+
+def exists(path: str | os.PathLike) -> bool:
+    return Path(path).exists()
+
+
+def makedirs(path: str | os.PathLike) -> None:
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DatagenError(f"{path}: cannot create folder: {e.strerror or e}") from e
+
+
+def listdir(path: str | os.PathLike) -> list[str]:
+    """Names in a folder, sorted; [] when it does not exist."""
+    p = Path(path)
+    return sorted(x.name for x in p.iterdir()) if p.is_dir() else []
+
+
+def remove(path: str | os.PathLike) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        Path(path).unlink()
+
+
+def open_read(path: str | os.PathLike) -> IO[bytes]:
+    try:
+        return open(path, "rb")
+    except OSError as e:
+        raise DatagenError(f"{path}: cannot read: {e.strerror or e}") from e
