@@ -32,16 +32,301 @@ def main() -> None:  # pragma: no cover - entry point
 
 
 # ---- render (issue: foundation) --------------------------------------------------------------
-# (filled by the render work)
+from enum import Enum  # noqa: E402
+
+
+class OnError(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+class Executor(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+@app.command()
+def render(
+    out: str = typer.Option(..., "--out", help="Output folder or URL (s3://bucket/prefix): views/, views.parquet, dataset.json."),
+    panoramas: Optional[str] = typer.Option(None, "--panoramas", help="Folder (or URL) of panoramas (jpg/png) or a "
+                                             "catalog .csv/.parquet; default: the embedded samples."),
+    views_per_pano: int = typer.Option(100, "--views-per-pano", help="Views cut from each panorama."),
+    size: int = typer.Option(256, "--size", help="Crop width and height in pixels."),
+    fov: float = typer.Option(90.0, "--fov", help="Horizontal field of view, degrees, in (0, 180)."),
+    pitch_min: float = typer.Option(-30.0, "--pitch-min", help="Lowest pitch, degrees (>= -90)."),
+    pitch_max: float = typer.Option(30.0, "--pitch-max", help="Highest pitch, degrees (<= 90)."),
+    seed: int = typer.Option(0, "--seed", help="Fixes every view; output does not depend on --workers."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
+    quality: int = typer.Option(95, "--quality", help="JPEG quality, 1-100."),
+    on_error: OnError = typer.Option(OnError.fail, "--on-error", help="fail: stop at a bad panorama; "
+                                     "skip: render the rest and list it in dataset.json."),
+    panos_per_shard: int = typer.Option(10, "--panos-per-shard", help="Panoramas per shard (one work unit)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
+    executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
+) -> None:
+    """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
+    from .render import render_dataset
+    with _user_errors():
+        summary = render_dataset(panoramas, out, views_per_pano=views_per_pano, size=size, fov=fov,
+                                 pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
+                                 quality=quality, on_error=on_error.value, panos_per_shard=panos_per_shard,
+                                 overwrite=overwrite, executor=executor.value, ray_address=ray_address,
+                                 progress=sys.stderr.isatty())
+    typer.echo(str(summary))
+
+
+@app.command()
+def run(
+    preset: str = typer.Argument(..., help="indoor, outdoor, or a path to a preset .toml (see pipelines/)."),
+    out: Path = typer.Option(..., "--out", help="Output folder."),
+    panoramas: Optional[Path] = typer.Option(None, "--panoramas", help="Panorama folder or catalog "
+                                             "(overrides the preset; default: the embedded samples)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed for every stage (overrides the preset)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
+) -> None:
+    """Run a pipeline preset: render, then pair if the preset has a pair table."""
+    from .presets import run_preset
+    with _user_errors():
+        summary = run_preset(preset, out, panoramas=panoramas, seed=seed, workers=workers,
+                             overwrite=overwrite, progress=sys.stderr.isatty())
+    typer.echo(str(summary))
+
 
 # ---- pair, synth, export, stats, preview (issue: pair) ------------------------------------------
-# (filled by the pair work)
+@app.command()
+def pair(
+    data_dir: str = typer.Argument(..., metavar="DIR", help="Folder (or URL) written by `datagen render`."),
+    max_translation: Optional[float] = typer.Option(None, "--max-translation", help="Metres; also pair views "
+                                                    "of two panoramas this close (needs positions)."),
+    min_translation: Optional[float] = typer.Option(None, "--min-translation", help="Metres; cross pairs at "
+                                                    "least this far apart."),
+    pairs_per_pano: Optional[int] = typer.Option(None, "--pairs-per-pano", help="Same-panorama pairs per "
+                                                 "panorama (default: 5 x its views, ~10 pairs per view)."),
+    cross_pairs_per_pano: Optional[int] = typer.Option(None, "--cross-pairs-per-pano", help="Cross pairs "
+                                                       "each panorama takes part in, spread over its "
+                                                       "neighbours (default: 10 x its views)."),
+    overlap_mix: str = typer.Option("natural", "--overlap-mix", help="natural, balanced, or weights "
+                                    "large=W,small=W,none=W (none=0 drops non-overlapping pairs)."),
+    test_pairs: int = typer.Option(1000, "--test-pairs", help="Test pairs, drawn from held-out scenes only."),
+    test_scenes: Optional[str] = typer.Option(None, "--test-scenes", help="Held-out scenes: a fraction in "
+                                              "(0, 1) or a comma list of scene ids (default 0.1)."),
+    shard_size: int = typer.Option(1000, "--shard-size", help="Pairs per shard (the last one may hold fewer)."),
+    seed: int = typer.Option(0, "--seed", help="Fixes every choice; output does not depend on --workers."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace different pair data already in DIR."),
+    executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
+) -> None:
+    """Pair the views of DIR within and across panoramas into pair shards and pairs.parquet."""
+    from .pair import pair_dataset
+    with _user_errors():
+        summary = pair_dataset(data_dir, max_translation=max_translation, min_translation=min_translation,
+                               pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
+                               overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes,
+                               shard_size=shard_size, seed=seed, workers=workers, overwrite=overwrite,
+                               executor=executor.value, ray_address=ray_address, progress=sys.stderr.isatty())
+    typer.echo(str(summary))
+
+
+# synth
+@app.command()
+def synth(
+    out: Path = typer.Option(..., "--out", help="Folder for panoramas/*.jpg, catalog.csv and synth.json."),
+    scene: str = typer.Option("street", "--scene", help="street or room."),
+    n_panos: int = typer.Option(12, "--n-panos", help="Panoramas in all, split evenly over the scenes."),
+    n_scenes: int = typer.Option(2, "--n-scenes", help="Separate scenes (200 m apart; pairs split by scene)."),
+    spacing: float = typer.Option(3.0, "--spacing", help="Metres between panoramas along the path (jittered)."),
+    width: int = typer.Option(1024, "--width", help="Panorama width (height = width / 2)."),
+    seed: int = typer.Option(0, "--seed", help="Fixes the scenes, the path and the headings."),
+    geodetic: bool = typer.Option(False, "--geodetic", help="Write lat, lon, alt_m instead of x_m, y_m, z_m."),
+    origin: str = typer.Option(",".join(str(v) for v in (47.3769, 8.5417, 408.0)), "--origin",
+                               help="LAT,LON,ALT of ENU (0, 0, 0) with --geodetic."),
+    supersample: int = typer.Option(1, "--supersample", help="Rays per pixel side (2 = 2x2, 4x the time)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a catalog already in --out."),
+) -> None:
+    """Render panoramas of a procedural textured world along a path; write a catalog with positions."""
+    from .executor import default_workers
+    from .synth import synth_dataset
+    with _user_errors():
+        try:
+            org = tuple(float(v) for v in origin.split(","))
+            assert len(org) == 3
+        except (ValueError, AssertionError):
+            raise DatagenError(f"--origin {origin!r}: expected LAT,LON,ALT") from None
+        summary = synth_dataset(out, kind=scene, n_panos=n_panos, spacing_m=spacing, width=width, seed=seed,
+                                n_scenes=n_scenes, geodetic=geodetic, origin=org, supersample=supersample,
+                                workers=default_workers() if workers is None else workers, overwrite=overwrite)
+    typer.echo(str(summary))
+
+
+export_app = typer.Typer(no_args_is_help=True, help="Write pairs in another project's dataset layout.")
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("extremerotation")
+def export_extremerotation_cmd(
+    data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet (after `datagen pair`)."),
+    dest: Path = typer.Option(..., "--dest", help="Output folder: {train,test}_pair_rotation.npy, <pano_id>/*.jpg."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an export already in --dest."),
+) -> None:
+    """The layout of RuojinCai/ExtremeRotation_code (its dataloader reads it unchanged)."""
+    from .export import export_extremerotation
+    with _user_errors():
+        summary = export_extremerotation(data_dir, dest, overwrite=overwrite)
+    typer.echo(str(summary))
+
+
+@app.command()
+def stats(
+    data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),
+    png: Optional[Path] = typer.Option(None, "--png", help="Histogram image (default DIR/stats.png)."),
+    no_png: bool = typer.Option(False, "--no-png", help="Print the counts only."),
+) -> None:
+    """Pair counts per split, kind and overlap class; histograms of the labels as a PNG."""
+    from .stats import dataset_stats
+    with _user_errors():
+        summary = dataset_stats(data_dir, png=png, write_png=not no_png)
+    typer.echo(str(summary))
+
+
+@app.command()
+def preview(
+    data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),
+    out: Path = typer.Option(Path("preview.png"), "--out", help="PNG to write."),
+    n: int = typer.Option(4, "--n", help="Pairs to show (same- and cross-panorama alternate)."),
+    seed: int = typer.Option(0, "--seed", help="Which pairs are picked."),
+    pair_id: Optional[list[str]] = typer.Option(None, "--pair-id", help="Show these pairs instead (repeatable)."),
+) -> None:
+    """Both crops of a few pairs beside their panorama(s), with the crop footprints outlined."""
+    from .preview import preview_pairs
+    with _user_errors():
+        path = preview_pairs(data_dir, out, n=n, seed=seed, pair_ids=pair_id)
+    typer.echo(f"wrote {path}")
 
 # ---- train, eval, baseline (issue: loader and trainer) -------------------------------------------
-# (filled by the trainer work)
+@app.command("train")
+def train_cmd(
+    data: str = typer.Argument(..., metavar="DATA", help="Folder with pairs.parquet + pair shards (or shard pattern)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoint.pt, config.json, metrics.jsonl."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (default 20; --steps wins)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps in all."),
+    batch_size: int = typer.Option(20, "--batch-size", help="Pairs per batch (per GPU under torchrun)."),
+    lr: float = typer.Option(5e-4, "--lr", help="Adam learning rate; held for half the steps, then linear to 5e-6."),
+    image_size: int = typer.Option(128, "--image-size", help="Input side in pixels, a multiple of 64."),
+    workers: int = typer.Option(2, "--workers", help="Loader worker processes."),
+    seed: int = typer.Option(0, "--seed", help="Fixes initialisation and data order."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Start over in an OUT that holds a run."),
+    checkpoint_every: int = typer.Option(500, "--checkpoint-every", help="Steps between checkpoints "
+                                         "(also at each epoch end; 0: only at the end)."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:1 (default: CUDA if present)."),
+) -> None:
+    """Train the dense-correlation-volume rotation model (multi-GPU: torchrun --nproc-per-node N)."""
+    import os
+
+    from .train import train
+    with _user_errors():
+        s = train(data, out, epochs=epochs, steps=steps, batch_size=batch_size, lr=lr, image_size=image_size,
+                  workers=workers, seed=seed, resume=resume, overwrite=overwrite,
+                  checkpoint_every=checkpoint_every, device=device, progress=sys.stderr.isatty())
+    if int(os.environ.get("RANK", 0)) == 0:
+        typer.echo(f"trained {s['steps']}/{s['total_steps']} steps ({s['parameters']:,} parameters, {s['device']}, "
+                   f"{s['amp']}) at {s['pairs_per_s']:.1f} pairs/s; last loss {s['loss']:.3f} -> {s['run']}")
+
+
+@app.command("eval")
+def eval_cmd(
+    run: Path = typer.Argument(..., metavar="RUN", help="Run folder written by `datagen train`."),
+    data: str = typer.Argument(..., metavar="DATA", help="Data folder (its test split is evaluated)."),
+    split: str = typer.Option("test", "--split", help="Split to evaluate."),
+    batch_size: int = typer.Option(50, "--batch-size", help="Pairs per batch."),
+    workers: int = typer.Option(2, "--workers", help="Loader worker processes."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the table here (default RUN/eval.json)."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: CUDA if present)."),
+) -> None:
+    """Geodesic error per overlap class (mean, median, share <= 10 deg), top-2 and per-angle errors."""
+    from rich.console import Console
+
+    from .evaluate import evaluate, render_table
+    with _user_errors():
+        t = evaluate(run, data, split=split, batch_size=batch_size, workers=workers, device=device,
+                     json_path=json_out)
+    Console().print(render_table(t, title=f"{run} on {data} ({split}, {t['n']} pairs)"))
+
+
+baseline_app = typer.Typer(no_args_is_help=True, help="Classical baselines, evaluated like the model.")
+app.add_typer(baseline_app, name="baseline")
+
+
+@baseline_app.command("sift")
+def baseline_sift_cmd(
+    data: str = typer.Argument(..., metavar="DATA", help="Data folder with pairs.parquet and pair shards."),
+    split: str = typer.Option("test", "--split", help="Split to evaluate."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="At most this many pairs."),
+    ratio: float = typer.Option(0.75, "--ratio", help="Lowe's ratio test threshold."),
+    min_inliers: int = typer.Option(10, "--min-inliers", help="Fewer RANSAC inliers count as a failure."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the table as JSON here."),
+) -> None:
+    """SIFT + ratio test + RANSAC (rotation-only for same-panorama pairs, essential matrix otherwise)."""
+    from rich.console import Console
+
+    from .baseline import sift_baseline
+    from .evaluate import GROUPS, render_table
+    with _user_errors():
+        t = sift_baseline(data, split=split, limit=limit, ratio=ratio, min_inliers=min_inliers, json_path=json_out)
+    Console().print(render_table(t, title=f"SIFT on {data} ({split}; successful pairs only)"))
+    typer.echo("success/failure: " + "  ".join(f"{g} {t['counts'][g]['success']}/{t['counts'][g]['failure']}"
+                                               for g in GROUPS))
+
+
+@app.command("demo-train")
+def demo_train_cmd(
+    out: Path = typer.Option(Path("demo-out-train"), "--out", help="Output folder (data/, run/, demo.json)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace what is already in --out."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Training steps (default 300)."),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="Input side (default 64)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Pairs per batch (default 8)."),
+    seed: int = typer.Option(0, "--seed", help="Seed for data, initialisation and order."),
+) -> None:
+    """A CPU-sized training on the embedded samples: errors of constant, untrained and trained model."""
+    from .train import demo_lines, demo_train
+    with _user_errors():
+        r = demo_train(out, overwrite=overwrite, seed=seed, steps=steps, image_size=image_size,
+                       batch_size=batch_size, progress=sys.stderr.isatty())
+    typer.echo(f"test pairs from held-out scene(s) {r['options']['test_scenes']}; "
+               f"rotation error in degrees (trained {r['train']['steps']} steps in {r['train_s']:.0f} s):")
+    for line in demo_lines(r):
+        typer.echo("  " + line)
+    typer.echo(f"-> {out / 'demo.json'}")
+
 
 # ---- verify (issue: scale out) ----------------------------------------------------------------
-# (filled by the scale-out work)
+@app.command("verify")
+def verify_cmd(
+    data_dir: str = typer.Argument(..., metavar="DIR", help="dataset folder or URL (s3://bucket/prefix, ...)"),
+    deep: bool = typer.Option(False, "--deep", help="also decode every image"),
+) -> None:
+    """Check every shard against the manifests and recorded checksums; exit 1 when anything is wrong."""
+    from .verify import verify_dataset
+    with _user_errors():
+        report = verify_dataset(data_dir, deep=deep)
+    typer.echo(str(report))
+    if not report.ok:
+        raise typer.Exit(1)
 
 # ---- demo -------------------------------------------------------------------------------------
-# (filled by the render work)
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo-out"), "--out", help="Output folder."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace what is already in --out."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
+) -> None:
+    """The indoor preset on the embedded sample panoramas (no download): render, then pair."""
+    from .presets import run_preset
+    with _user_errors():
+        summary = run_preset("indoor", out, workers=workers, overwrite=overwrite, progress=sys.stderr.isatty())
+    typer.echo(str(summary))

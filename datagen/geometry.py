@@ -25,6 +25,8 @@ Overlap class from the geodesic angle of R_rel: large < 45 <= small <= 90 < none
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 NUM_BINS = 360
@@ -91,6 +93,26 @@ def camera_to_panorama(yaw_deg, pitch_deg, roll_deg=0.0, heading_deg=0.0,
     r_c2w = camera_to_world(np.asarray(heading_deg, float) + yaw_deg, pitch_deg, roll_deg)
     r_p2w = panorama_to_world(heading_deg, pano_pitch_deg, pano_roll_deg)
     return np.swapaxes(r_p2w, -1, -2) @ r_c2w
+
+
+def _scalar_c2w(yaw: float, pitch: float, roll: float) -> list:
+    """Ry(yaw) Rx(pitch) Rz(-roll) multiplied out, as nested lists (no numpy overhead per view)."""
+    cy, sy = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+    cp, sp = math.cos(math.radians(pitch)), math.sin(math.radians(pitch))
+    c, s = math.cos(math.radians(roll)), -math.sin(math.radians(roll))
+    return [[cy * c + sy * sp * s, -cy * s + sy * sp * c, sy * cp],
+            [cp * s, cp * c, -sp],
+            [-sy * c + cy * sp * s, sy * s + cy * sp * c, cy * cp]]
+
+
+def camera_to_panorama_one(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0, heading_deg: float = 0.0,
+                           pano_pitch_deg: float = 0.0, pano_roll_deg: float = 0.0) -> np.ndarray:
+    """`camera_to_panorama` for a single view (scalars in, 3x3 out), for the renderer's per-view path."""
+    if pano_pitch_deg == 0.0 and pano_roll_deg == 0.0:  # Ry(h)^T Ry(h + yaw) = Ry(yaw)
+        return np.array(_scalar_c2w(float(yaw_deg), float(pitch_deg), float(roll_deg)))
+    r = _scalar_c2w(float(heading_deg) + float(yaw_deg), float(pitch_deg), float(roll_deg))
+    p = _scalar_c2w(float(heading_deg), float(pano_pitch_deg), float(pano_roll_deg))
+    return np.array([[sum(p[k][i] * r[k][j] for k in range(3)) for j in range(3)] for i in range(3)])
 
 
 def relative_rotation(r1_w2c: np.ndarray, r2_w2c: np.ndarray) -> np.ndarray:
@@ -222,6 +244,27 @@ def geodetic_to_enu(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float, a
     north = -sp * cl * d[..., 0] - sp * sl * d[..., 1] + cp * d[..., 2]
     up = cp * cl * d[..., 0] + cp * sl * d[..., 1] + sp * d[..., 2]
     return np.stack([east, north, up], axis=-1)
+
+
+def enu_to_geodetic(enu: np.ndarray, lat0_deg: float, lon0_deg: float, alt0_m: float):
+    """Inverse of `geodetic_to_enu`: (lat, lon, alt) arrays; sub-millimetre (fixed-point on latitude)."""
+    enu = np.asarray(enu, float)
+    lat0, lon0 = np.deg2rad(lat0_deg), np.deg2rad(lon0_deg)
+    sl, cl, sp, cp = np.sin(lon0), np.cos(lon0), np.sin(lat0), np.cos(lat0)
+    e, n, u = enu[..., 0], enu[..., 1], enu[..., 2]
+    p0 = geodetic_to_ecef(lat0_deg, lon0_deg, alt0_m)
+    x = p0[0] - sl * e - sp * cl * n + cp * cl * u
+    y = p0[1] + cl * e - sp * sl * n + cp * sl * u
+    z = p0[2] + cp * n + sp * u
+    lon = np.arctan2(y, x)
+    r = np.hypot(x, y)
+    lat = np.arctan2(z, r * (1.0 - _WGS84_E2))
+    for _ in range(6):
+        nn = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+        alt = r / np.cos(lat) - nn
+        lat = np.arctan2(z, r * (1.0 - _WGS84_E2 * nn / (nn + alt)))
+    nn = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+    return np.rad2deg(lat), np.rad2deg(lon), r / np.cos(lat) - nn
 
 
 # --- the reference code's convention (RuojinCai/ExtremeRotation_code) ---

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import DatagenError
-from .storage import atomic_write
+from .storage import atomic_write, open_read
 
 
 @dataclass
@@ -52,8 +52,13 @@ def tar_bytes(samples: list[tuple[str, dict[str, bytes]]]) -> tuple[bytes, dict[
             for ext, data in parts.items():
                 name = f"{key}.{ext}"
                 ti = _tarinfo(name, len(data))
+                start = tar.offset
                 tar.addfile(ti, io.BytesIO(data))
-                members[key][ext] = Member(name, ti.offset_data, len(data))
+                # addfile does not set offset_data (only reading does): data follows the header,
+                # and the member ends padded to a 512-byte block.
+                data_at = tar.offset - -(-len(data) // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
+                assert data_at > start
+                members[key][ext] = Member(name, data_at, len(data))
     return buf.getvalue(), members
 
 
@@ -68,7 +73,7 @@ def write_shard(path: str | os.PathLike, samples: list[tuple[str, dict[str, byte
 def sha256_file(path: str | os.PathLike) -> str:
     h = hashlib.sha256()
     try:
-        with open(path, "rb") as f:
+        with open_read(path) as f:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     except OSError as e:
@@ -84,7 +89,7 @@ def read_shard(path: str | os.PathLike) -> list[tuple[str, dict[str, bytes]]]:
     """All samples of a shard, in order (for tests and tools; training streams through the loader)."""
     out: dict[str, dict[str, bytes]] = {}
     try:
-        with tarfile.open(Path(path), mode="r:") as tar:
+        with open_read(path) as f, tarfile.open(fileobj=f, mode="r:") as tar:
             for ti in tar:
                 if not ti.isfile():
                     continue

@@ -1,0 +1,277 @@
+"""Loader throughput against the decode floor, memory over a long run, and the naive alternative.
+
+    .venv/bin/python bench/loader.py [--pairs 2000] [--workers 1,2,4] [--epochs 8] [--repeats 2]
+
+Builds pair shards of real 256x256 q95 crops (PanoramaSampler over the sample panoramas), then for
+each worker count measures, in the same run:
+  floor   the same JPEG pairs decoded and resized (cv2, INTER_AREA) in W processes, nothing else;
+  loader  PairLoader over the shards (batch 20, image 128, shuffled, normalised tensors);
+  naive   a map-style torch Dataset reading one JPEG file per image from a folder (the reference
+          code's way), same decode/resize/normalise, torch DataLoader(shuffle=True).
+Goal: loader >= 90% of the floor at every worker count, and flat memory (PSS of the loader's
+processes after each block of batches over a long run).
+"""
+from __future__ import annotations
+
+import argparse
+import warnings
+import json
+import multiprocessing as mp
+import os
+import platform
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from datagen.loader import PairLoader, normalise, planar_rgb  # noqa: E402
+from datagen.manifest import write_table  # noqa: E402
+from datagen.shards import write_shard  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE, BATCH, GOAL = 128, 20, 0.90
+
+
+def panoramas() -> list[Path]:
+    shared = ROOT.parent / "shared" / "panoramas"
+    folder = shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
+    return sorted(folder.glob("*.jpg"))
+
+
+def render_views(per_pano: int, seed: int = 0) -> list[bytes]:
+    try:
+        from datagen.perspective import PanoramaSampler
+    except ImportError:
+        PanoramaSampler = None
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in panoramas():
+        equi = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        sampler = PanoramaSampler(equi, 256, 256, 90.0) if PanoramaSampler else None
+        for _ in range(per_pano):
+            yaw, pitch = rng.uniform(-180, 180), rng.uniform(-30, 30)
+            if sampler:
+                img = sampler.render(yaw, pitch)
+            else:  # plain crop of the panorama
+                h, w = equi.shape[:2]
+                x, y = int(rng.integers(0, w - 256)), int(rng.integers(0, h - 256))
+                img = equi[y:y + 256, x:x + 256]
+            out.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
+    return out
+
+
+def build(root: Path, n_pairs: int, shard_size: int = 300, seed: int = 0):
+    """Pair shards + pairs.parquet, and the same pairs as loose files for the naive loader."""
+    views = render_views(per_pano=max(8, n_pairs // 10), seed=seed)  # each view in ~4 pairs
+    rng = np.random.default_rng(seed)
+    pairs, rows, samples, shard = [], [], [], 0
+    files = root / "files"
+    files.mkdir(parents=True)
+    for i in range(n_pairs):
+        a, b = rng.choice(len(views), 2, replace=False)
+        pid = f"pair{i:06d}"
+        meta = {"pair_id": pid, "rel_yaw_bin": int(rng.integers(360)), "pitch1_bin": int(rng.integers(360)),
+                "pitch2_bin": int(rng.integers(360)), "rotation": np.eye(3).ravel().tolist(),
+                "overlap": ["large", "small", "none"][i % 3], "split": "train"}
+        js = json.dumps(meta).encode()
+        pairs.append((views[a], views[b]))
+        samples.append((pid, {"img1.jpg": views[a], "img2.jpg": views[b], "json": js}))
+        rows.append({"pair_id": pid, "split": "train", "shard": f"pairs/train-{shard:06d}.tar",
+                     "index": len(samples) - 1})
+        (files / f"{pid}.img1.jpg").write_bytes(views[a])
+        (files / f"{pid}.img2.jpg").write_bytes(views[b])
+        (files / f"{pid}.json").write_bytes(js)
+        if len(samples) == shard_size or i == n_pairs - 1:
+            write_shard(root / "pairs" / f"train-{shard:06d}.tar", samples)
+            samples, shard = [], shard + 1
+    write_table(root / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    return pairs
+
+
+def cpu_s() -> float:
+    """CPU seconds of this process and its finished children (workers are joined before we read it)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
+def measured(fn, *args):
+    """(pairs/s, CPU us per pair) of a run that returns (pairs, seconds)."""
+    c = cpu_s()
+    n, dt = fn(*args)
+    return n / dt, (cpu_s() - c) / n * 1e6
+
+
+# --- floor: decode + resize only, W processes ---
+
+_PAIRS: list = []
+
+
+def _decode_slice(args):
+    lo, hi = args
+    cv2.setNumThreads(1)
+    for a, b in _PAIRS[lo:hi]:
+        for data in (a, b):
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            cv2.resize(img, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+    return hi - lo
+
+
+def _decode_normalise_slice(args):
+    """The floor plus what the model needs on top: planar RGB float32, ImageNet-normalised."""
+    lo, hi = args
+    cv2.setNumThreads(1)
+    out = np.empty((2, 3, SIZE, SIZE), np.float32)  # reused: no allocation cost in the floor
+    for a, b in _PAIRS[lo:hi]:
+        imgs = [cv2.resize(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR), (SIZE, SIZE),
+                           interpolation=cv2.INTER_AREA) for d in (a, b)]
+        normalise(planar_rgb(imgs), out=out)
+    return hi - lo
+
+
+def floor_rate(pairs, workers: int, fn=_decode_slice) -> float:
+    global _PAIRS
+    _PAIRS = pairs
+    n = len(pairs)
+    cuts = np.linspace(0, n, workers + 1).astype(int)
+    t = time.perf_counter()
+    with mp.get_context("fork").Pool(workers) as pool:
+        done = sum(pool.map(fn, list(zip(cuts[:-1], cuts[1:]))))
+        dt = time.perf_counter() - t
+    return done, dt
+
+
+# --- the loader ---
+
+def loader_rate(root: Path, workers: int, epoch: int) -> float:
+    ld = PairLoader(root, batch_size=BATCH, image_size=SIZE, num_workers=workers, world_size=1, rank=0)
+    ld.set_epoch(epoch)
+    t = time.perf_counter()
+    n = sum(len(b["pair_id"]) for b in ld)
+    return n, time.perf_counter() - t
+
+
+# --- naive: one file per image, map-style ---
+
+class FolderPairs(torch.utils.data.Dataset):
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.ids = sorted(p.name.split(".")[0] for p in folder.glob("*.json"))
+
+    def __len__(self):
+        return len(self.ids)
+
+    def _image(self, path):
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        img = cv2.resize(img, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+        chw = np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB).transpose(2, 0, 1))
+        return torch.from_numpy(normalise(chw[None])[0])
+
+    def __getitem__(self, i):
+        pid = self.ids[i]
+        meta = json.loads((self.folder / f"{pid}.json").read_text())
+        return {"img1": self._image(self.folder / f"{pid}.img1.jpg"),
+                "img2": self._image(self.folder / f"{pid}.img2.jpg"),
+                "rel_yaw_bin": meta["rel_yaw_bin"], "pitch1_bin": meta["pitch1_bin"],
+                "pitch2_bin": meta["pitch2_bin"],
+                "rotation": torch.tensor(meta["rotation"], dtype=torch.float32).view(3, 3)}
+
+
+def naive_rate(root: Path, workers: int) -> float:
+    dl = torch.utils.data.DataLoader(FolderPairs(root / "files"), batch_size=BATCH, shuffle=True,
+                                     num_workers=workers, drop_last=True,
+                                     worker_init_fn=lambda _: cv2.setNumThreads(1))
+    t = time.perf_counter()
+    n = sum(len(b["img1"]) for b in dl)
+    return n, time.perf_counter() - t
+
+
+# --- memory ---
+
+def pss_mib(pid: int) -> float:
+    """PSS of a process and its children (shared pages counted once overall)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in open(f"/proc/{p}/smaps_rollup"):
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1])
+            for t in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in open(f"/proc/{p}/task/{t}/children").read().split()]
+        except OSError:
+            pass
+    return total / 1024
+
+
+def memory_run(root: Path, workers: int, epochs: int, every: int = 50):
+    ld = PairLoader(root, batch_size=BATCH, image_size=SIZE, num_workers=workers, world_size=1, rank=0)
+    trace, k = [], 0
+    for _ in range(epochs):
+        for _ in ld:
+            k += 1
+            if k % every == 0:
+                trace.append(pss_mib(os.getpid()))
+    return trace
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pairs", type=int, default=2000)
+    ap.add_argument("--workers", default="1,2,4")
+    ap.add_argument("--epochs", type=int, default=8, help="for the memory run")
+    ap.add_argument("--repeats", type=int, default=3, help="best of, per measurement")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message="This DataLoader will create")  # 4 workers on 2 cores: on purpose
+    tmp = Path(tempfile.mkdtemp(prefix="bench-loader-"))
+    try:
+        t = time.perf_counter()
+        pairs = build(tmp, args.pairs)
+        size = sum(len(a) + len(b) for a, b in pairs) / len(pairs) / 2
+        print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}; "
+              f"{args.pairs} pairs of 256x256 q95 JPEG (mean {size / 1024:.1f} KiB) -> {SIZE}x{SIZE}, batch {BATCH}; "
+              f"built in {time.perf_counter() - t:.1f} s")
+        print(f"pairs/s (wall), best of {args.repeats} interleaved runs; cpu = CPU us per pair over all "
+              "processes, best run (steadier than wall time when other jobs share the CPU)")
+        print("floor+norm = the floor plus planar RGB float32 normalisation, what the model needs beyond decoding")
+        print(f"{'workers':>7} {'floor':>7} {'cpu':>5} {'floor+norm':>10} {'loader':>7} {'cpu':>5} {'ratio':>6} "
+              f"{'cpu ratio':>9} {'naive':>7} {'cpu':>5}")
+        ok = True
+        for w in [int(x) for x in args.workers.split(",")]:
+            runs = {"floor": [], "floor+norm": [], "loader": [], "naive": []}
+            for r in range(args.repeats):  # interleaved, best of: other processes share the CPU
+                runs["floor"].append(measured(floor_rate, pairs, w))
+                runs["floor+norm"].append(measured(floor_rate, pairs, w, _decode_normalise_slice))
+                runs["loader"].append(measured(loader_rate, tmp, w, r))
+                runs["naive"].append(measured(naive_rate, tmp, w))
+            best = {k: (max(x[0] for x in v), min(x[1] for x in v)) for k, v in runs.items()}
+            ratio = best["loader"][0] / best["floor"][0]
+            cpu_ratio = best["floor"][1] / best["loader"][1]
+            ok &= ratio >= GOAL
+            print(f"{w:>7} {best['floor'][0]:>7.0f} {best['floor'][1]:>5.0f} {best['floor+norm'][0]:>10.0f} "
+                  f"{best['loader'][0]:>7.0f} {best['loader'][1]:>5.0f} {ratio:>6.0%} {cpu_ratio:>9.0%} "
+                  f"{best['naive'][0]:>7.0f} {best['naive'][1]:>5.0f}", flush=True)
+        trace = memory_run(tmp, 2, args.epochs)
+        first, last, peak = trace[0], trace[-1], max(trace)
+        flat = last <= first * 1.10 + 16
+        print(f"memory (PSS of loader + 2 workers, every 50 batches over {args.epochs} epochs, "
+              f"{len(trace) * 50} batches): first {first:.0f} MiB, last {last:.0f} MiB, peak {peak:.0f} MiB: "
+              f"{'flat' if flat else 'GROWING'}")
+        print(f"  trace MiB: {' '.join(f'{x:.0f}' for x in trace)}")
+        ok &= flat
+        print(f"{'PASS' if ok else 'MISS'}: loader >= {GOAL:.0%} of the decode floor at every worker count, flat memory")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

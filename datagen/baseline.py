@@ -1,0 +1,230 @@
+"""The SIFT baseline: feature matching + RANSAC, evaluated with the model's table.
+
+Per pair: OpenCV SIFT on both images, Lowe's ratio test (0.75), then
+  - same panorama (translation_m == 0, a pure rotation): RANSAC on the matched unit rays with
+    2-point minimal sets (Kabsch), inliers within `threshold_px` pixels of angle, a Kabsch refit on
+    the inliers (twice);
+  - different panoramas: cv2.findEssentialMat (RANSAC) and cv2.recoverPose.
+Fewer than `min_inliers` (10) inliers, or too few matches to try, counts as a failure. The table
+(datagen.evaluate.metrics_table) is over the successful pairs only, as for SIFT in Cai et al.;
+success and failure counts per overlap class come beside it.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import tarfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import DatagenError, storage
+from . import geometry as geo
+from .evaluate import GROUPS, metrics_table
+
+RATIO = 0.75
+MIN_INLIERS = 10
+THRESHOLD_PX = 2.0
+ITERATIONS = 1000
+DEFAULT_FOV = 90.0
+
+
+def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation R minimising sum |b_i - R a_i|^2; a, b (..., N, 3), batched over leading axes."""
+    h = np.einsum("...ni,...nj->...ij", a, b)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    d = np.where(d == 0, 1.0, d)
+    fix = np.broadcast_to(np.eye(3), h.shape).copy()
+    fix[..., 2, 2] = d
+    return np.swapaxes(vt, -1, -2) @ fix @ np.swapaxes(u, -1, -2)
+
+
+def pixel_rays(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Unit camera rays (N, 3) of index pixel coordinates (N, 2)."""
+    h = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.linalg.inv(K).T
+    return h / np.linalg.norm(h, axis=1, keepdims=True)
+
+
+def ransac_rotation(r1: np.ndarray, r2: np.ndarray, threshold_rad: float, *, iterations: int = ITERATIONS,
+                    seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+    """R with r2 ~ R r1 from unit rays (N, 3): 2-point minimal sets, then Kabsch refits on inliers."""
+    n = len(r1)
+    if n < 2:
+        return None, np.zeros(n, bool)
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, n, (iterations, 2))
+    i = i[i[:, 0] != i[:, 1]]
+    if len(i) == 0:
+        return None, np.zeros(n, bool)
+    cands = kabsch(r1[i], r2[i])                                   # (T, 3, 3)
+    cos_t = np.cos(threshold_rad)
+    scores = (np.einsum("tij,nj,ni->tn", cands, r1, r2) > cos_t).sum(1)
+    R = cands[int(np.argmax(scores))]
+    inl = (r1 @ R.T * r2).sum(1) > cos_t
+    for _ in range(2):
+        if inl.sum() < 2:
+            break
+        R = kabsch(r1[inl], r2[inl])
+        inl = (r1 @ R.T * r2).sum(1) > cos_t
+    return R, inl
+
+
+_SIFT = None
+
+
+def sift_features(img: np.ndarray):
+    global _SIFT
+    if _SIFT is None:
+        _SIFT = cv2.SIFT_create()
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    return _SIFT.detectAndCompute(gray, None)
+
+
+def match(img1: np.ndarray, img2: np.ndarray, ratio: float = RATIO) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT matches passing the ratio test: index pixel coordinates (M, 2) in each image."""
+    k1, d1 = sift_features(img1)
+    k2, d2 = sift_features(img2)
+    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    good = [m for m, n in (p for p in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2) if len(p) == 2)
+            if m.distance < ratio * n.distance]
+    p1 = np.array([k1[m.queryIdx].pt for m in good], float).reshape(-1, 2)
+    p2 = np.array([k2[m.trainIdx].pt for m in good], float).reshape(-1, 2)
+    return p1, p2
+
+
+def estimate_rotation(img1: np.ndarray, img2: np.ndarray, K: np.ndarray, *, translation: bool = False,
+                      ratio: float = RATIO, min_inliers: int = MIN_INLIERS, threshold_px: float = THRESHOLD_PX,
+                      seed: int = 0) -> dict:
+    """R_rel (camera 1 -> camera 2) of one pair, or R None on failure; with match/inlier counts."""
+    p1, p2 = match(img1, img2, ratio)
+    out = {"R": None, "matches": len(p1), "inliers": 0}
+    if len(p1) < max(5, min_inliers):
+        return out
+    if not translation:
+        R, inl = ransac_rotation(pixel_rays(p1, K), pixel_rays(p2, K), threshold_px / K[0, 0], seed=seed)
+        n_inl = int(inl.sum())
+    else:
+        E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999, threshold=threshold_px / 2)
+        if E is None or E.shape[0] < 3:
+            return out
+        n_inl, R, _, mask = cv2.recoverPose(E[:3], p1, p2, K, mask=mask)
+        n_inl = int(n_inl)
+    out["inliers"] = n_inl
+    if R is not None and n_inl >= min_inliers:
+        out["R"] = np.asarray(R, float)
+    return out
+
+
+# --- over a data folder ---
+
+def _read_json(path):
+    return json.loads(storage.read_bytes(path))
+
+
+def test_pairs(data, split: str = "test"):
+    """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order."""
+    import pyarrow.parquet as pq
+    data = os.fspath(data)
+    path = storage.join(data, "pairs.parquet")
+    if not storage.exists(path):
+        raise DatagenError(f"{path}: no pairs manifest (run `datagen pair` first)")
+    try:
+        t = pq.read_table(io.BytesIO(storage.read_bytes(path)), columns=["split", "shard"]).to_pydict()
+    except Exception as e:
+        raise DatagenError(f"{path}: unreadable pairs manifest: {e}") from e
+    shards = sorted({s for s, sp in zip(t["shard"], t["split"]) if sp == split})
+    if not shards:
+        raise DatagenError(f"{path}: no {split} pairs")
+    for rel in shards:
+        sp = storage.join(data, rel)
+        parts: dict[str, dict[str, bytes]] = {}
+        try:
+            with tarfile.open(fileobj=io.BytesIO(storage.read_bytes(sp)), mode="r:") as tar:
+                for ti in tar:
+                    if ti.isfile():
+                        key, _, ext = ti.name.partition(".")
+                        parts.setdefault(key, {})[ext] = tar.extractfile(ti).read()
+        except (tarfile.TarError, OSError) as e:
+            raise DatagenError(f"{sp}: unreadable shard: {e}") from e
+        for key, p in parts.items():
+            if {"json", "img1.jpg", "img2.jpg"} <= set(p):
+                yield json.loads(p["json"]), p["img1.jpg"], p["img2.jpg"]
+
+
+def _view_fov(data) -> dict[str, float]:
+    path = storage.join(os.fspath(data), "views.parquet")
+    if not storage.exists(path):
+        return {}
+    import pyarrow.parquet as pq
+    t = pq.read_table(io.BytesIO(storage.read_bytes(path)), columns=["view_id", "fov_deg"]).to_pydict()
+    return dict(zip(t["view_id"], t["fov_deg"]))
+
+
+def _decode(b: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatagenError("undecodable JPEG in a pair shard")
+    return img
+
+
+def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio: float = RATIO,
+                  min_inliers: int = MIN_INLIERS, threshold_px: float = THRESHOLD_PX, seed: int = 0,
+                  json_path=None, progress: bool = False) -> dict:
+    """`datagen baseline sift DATA`: the SIFT baseline over DATA's test pairs; returns the table with
+    `counts` {class: {success, failure}} and writes it as JSON to json_path when given."""
+    fovs = _view_fov(data)
+    pred, true, ov, pa, ta = [], [], [], [], []
+    counts = {g: {"success": 0, "failure": 0} for g in GROUPS}
+    n = 0
+    for meta, b1, b2 in test_pairs(data, split):
+        if limit is not None and n >= limit:
+            break
+        n += 1
+        img1, img2 = _decode(b1), _decode(b2)
+        h, w = img1.shape[:2]
+        K = geo.intrinsics(w, h, float(fovs.get(meta.get("view1"), DEFAULT_FOV)))
+        r = estimate_rotation(img1, img2, K, translation=float(meta["translation_m"]) > 0, ratio=ratio,
+                              min_inliers=min_inliers, threshold_px=threshold_px, seed=seed + n)
+        cls = meta["overlap"]
+        ok = r["R"] is not None
+        counts[cls]["success" if ok else "failure"] += 1
+        counts["all"]["success" if ok else "failure"] += 1
+        if ok:
+            pred.append(r["R"])
+            true.append(np.asarray(meta["rotation"], float).reshape(3, 3))
+            ov.append(cls)
+            y, p1, p2 = _angles_of(r["R"])
+            pa.append((y, p1, p2))
+            ta.append((meta["rel_yaw_deg"], meta["pitch1_deg"], meta["pitch2_deg"]))
+    if n == 0:
+        raise DatagenError(f"{data}: no {split} pairs to evaluate")
+    if pred:
+        table = metrics_table(np.array(pred), np.array(true), np.array(ov), pred_angles=np.array(pa),
+                              true_angles=np.array(ta))
+    else:
+        table = {"n": 0, "rotation": {g: {"n": 0, "mean": None, "median": None, "within_10": None} for g in GROUPS}}
+    table["counts"] = counts
+    table["pairs"] = n
+    if json_path:
+        storage.write_text(json_path, json.dumps(table, indent=2) + "\n")
+    return table
+
+
+def _angles_of(R: np.ndarray) -> tuple[float, float, float]:
+    """(rel_yaw, pitch1, pitch2) of R = Rx(-p2) Ry(-yaw) Rx(p1) (geometry.rotation_from_labels).
+
+    That is the proper X-Y-X Euler decomposition Rx(a) Ry(b) Rx(c); of its two solutions the one
+    with pitches within +-90 deg is taken. Exact for zero-roll pairs; a general R gets that reading.
+    """
+    b = np.arccos(np.clip(R[0, 0], -1.0, 1.0))
+    if np.sin(b) < 1e-9:  # gimbal: only a + c is defined; give it to pitch 1
+        sols = [(0.0, b, np.arctan2(R[2, 1], R[1, 1]))]
+    else:
+        sols = [(np.arctan2(R[1, 0], -R[2, 0]), b, np.arctan2(R[0, 1], R[0, 2])),
+                (np.arctan2(-R[1, 0], R[2, 0]), -b, np.arctan2(-R[0, 1], -R[0, 2]))]
+    a, b, c = min((np.rad2deg(s) for s in sols), key=lambda s: max(abs(s[0]), abs(s[2])))
+    return float(geo.wrap_deg(-b)), float(c), float(-a)

@@ -1,0 +1,167 @@
+"""Manifests: Parquet tables and DIR/dataset.json, written atomically, read with a version check.
+
+Every table datagen writes carries `datagen_format_version` (and the kind of table) in its Parquet
+schema metadata; readers refuse a table from another FORMAT_VERSION instead of misreading it.
+dataset.json holds one section per stage ("render", "pair", ...) beside the versions; a stage updates
+its own section and keeps the others.
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import FORMAT_VERSION, DatagenError, __version__
+from .storage import atomic_write, exists, is_url, read_bytes
+from .storage import path as _storage_path
+
+VERSION_KEY = b"datagen_format_version"
+KIND_KEY = b"datagen_kind"
+DATASET_JSON = "dataset.json"
+
+
+# --- Parquet ---
+
+def table_bytes(table: pa.Table, *, kind: str, extra: Mapping[str, str] | None = None) -> bytes:
+    """Parquet bytes of `table` with the version stamp (same table -> same bytes)."""
+    meta = dict(table.schema.metadata or {})
+    meta[VERSION_KEY] = str(FORMAT_VERSION).encode()
+    meta[KIND_KEY] = kind.encode()
+    for k, v in (extra or {}).items():
+        meta[k.encode()] = v.encode()
+    buf = io.BytesIO()
+    pq.write_table(table.replace_schema_metadata(meta), buf, compression="zstd")
+    return buf.getvalue()
+
+
+def write_table(path: str | os.PathLike, table: pa.Table, *, kind: str,
+                extra: Mapping[str, str] | None = None) -> None:
+    """Write a Parquet manifest atomically, stamped with FORMAT_VERSION and its kind."""
+    data = table_bytes(table, kind=kind, extra=extra)
+    with atomic_write(path) as f:
+        f.write(data)
+
+
+def read_table(path: str | os.PathLike, *, kind: str | None = None,
+               columns: list[str] | None = None, required: list[str] | None = None) -> pa.Table:
+    """Read a manifest; refuse another format version, another kind, or missing columns."""
+    if not exists(path):
+        raise DatagenError(f"{path}: does not exist")
+    try:
+        table = pq.ParquetFile(io.BytesIO(read_bytes(path)) if is_url(path) else path).read(columns=columns)  # (pq.read_table imports pyarrow.dataset: slow)
+    except (pa.ArrowException, OSError) as e:
+        raise DatagenError(f"{path}: unreadable Parquet: {e}") from e
+    check_table_version(path, table, kind=kind)
+    missing = [c for c in (required or []) if c not in table.column_names]
+    if missing:
+        raise DatagenError(f"{path}: missing column(s) {', '.join(missing)}")
+    return table
+
+
+def check_table_version(path: str | os.PathLike, table: pa.Table, *, kind: str | None = None) -> None:
+    meta = table.schema.metadata or {}
+    version = meta.get(VERSION_KEY)
+    if version is None:
+        raise DatagenError(f"{path}: not a datagen manifest (no {VERSION_KEY.decode()} in its metadata)")
+    if version.decode() != str(FORMAT_VERSION):
+        raise DatagenError(f"{path}: written by format version {version.decode()}, "
+                           f"this datagen reads version {FORMAT_VERSION}; regenerate it")
+    if kind is not None and meta.get(KIND_KEY, b"").decode() != kind:
+        raise DatagenError(f"{path}: holds a {meta.get(KIND_KEY, b'?').decode()!s} table, expected {kind}")
+
+
+def table_metadata(path: str | os.PathLike) -> dict[str, str]:
+    """The schema metadata of a Parquet file (cheap: reads the footer only); {} if unreadable."""
+    try:
+        meta = pq.read_schema(io.BytesIO(read_bytes(path)) if is_url(path) else path).metadata or {}
+    except (pa.ArrowException, OSError, DatagenError):
+        return {}
+    return {k.decode(): v.decode() for k, v in meta.items()}
+
+
+# --- JSON ---
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe copy: NaN/inf become null (JSON has no NaN), tuples become lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if hasattr(obj, "item") and callable(obj.item):  # numpy scalars
+        return _clean(obj.item())
+    return obj
+
+
+def json_bytes(obj: Any, *, indent: int | None = None) -> bytes:
+    """Deterministic JSON bytes (key order as given, NaN as null)."""
+    sep = (",", ": ") if indent else (",", ":")
+    return json.dumps(_clean(obj), indent=indent, separators=sep, ensure_ascii=False,
+                      allow_nan=False).encode("utf-8")
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    with atomic_write(path) as f:
+        f.write(json_bytes(obj, indent=2) + b"\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    try:
+        return json.loads(read_bytes(path))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatagenError(f"{path}: not valid JSON: {e}") from e
+
+
+# --- dataset.json ---
+
+def dataset_path(data_dir: str | os.PathLike) -> Path:
+    return _storage_path(data_dir) / DATASET_JSON
+
+
+def read_dataset(data_dir: str | os.PathLike, *, required: str | None = None) -> dict:
+    """DIR/dataset.json, version-checked; {} when absent (unless `required` names a section)."""
+    path = dataset_path(data_dir)
+    if not exists(path):
+        if required:
+            raise DatagenError(f"{path}: does not exist (run `datagen {required}` first)")
+        return {}
+    doc = read_json(path)
+    if not isinstance(doc, dict):
+        raise DatagenError(f"{path}: not a datagen dataset.json")
+    version = doc.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DatagenError(f"{path}: written by format version {version}, "
+                           f"this datagen reads version {FORMAT_VERSION}; regenerate it")
+    if required and not isinstance(doc.get(required), dict):
+        raise DatagenError(f"{path}: has no '{required}' section (run `datagen {required}` first)")
+    return doc
+
+
+def update_dataset(data_dir: str | os.PathLike, section: str, content: Mapping[str, Any],
+                   *, drop: tuple[str, ...] = ()) -> dict:
+    """Set one stage's section of dataset.json (other sections kept, `drop` ones removed)."""
+    doc = read_dataset(data_dir)
+    out = {"format_version": FORMAT_VERSION, "datagen_version": __version__}
+    for k, v in doc.items():
+        if k not in out and k != section and k not in drop:
+            out[k] = v
+    out[section] = dict(content)
+    write_json(dataset_path(data_dir), out)
+    return out
+
+
+def param_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """'key: old -> new' for every key whose value differs (JSON-normalised)."""
+    old_c, new_c = _clean(dict(old)), _clean(dict(new))
+    diffs = []
+    for k in sorted(set(old_c) | set(new_c)):
+        if old_c.get(k) != new_c.get(k):
+            diffs.append(f"{k}: {old_c.get(k)!r} -> {new_c.get(k)!r}")
+    return diffs

@@ -1,0 +1,397 @@
+"""`datagen pair`: choose pairs, label them, write pair shards copied from the view shards by offset.
+
+Outputs under DIR: `pairs/{train,test}-NNNNNN.tar` (samples `<pair_id>.img1.jpg`, `.img2.jpg`,
+`.json`), `pairs.parquet` (labels + shard + index), and a `pair` section in dataset.json
+(parameters, counts, notes, per-shard sha256/size/count). Image bytes are never decoded.
+"""
+from __future__ import annotations
+
+import hashlib
+import inspect
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from . import DatagenError, FORMAT_VERSION
+from . import executor as ex
+from . import geometry as geo
+from . import manifest
+from .pair import LABEL_COLUMNS, SPLITS, _rng, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs
+from .shards import sha256_file, shard_name, write_shard
+from . import storage
+from .storage import atomic_write, listdir, remove, remove_temporaries
+
+VIEWS_PARQUET = "views.parquet"
+PAIRS_PARQUET = "pairs.parquet"
+PAIRS_DIR = "pairs"
+VIEWS_KIND = "views"
+PAIRS_KIND = "pairs"
+VIEW_COLUMNS = ("view_id", "pano_id", "yaw_deg", "pitch_deg", "roll_deg", "shard", "offset", "size",
+                "heading_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
+
+
+@dataclass
+class PairSummary:
+    data_dir: str
+    counts: dict = field(default_factory=dict)   # split -> "same"/"cross" -> overlap class -> n
+    pairs: int = 0
+    shards_written: int = 0
+    shards_skipped: int = 0
+    test_scenes: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def total(self, split: str) -> int:
+        return sum(sum(d.values()) for d in self.counts.get(split, {}).values())
+
+    def __str__(self) -> str:
+        lines = [f"paired {self.data_dir}: {self.pairs} pairs in {self.shards_written + self.shards_skipped} "
+                 f"shards ({self.shards_written} written, {self.shards_skipped} already complete) "
+                 f"in {self.seconds:.1f} s"]
+        for split, kinds in self.counts.items():
+            parts = [f"{kind} " + "/".join(str(n) for n in ov.values()) for kind, ov in kinds.items()]
+            lines.append(f"  {split}: {self.total(split)} ({', '.join(parts)}; large/small/none)")
+        if self.test_scenes:
+            shown = ", ".join(self.test_scenes[:5]) + (" ..." if len(self.test_scenes) > 5 else "")
+            lines.append(f"  test scenes ({len(self.test_scenes)}): {shown}")
+        lines += [f"  note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+# --- inputs ---
+
+def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
+    """DIR/views.parquet as column arrays, version-checked and validated."""
+    path = storage.path(data_dir) / VIEWS_PARQUET
+    if not path.exists():
+        raise DatagenError(f"{path}: does not exist (run `datagen render` first)")
+    manifest.read_dataset(data_dir)  # version check of dataset.json when present
+    table = manifest.read_table(path, kind=VIEWS_KIND, required=list(VIEW_COLUMNS))
+    views = {}
+    for name in table.column_names:
+        if name == "rotation":
+            continue
+        col = table.column(name)
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            views[name] = pc.fill_null(col, "").to_numpy(zero_copy_only=False).astype(str)
+        else:
+            views[name] = col.to_numpy(zero_copy_only=False)
+    heading = np.asarray(views["heading_deg"], float)
+    bad = ~np.isfinite(heading) | (np.abs(heading) > 360.0)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise DatagenError(f"{path}: heading_deg {heading[i]} of panorama {str(views['pano_id'][i])!r} "
+                           "is outside [-360, 360]")
+    for name in ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg"):
+        v = np.asarray(views[name], float)
+        if not np.isfinite(v).all():
+            i = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise DatagenError(f"{path}: {name} of view {str(views['view_id'][i])!r} is not a number")
+    return views
+
+
+def check_positions(views: dict[str, np.ndarray], where: str) -> None:
+    """Cross-panorama pairing needs a finite position for every panorama."""
+    pos = np.stack([np.asarray(views[c], float) for c in ("east_m", "north_m", "up_m")], axis=1)
+    bad = ~np.isfinite(pos).all(axis=1)
+    if bad.all():
+        raise DatagenError(f"{where}: no panorama has a position (east_m/north_m/up_m are NaN); "
+                           "--max-translation needs positions in the catalog")
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise DatagenError(f"{where}: panorama {str(views['pano_id'][i])!r} has no position (NaN), "
+                           f"{len(np.unique(views['pano_id'][bad]))} panorama(s) in all; "
+                           "--max-translation needs a position for every panorama")
+
+
+# --- reading view bytes ---
+
+def read_ranges(path: str, ranges: list[tuple[int, int]], gap: int = 1 << 16) -> dict[tuple[int, int], memoryview]:
+    """Byte ranges of one file, reading nearby ranges as one block (few syscalls, no seeks back)."""
+    out: dict[tuple[int, int], memoryview] = {}
+    todo = sorted(set(ranges))
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError as e:
+        raise DatagenError(f"{path}: cannot read view shard: {e.strerror or e}") from e
+    try:
+        i = 0
+        while i < len(todo):
+            j, lo, hi = i, todo[i][0], todo[i][0] + todo[i][1]
+            while j + 1 < len(todo) and todo[j + 1][0] - hi <= gap and todo[j + 1][0] + todo[j + 1][1] - lo <= 1 << 24:
+                j += 1
+                hi = max(hi, todo[j][0] + todo[j][1])
+            block = os.pread(fd, hi - lo, lo)
+            if len(block) != hi - lo:
+                raise DatagenError(f"{path}: truncated view shard (wanted bytes {lo}..{hi}, got {len(block)})")
+            mv = memoryview(block)
+            for off, size in todo[i:j + 1]:
+                out[(off, size)] = mv[off - lo: off - lo + size]
+            i = j + 1
+    finally:
+        os.close(fd)
+    return out
+
+
+_BLOCK, _RECORD = 512, 20 * 512
+
+
+def _header_template() -> tuple[bytearray, int]:
+    h = bytearray(_BLOCK)
+    h[100:108] = b"0000644\0"
+    h[108:116] = b"0000000\0"
+    h[116:124] = b"0000000\0"
+    h[136:148] = b"00000000000\0"
+    h[148:156] = b"        "
+    h[156:157] = b"0"
+    h[257:265] = b"ustar\x0000"
+    return h, sum(h)
+
+
+_HEADER, _HEADER_SUM = _header_template()
+
+
+def ustar_header(name: str, size: int) -> bytes:
+    """The header tarfile writes for datagen.shards' members (USTAR, mode 644, no owner, mtime 0).
+
+    Building it directly is ~10x cheaper than tarfile.addfile; tests check it byte for byte.
+    """
+    n = name.encode("utf-8")
+    if len(n) > 100 or size >= 8 ** 11:
+        raise ValueError(f"member {name!r} needs tarfile's long-name or large-file handling")
+    h = bytearray(_HEADER)
+    h[0:len(n)] = n
+    sz = b"%011o\0" % size
+    h[124:136] = sz
+    h[148:156] = b"%06o\0 " % (_HEADER_SUM + sum(n) + sum(sz))
+    return bytes(h)
+
+
+def write_tar(path, samples: list[tuple[str, dict[str, bytes]]]) -> dict:
+    """The bytes datagen.shards.write_shard writes for `samples`, streamed (no tar module, no join)."""
+    pieces = []
+    total = 0
+    for key, parts in samples:
+        if "." in key or "/" in key:
+            raise ValueError(f"sample key {key!r} must not contain '.' or '/'")
+        for ext, data in parts.items():
+            size = len(data)
+            pieces.append(ustar_header(f"{key}.{ext}", size))
+            pieces.append(data)
+            pad = -size % _BLOCK
+            if pad:
+                pieces.append(_ZEROS[:pad])
+            total += _BLOCK + size + pad
+    end = 2 * _BLOCK
+    end += -(total + end) % _RECORD
+    pieces.append(bytes(end))
+    total += end
+    h = hashlib.sha256()
+    for p in pieces:
+        h.update(p)
+    with atomic_write(path) as f:
+        f.flush()
+        fd = f.fileno()
+        for i in range(0, len(pieces), 1024):  # gathered writes: no join, few syscalls (IOV_MAX 1024)
+            batch = pieces[i:i + 1024]
+            want = sum(len(p) for p in batch)
+            done = os.writev(fd, batch)
+            if done < want:  # short write: finish the rest plainly
+                f.write(b"".join(bytes(p) for p in batch)[done:])
+                f.flush()
+    return {"count": len(samples), "size": total, "sha256": h.hexdigest()}
+
+
+_ZEROS = memoryview(bytes(_BLOCK))
+
+
+def write_pair_shard(unit: tuple) -> dict:
+    """One work unit: (data_dir, shard relpath, [(pair_id, json, (shard, off, size), (shard, off, size))])."""
+    data_dir, rel, samples = unit
+    wanted: dict[str, list[tuple[int, int]]] = {}
+    for _, _, v1, v2 in samples:
+        for s, off, size in (v1, v2):
+            wanted.setdefault(s, []).append((off, size))
+    got = {s: read_ranges(os.path.join(data_dir, s), r) for s, r in sorted(wanted.items())}
+    out = []
+    for pair_id, js, (s1, o1, n1), (s2, o2, n2) in samples:
+        out.append((pair_id, {"img1.jpg": got[s1][(o1, n1)], "img2.jpg": got[s2][(o2, n2)], "json": js}))
+    info = write_tar(os.path.join(data_dir, rel), out)
+    return {"path": rel, **info}
+
+
+def _map(fn, units, workers, executor, ray_address, on_done):
+    if executor in (None, "local"):
+        return ex.map_units(fn, units, workers, on_done=on_done)
+    params = inspect.signature(ex.map_units).parameters
+    if "executor" not in params:
+        raise DatagenError(f"executor {executor!r} is not available (use local)")
+    kw = {"executor": executor}
+    if "ray_address" in params:
+        kw["ray_address"] = ray_address
+    return ex.map_units(fn, units, workers, on_done=on_done, **kw)
+
+
+# --- the table ---
+
+def pairs_table(rows: dict[str, np.ndarray]) -> pa.Table:
+    cols = {}
+    for name in (*LABEL_COLUMNS, "shard", "index"):
+        v = rows[name]
+        if name in ("rotation", "translation"):
+            cols[name] = pa.array([list(map(float, r)) for r in v], type=pa.list_(pa.float64()))
+        elif v.dtype.kind in "US" or v.dtype == object:
+            cols[name] = pa.array(v.astype(str).tolist(), type=pa.string())
+        elif v.dtype.kind in "iu":
+            cols[name] = pa.array(v.astype(np.int64))
+        else:
+            cols[name] = pa.array(v.astype(np.float64))
+    return pa.table(cols)
+
+
+def _sample_json(rows: dict[str, np.ndarray], k: int) -> bytes:
+    rec = {}
+    for name in (*LABEL_COLUMNS, "shard", "index"):
+        v = rows[name][k]
+        rec[name] = [float(x) for x in v] if name in ("rotation", "translation") else (
+            v.item() if hasattr(v, "item") else v)
+        if isinstance(rec[name], str):
+            rec[name] = str(rec[name])
+    return manifest.json_bytes(rec)
+
+
+def build_pairs(views, sel, *, shard_size: int, seed: int) -> dict[str, np.ndarray]:
+    """Label rows in final order: train then test, each globally shuffled, with pair_id/shard/index."""
+    parts = []
+    for code, split in enumerate(SPLITS):
+        idx = np.flatnonzero(sel.split == code)
+        idx = idx[_rng(seed, f"shuffle-{split}").permutation(len(idx))]
+        parts.append((split, idx))
+    order = np.concatenate([p[1] for p in parts]).astype(np.int64)
+    rows = pair_labels(views, sel.view1[order], sel.view2[order])
+    split_col, pid, shard, index = [], [], [], []
+    for split, idx in parts:
+        k = np.arange(len(idx))
+        split_col.append(np.full(len(idx), split, dtype=object))
+        pid.append(np.array([f"{split}-{i:08d}" for i in k], dtype=object))
+        shard.append(np.array([f"{PAIRS_DIR}/{shard_name(split, s)}" for s in k // shard_size], dtype=object))
+        index.append(k % shard_size)
+    rows["split"] = np.concatenate(split_col).astype(str)
+    rows["pair_id"] = np.concatenate(pid).astype(str)
+    rows["shard"] = np.concatenate(shard).astype(str)
+    rows["index"] = np.concatenate(index).astype(np.int64)
+    rows["_row1"], rows["_row2"] = sel.view1[order], sel.view2[order]
+    return rows
+
+
+def _counts(rows) -> dict:
+    out: dict = {}
+    same = rows["pano1"] == rows["pano2"]
+    for split in SPLITS:
+        m = rows["split"] == split
+        out[split] = {kind: {c: int(np.sum(m & (same == (kind == "same")) & (rows["overlap"] == c)))
+                             for c in geo.OVERLAP_CLASSES} for kind in ("same", "cross")}
+    return out
+
+
+def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
+                 cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
+                 shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
+                 progress=True) -> PairSummary:
+    """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
+    t0 = time.perf_counter()
+    data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://...
+    views_path = data_dir / VIEWS_PARQUET
+    if int(shard_size) < 1:
+        raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")
+    parse_overlap_mix(overlap_mix)  # fail on bad options before reading anything large
+    test_spec = parse_test_scenes(test_scenes)
+    views = read_views(data_dir)
+    if max_translation is not None:
+        check_positions(views, str(views_path))
+    sel = select_pairs(views, max_translation=max_translation, min_translation=min_translation,
+                       pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
+                       overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes, seed=seed)
+    rows = build_pairs(views, sel, shard_size=int(shard_size), seed=seed)
+
+    params = {"max_translation": max_translation, "min_translation": min_translation,
+              "pairs_per_pano": pairs_per_pano, "cross_pairs_per_pano": cross_pairs_per_pano,
+              "overlap_mix": overlap_mix if isinstance(overlap_mix, str) else dict(overlap_mix),
+              "test_pairs": int(test_pairs),
+              "test_scenes": test_spec, "shard_size": int(shard_size), "seed": int(seed),
+              "views_sha256": sha256_file(views_path)}
+    shard_rel = sorted(set(rows["shard"].tolist()))
+    old = manifest.read_dataset(data_dir).get("pair")
+    existing = [f"{PAIRS_DIR}/{n}" for n in listdir(data_dir / PAIRS_DIR) if n.endswith(".tar")]
+    same_plan = isinstance(old, dict) and not manifest.param_differences(old.get("params", {}), params)
+    if not same_plan and (old or existing or (data_dir / PAIRS_PARQUET).exists()):
+        if not overwrite:
+            what = ("; ".join(manifest.param_differences(old.get("params", {}), params)[:3])
+                    if isinstance(old, dict) else "pair shards of unknown origin")
+            raise DatagenError(f"{data_dir}: already holds different pair data ({what}); "
+                               "pass --overwrite to replace it")
+    for rel in existing:  # stale shards (another plan, or names this plan no longer has)
+        if not same_plan or rel not in shard_rel:
+            remove(data_dir / rel)
+    recorded = {s["path"]: s for s in (old or {}).get("shards", [])} if same_plan else {}
+
+    for folder in (data_dir, data_dir / PAIRS_DIR):  # a killed run's temporaries: never merged
+        remove_temporaries(folder)
+    # mark the plan before writing, so an interrupted run's complete shards count on rerun
+    section = {"status": "writing", "params": params, "shards": []}
+    manifest.update_dataset(data_dir, "pair", section)
+
+    units, done = [], {}
+    by_shard: dict[str, list[int]] = {}
+    for k, s in enumerate(rows["shard"].tolist()):
+        by_shard.setdefault(s, []).append(k)
+    for rel in shard_rel:
+        path = data_dir / rel
+        if same_plan and path.exists():
+            rec = recorded.get(rel)
+            if rec and rec.get("size") == path.stat().st_size:
+                done[rel] = rec
+                continue
+            if not rec:
+                done[rel] = {"path": rel, "count": len(by_shard[rel]), "size": path.stat().st_size,
+                             "sha256": sha256_file(path)}
+                continue
+        ks = by_shard[rel]
+        samples = [(rows["pair_id"][k], _sample_json(rows, k),
+                    (views["shard"][rows["_row1"][k]], int(views["offset"][rows["_row1"][k]]),
+                     int(views["size"][rows["_row1"][k]])),
+                    (views["shard"][rows["_row2"][k]], int(views["offset"][rows["_row2"][k]]),
+                     int(views["size"][rows["_row2"][k]])))
+                   for k in ks]
+        units.append((str(data_dir), rel, samples))
+
+    n_workers = ex.default_workers() if workers is None else max(1, int(workers))
+    bar = None
+    if progress and units:
+        from rich.progress import Progress
+        bar = Progress(transient=True)
+        task = bar.add_task("pair shards", total=len(units))
+        bar.start()
+    try:
+        for r in _map(write_pair_shard, units, n_workers, executor, ray_address,
+                      (lambda r: bar.advance(task)) if bar else None):
+            done[r["path"]] = r
+    finally:
+        if bar:
+            bar.stop()
+
+    table = pairs_table(rows)
+    manifest.write_table(data_dir / PAIRS_PARQUET, table, kind=PAIRS_KIND)
+    counts = _counts(rows)
+    shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel]
+    manifest.update_dataset(data_dir, "pair", {
+        "status": "complete", "params": params, "counts": counts, "test_scenes": sel.test_scenes,
+        "notes": sel.notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards})
+    return PairSummary(str(data_dir), counts, len(rows["pair_id"]), len(units), len(shard_rel) - len(units),
+                       sel.test_scenes, sel.notes, time.perf_counter() - t0)

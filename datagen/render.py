@@ -1,0 +1,457 @@
+"""`datagen render`: perspective views of every panorama, as WebDataset shards and a Parquet manifest.
+
+Work is split into fixed units of `panos_per_shard` panoramas (catalog order); a unit decodes each
+of its panoramas once, cuts all its views, and writes one shard `views/views-{i:06d}.tar` and one
+manifest part `parts/views-{i:06d}.parquet` (the part is written last: it marks the unit done).
+Each panorama's views come from its own generator seeded by (seed, pano_id), so the bytes never
+depend on the worker count or the order units finish in. A final merge writes `views.parquet`,
+`panoramas.parquet` and `dataset.json`.
+"""
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from . import FORMAT_VERSION, DatagenError, __version__
+from . import manifest
+from .catalog import Catalog, Panorama, load_catalog
+from .executor import default_workers, map_units
+from .geometry import wrap_deg, world_to_camera
+from .shards import sha256_file, shard_name, write_shard
+from . import storage
+from .storage import listdir, makedirs, remove, remove_temporaries
+
+VIEWS_DIR, PARTS_DIR = "views", "parts"
+VIEWS_TABLE, PANORAMAS_TABLE = "views.parquet", "panoramas.parquet"
+UNIT_KEY = "datagen_unit"
+# Parameters that define the bytes written (workers, executor and progress never do).
+DATA_PARAMS = ("views_per_pano", "size", "fov", "pitch_min", "pitch_max", "seed", "quality", "panos_per_shard")
+
+VIEW_SCHEMA = pa.schema([
+    ("view_id", pa.string()), ("pano_id", pa.string()), ("scene_id", pa.string()),
+    ("yaw_deg", pa.float64()), ("pitch_deg", pa.float64()), ("roll_deg", pa.float64()),
+    ("fov_deg", pa.float64()), ("width", pa.int32()), ("height", pa.int32()),
+    ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64()),
+    ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
+    ("world_yaw_deg", pa.float64()), ("east_m", pa.float64()), ("north_m", pa.float64()),
+    ("up_m", pa.float64()), ("rotation", pa.list_(pa.float64())),
+])
+# The per-view JSON member holds every column except where the JPEG sits (not known inside the tar).
+JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in ("shard", "offset", "size")]
+
+PANORAMA_SCHEMA = pa.schema([
+    ("pano_id", pa.string()), ("pano_key", pa.string()), ("scene_id", pa.string()),
+    ("path", pa.string()), ("rel_path", pa.string()),
+    ("east_m", pa.float64()), ("north_m", pa.float64()), ("up_m", pa.float64()),
+    ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
+    ("views", pa.int32()), ("shard", pa.string()), ("skipped", pa.string()),
+])
+
+
+# --- views: angles and ids ---
+
+def pano_seed(seed: int, pano_id: str) -> np.random.SeedSequence:
+    """SeedSequence for one panorama: (seed, sha256 of its id), independent of everything else."""
+    h = int.from_bytes(hashlib.sha256(pano_id.encode("utf-8")).digest()[:16], "little")
+    return np.random.SeedSequence([int(seed), h])
+
+
+def draw_views(seed: int, pano_id: str, n: int, pitch_min: float, pitch_max: float):
+    """(yaw, pitch) in degrees: yaw uniform in [-180, 180), pitch uniform in [pitch_min, pitch_max]."""
+    rng = np.random.default_rng(pano_seed(seed, pano_id))
+    yaw = rng.uniform(-180.0, 180.0, n)
+    pitch = rng.uniform(pitch_min, pitch_max, n) if pitch_max > pitch_min else np.full(n, float(pitch_min))
+    return yaw, pitch
+
+
+def view_ids(key: str, n: int) -> list[str]:
+    digits = max(4, len(str(n - 1)))
+    return [f"{key}_{k:0{digits}d}" for k in range(n)]
+
+
+# --- work units ---
+
+@dataclass
+class Unit:
+    index: int
+    out: str
+    panoramas: list[Panorama]
+    params: dict
+    fingerprint: str
+    on_error: str = "fail"
+    single_thread: bool = False
+    dataset: str = "{}"  # JSON of the dataset parameters, stamped into the part
+
+
+@dataclass
+class UnitResult:
+    index: int
+    shard: str | None          # relative to DIR; None when every panorama was skipped
+    count: int
+    size: int
+    sha256: str | None
+    panoramas: int
+    skipped: list[dict] = field(default_factory=list)
+    resumed: bool = False
+
+    def info(self) -> dict:
+        return {"index": self.index, "shard": self.shard, "count": self.count, "size": self.size,
+                "sha256": self.sha256, "panoramas": self.panoramas, "skipped": self.skipped}
+
+
+def _part_path(out: str, index: int) -> Path:
+    return storage.path(out, PARTS_DIR, f"views-{index:06d}.parquet")
+
+
+def _shard_rel(index: int) -> str:
+    return f"{VIEWS_DIR}/{shard_name('views', index)}"
+
+
+def _file_size(path: str) -> int | None:
+    try:
+        return storage.size(path)  # local or a URL
+    except DatagenError:
+        return None
+
+
+def _unit_fingerprint(params: dict, panos: list[Panorama]) -> str:
+    doc = {"params": params, "format_version": FORMAT_VERSION, "datagen_version": __version__,
+           "panoramas": [dict(p.record(), file_size=_file_size(p.path)) for p in panos]}
+    return hashlib.sha256(manifest.json_bytes(doc)).hexdigest()
+
+
+def _render_panorama(p: Panorama, params: dict):
+    """Decode once, cut every view; returns the samples and the manifest rows (without offsets)."""
+    from .panorama import needed_width, read_panorama
+    from .perspective import PanoramaSampler
+    import cv2
+
+    size, fov, n = params["size"], params["fov"], params["views_per_pano"]
+    equi = read_panorama(p.path, min_width=needed_width(size, fov))
+    sampler = PanoramaSampler(equi, size, size, fov)
+    yaw, pitch = draw_views(params["seed"], p.pano_id, n, params["pitch_min"], params["pitch_max"])
+    world_yaw = wrap_deg(p.heading_deg + yaw)
+    rot = world_to_camera(world_yaw, pitch, 0.0).reshape(n, 9)
+    enc = [int(cv2.IMWRITE_JPEG_QUALITY), int(params["quality"])]
+    samples, rows = [], []
+    for k, vid in enumerate(view_ids(p.key, n)):
+        crop = sampler.render(float(yaw[k]), float(pitch[k]), 0.0, heading_deg=p.heading_deg,
+                              pano_pitch_deg=p.pano_pitch_deg, pano_roll_deg=p.pano_roll_deg)
+        ok, jpg = cv2.imencode(".jpg", crop, enc)
+        if not ok:  # pragma: no cover - cv2 fails only on invalid arrays
+            raise DatagenError(f"{p.path}: JPEG encoding failed for view {vid}")
+        row = {"view_id": vid, "pano_id": p.pano_id, "scene_id": p.scene_id,
+               "yaw_deg": float(yaw[k]), "pitch_deg": float(pitch[k]), "roll_deg": 0.0,
+               "fov_deg": float(fov), "width": size, "height": size,
+               "heading_deg": p.heading_deg, "pano_pitch_deg": p.pano_pitch_deg,
+               "pano_roll_deg": p.pano_roll_deg, "world_yaw_deg": float(world_yaw[k]),
+               "east_m": p.east_m, "north_m": p.north_m, "up_m": p.up_m,
+               "rotation": [float(x) for x in rot[k]]}
+        meta = _view_json(row)
+        samples.append((vid, {"jpg": jpg.tobytes(), "json": meta}))
+        rows.append(row)
+    return samples, rows
+
+
+def _view_json(row: dict) -> bytes:
+    """The view's JSON member (NaN positions as null); plain json.dumps is the hot path here."""
+    d = {f: row[f] for f in JSON_FIELDS}
+    for f in ("east_m", "north_m", "up_m"):
+        if math.isnan(d[f]):
+            d[f] = None
+    return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
+
+
+def render_unit(unit: Unit) -> UnitResult:
+    """Render one unit and write its shard and manifest part (top level: runs in worker processes)."""
+    if unit.single_thread:
+        import cv2
+        cv2.setNumThreads(1)  # one process per core already
+    samples, rows, skipped, done = [], [], [], 0
+    for p in unit.panoramas:
+        try:
+            s, r = _render_panorama(p, unit.params)
+        except DatagenError as e:
+            if unit.on_error != "skip":
+                raise
+            skipped.append({"pano_id": p.pano_id, "path": p.path, "reason": str(e)})
+            continue
+        samples += s
+        rows += r
+        done += 1
+    rel, info = None, None
+    if samples:
+        rel = _shard_rel(unit.index)
+        info = write_shard(storage.path(unit.out, rel), samples)
+        for row in rows:
+            m = info.members[row["view_id"]]["jpg"]
+            row.update(shard=rel, offset=m.offset, size=m.size)
+    result = UnitResult(unit.index, rel, len(rows), info.size if info else 0, info.sha256 if info else None,
+                        done, skipped)
+    table = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
+    manifest.write_table(_part_path(unit.out, unit.index), table, kind="views",
+                         extra={UNIT_KEY: json.dumps({"fingerprint": unit.fingerprint, **result.info()}),
+                                "datagen_dataset": unit.dataset})
+    return result
+
+
+def _completed(unit: Unit) -> UnitResult | None:
+    """The result of a unit an earlier run finished with the same inputs, or None."""
+    part = _part_path(unit.out, unit.index)
+    meta = manifest.table_metadata(part)
+    try:
+        info = json.loads(meta[UNIT_KEY])
+    except (KeyError, ValueError):
+        return None
+    if (meta.get(manifest.VERSION_KEY.decode()) != str(FORMAT_VERSION)
+            or info.get("fingerprint") != unit.fingerprint):
+        return None
+    if info["skipped"] and unit.on_error != "skip":
+        return None  # rerun it so that the bad panorama fails as asked
+    if info["shard"] is not None:
+        shard = storage.path(unit.out, info["shard"])
+        if _file_size(str(shard)) != info["size"] or sha256_file(shard) != info["sha256"]:
+            return None
+    return UnitResult(unit.index, info["shard"], info["count"], info["size"], info["sha256"],
+                      info["panoramas"], info["skipped"], resumed=True)
+
+
+# --- the stage ---
+
+@dataclass
+class RenderSummary:
+    out: str
+    views: int
+    shards: int
+    panoramas: int
+    skipped: list[dict]
+    seconds: float
+    rendered_units: int
+    resumed_units: int
+    rendered_views: int
+
+    @property
+    def views_per_s(self) -> float:
+        return self.rendered_views / self.seconds if self.seconds > 0 else 0.0
+
+    def __str__(self) -> str:
+        if not self.resumed_units:
+            lines = [f"rendered {self.views} views of {self.panoramas} panoramas into {self.shards} shard(s) "
+                     f"in {self.seconds:.1f} s ({self.views_per_s:.0f} views/s) -> {self.out}"]
+        else:
+            lines = [f"{self.views} views of {self.panoramas} panoramas in {self.shards} shard(s) -> {self.out}",
+                     f"resumed: {self.resumed_units} of {self.resumed_units + self.rendered_units} unit(s) were "
+                     f"already complete; rendered {self.rendered_views} views in {self.seconds:.1f} s"]
+        if self.skipped:
+            lines.append(f"skipped {len(self.skipped)} panorama(s):")
+            lines += [f"  {s['path']}: {s['reason']}" for s in self.skipped]
+        return "\n".join(lines)
+
+
+def _check_number(name, value, *, integer=False, lo=None, hi=None, lo_open=False, hi_open=False):
+    kind = "an integer" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise DatagenError(f"{name} must be {kind}, got {value!r}")
+    if integer and float(value) != int(value):
+        raise DatagenError(f"{name} must be {kind}, got {value!r}")
+    v = int(value) if integer else float(value)
+    if not math.isfinite(v):
+        raise DatagenError(f"{name} must be finite, got {value!r}")
+    bad_lo = lo is not None and (v <= lo if lo_open else v < lo)
+    bad_hi = hi is not None and (v >= hi if hi_open else v > hi)
+    if bad_lo or bad_hi:
+        lb = "(" if lo_open else "["
+        rb = ")" if hi_open else "]"
+        rng = f"{lb}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}{rb}"
+        raise DatagenError(f"{name} {v:g} is outside {rng}")
+    return v
+
+
+def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quality, panos_per_shard) -> dict:
+    """Validated data parameters (the ones recorded in dataset.json and compared on reruns)."""
+    p = {"views_per_pano": _check_number("views-per-pano", views_per_pano, integer=True, lo=1),
+         "size": _check_number("size", size, integer=True, lo=8, hi=8192),
+         "fov": _check_number("fov", fov, lo=0.0, hi=180.0, lo_open=True, hi_open=True),
+         "pitch_min": _check_number("pitch-min", pitch_min, lo=-90.0, hi=90.0),
+         "pitch_max": _check_number("pitch-max", pitch_max, lo=-90.0, hi=90.0),
+         "seed": _check_number("seed", seed, integer=True, lo=0),
+         "quality": _check_number("quality", quality, integer=True, lo=1, hi=100),
+         "panos_per_shard": _check_number("panos-per-shard", panos_per_shard, integer=True, lo=1)}
+    if p["pitch_min"] > p["pitch_max"]:
+        raise DatagenError(f"pitch range [{p['pitch_min']:g}, {p['pitch_max']:g}]: pitch-min is above pitch-max")
+    return p
+
+
+def _map_kwargs(executor: str, ray_address: str | None) -> dict:
+    """Pass executor options through only if this datagen's map_units takes them."""
+    accepted = inspect.signature(map_units).parameters
+    if "executor" in accepted:
+        kw = {"executor": executor}
+        if "ray_address" in accepted:
+            kw["ray_address"] = ray_address
+        return kw
+    if executor != "local" or ray_address:
+        raise DatagenError(f"executor {executor!r}: only 'local' is available in this datagen")
+    return {}
+
+
+def _existing_params(out: Path) -> tuple[str, dict] | None:
+    """(where, recorded dataset params) of data already in `out`, if any."""
+    doc = manifest.read_dataset(out)
+    if isinstance(doc.get("render"), dict):
+        r = doc["render"]
+        recorded = {k: v for k, v in r.get("params", {}).items() if k in DATA_PARAMS}
+        return str(manifest.dataset_path(out)), {**recorded, "catalog_sha256": r.get("catalog", {}).get("sha256")}
+    for name in listdir(out / PARTS_DIR):
+        if name.startswith("views-") and name.endswith(".parquet"):
+            meta = manifest.table_metadata(out / PARTS_DIR / name)
+            try:
+                return str(out / PARTS_DIR / name), json.loads(meta["datagen_dataset"])
+            except (KeyError, ValueError):
+                continue
+    return None
+
+
+def _clear(out: Path) -> None:
+    """Remove a previous render's outputs (overwrite); pairs built on them are stale too."""
+    for sub, prefix, suffix in ((VIEWS_DIR, "views-", ".tar"), (PARTS_DIR, "views-", ".parquet")):
+        for name in listdir(out / sub):
+            if name.startswith(prefix) and (name.endswith(suffix) or ".tmp-" in name):
+                remove(out / sub / name)
+    for name in (VIEWS_TABLE, PANORAMAS_TABLE, manifest.DATASET_JSON):
+        remove(out / name)
+
+
+def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_pano=100, size=256, fov=90.0,
+                   pitch_min=-30.0, pitch_max=30.0, seed=0, workers=None, quality=95, on_error="fail",
+                   panos_per_shard=10, overwrite=False, executor="local", ray_address=None,
+                   progress=True) -> RenderSummary:
+    """Render `views_per_pano` views of every panorama into DIR (see the module docstring)."""
+    t0 = time.perf_counter()
+    params = check_params(views_per_pano=views_per_pano, size=size, fov=fov, pitch_min=pitch_min,
+                          pitch_max=pitch_max, seed=seed, quality=quality, panos_per_shard=panos_per_shard)
+    if on_error not in ("fail", "skip"):
+        raise DatagenError(f"on-error {on_error!r}: use 'fail' or 'skip'")
+    workers = default_workers() if workers is None else int(_check_number("workers", workers, integer=True, lo=1))
+    map_kw = _map_kwargs(executor, ray_address)
+    catalog = load_catalog(panoramas)
+    out = storage.path(out) if storage.is_url(out) else Path(out).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise DatagenError(f"{out}: exists and is not a folder")
+    dataset_params = {**params, "catalog_sha256": catalog.fingerprint()}
+
+    existing = _existing_params(out) if out.exists() and not overwrite else None
+    if existing and manifest.param_differences(existing[1], dataset_params):
+        if not overwrite:
+            diffs = "; ".join(manifest.param_differences(existing[1], dataset_params))
+            raise DatagenError(f"{existing[0]}: output folder holds a different dataset ({diffs}); "
+                               f"use --overwrite or another --out")
+    if overwrite:
+        _clear(out)
+
+    if on_error == "fail":  # fail fast, before any work, on files that are not there
+        for p in catalog.panoramas:
+            if not (storage.exists(p.path) if storage.is_url(p.path) else os.path.isfile(p.path)):
+                raise DatagenError(f"{p.path}: panorama file does not exist (pano {p.pano_id!r} of {catalog.source})")
+    makedirs(out / VIEWS_DIR)
+    makedirs(out / PARTS_DIR)
+    for folder in (out, out / VIEWS_DIR, out / PARTS_DIR):  # a killed run's temporaries: never merged
+        remove_temporaries(folder)
+
+    panos = catalog.panoramas
+    step, stamp = params["panos_per_shard"], json.dumps(dataset_params, sort_keys=True)
+    units = [Unit(i, str(out), panos[s:s + step], params, _unit_fingerprint(params, panos[s:s + step]),
+                  on_error, False, stamp)
+             for i, s in enumerate(range(0, len(panos), step))]
+    results: dict[int, UnitResult] = {}
+    for u in units:
+        r = _completed(u)
+        if r is not None:
+            results[u.index] = r
+    todo = [u for u in units if u.index not in results]
+    for u in todo:  # map_units runs a lone unit in this process: leave its threads alone then
+        u.single_thread = workers > 1 and len(todo) > 1
+
+    total = len(panos) * params["views_per_pano"]
+    bar = _progress(progress)
+    with bar:
+        task = bar.add_task("render", total=total)
+        bar.update(task, advance=sum(r.count + len(r.skipped) * params["views_per_pano"] for r in results.values()))
+        on_done = lambda r: bar.update(task, advance=r.count + len(r.skipped) * params["views_per_pano"])  # noqa: E731
+        for r in map_units(render_unit, todo, workers, on_done=on_done, **map_kw):
+            results[r.index] = r
+
+    ordered = [results[u.index] for u in units]
+    skipped = [s for r in ordered for s in r.skipped]
+    if len(skipped) == len(panos):
+        raise DatagenError(f"{catalog.source}: all {len(panos)} panorama(s) were skipped "
+                           f"(first: {skipped[0]['reason']})")
+    _merge(out, catalog, units, ordered)
+    shards = [r for r in ordered if r.shard]
+    section = {
+        "params": {**params, "on_error": on_error},
+        "seed": params["seed"],
+        "catalog": catalog.describe(),
+        "views": sum(r.count for r in ordered),
+        "panoramas": sum(r.panoramas for r in ordered),
+        "outputs": {"views": VIEWS_TABLE, "panoramas": PANORAMAS_TABLE, "shards": VIEWS_DIR, "parts": PARTS_DIR},
+        "shards": [{"path": r.shard, "count": r.count, "size": r.size, "sha256": r.sha256} for r in shards],
+        "skipped": skipped,
+    }
+    manifest.update_dataset(out, "render", section)
+    fresh = [r for r in ordered if not r.resumed]
+    return RenderSummary(str(out), section["views"], len(shards), section["panoramas"], skipped,
+                         time.perf_counter() - t0, len(fresh), len(ordered) - len(fresh),
+                         sum(r.count for r in fresh))
+
+
+def _merge(out: Path, catalog: Catalog, units: list[Unit], results: list[UnitResult]) -> None:
+    tables = [manifest.read_table(_part_path(str(out), u.index), kind="views").replace_schema_metadata(None)
+              for u in units]
+    views = pa.concat_tables(tables) if tables else VIEW_SCHEMA.empty_table()
+    manifest.write_table(out / VIEWS_TABLE, views, kind="views")
+    rows = []
+    for u, r in zip(units, results):
+        reasons = {s["pano_id"]: s["reason"] for s in r.skipped}
+        for p in u.panoramas:
+            bad = p.pano_id in reasons
+            rows.append({"pano_id": p.pano_id, "pano_key": p.key, "scene_id": p.scene_id, "path": p.path,
+                         "rel_path": p.rel_path, "east_m": p.east_m, "north_m": p.north_m, "up_m": p.up_m,
+                         "heading_deg": p.heading_deg, "pano_pitch_deg": p.pano_pitch_deg,
+                         "pano_roll_deg": p.pano_roll_deg, "views": 0 if bad else u.params["views_per_pano"],
+                         "shard": None if bad else r.shard, "skipped": reasons.get(p.pano_id, "")})
+    manifest.write_table(out / PANORAMAS_TABLE, pa.Table.from_pylist(rows, schema=PANORAMA_SCHEMA),
+                         kind="panoramas")
+
+
+def _progress(enabled: bool):
+    """A rich progress bar on stderr, or a silent stand-in."""
+    if not enabled:
+        return _NoProgress()
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("views"), TimeRemainingColumn(), console=Console(stderr=True))
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, *a, **k):
+        return 0
+
+    def update(self, *a, **k):
+        pass

@@ -1,0 +1,316 @@
+"""`datagen verify DIR`: prove a dataset complete and intact against its manifests.
+
+Opens every shard under views/ and pairs/ and checks it against views.parquet / pairs.parquet and
+the per-shard records in dataset.json (size, sample count, sha256 taken at write time): every
+manifest row has its sample, at the recorded offset and size, every member starts and ends like a
+JPEG, and no shard is missing, extra, truncated or altered. `deep` also decodes every image.
+Works on local folders and fsspec URLs alike.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tarfile
+from dataclasses import dataclass, field
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import FORMAT_VERSION, DatagenError
+from . import storage
+from .manifest import DATASET_JSON, check_table_version
+
+SOI, EOI = b"\xff\xd8", b"\xff\xd9"
+
+
+@dataclass
+class Report:
+    root: str
+    problems: list[str] = field(default_factory=list)   # each: "where: what is wrong"
+    warnings: list[str] = field(default_factory=list)   # harmless (e.g. a killed run's temporary file)
+    shards: int = 0
+    samples: int = 0
+    images: int = 0
+    decoded: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def bad(self, where: str, what: str) -> None:
+        self.problems.append(f"{where}: {what}")
+
+    def __str__(self) -> str:
+        head = (f"{'OK' if self.ok else 'FAILED'}: {self.root}: {self.shards} shard(s), {self.samples} sample(s), "
+                f"{self.images} JPEG(s) checked" + (f", {self.decoded} decoded" if self.decoded else ""))
+        lines = [head]
+        if self.problems:
+            lines.append(f"{len(self.problems)} problem(s):")
+            lines += [f"  {p}" for p in self.problems]
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+
+# --- reading ---
+
+def _table(path: str, kind: str) -> pa.Table:
+    try:
+        table = pq.read_table(io.BytesIO(storage.read_bytes(path)))
+    except pa.ArrowException as e:
+        raise DatagenError(f"{path}: unreadable Parquet: {e}") from e
+    check_table_version(path, table, kind=kind)
+    return table
+
+
+def _members(data: bytes) -> tuple[dict[str, tuple[int, int]], list[str], str | None]:
+    """name -> (data offset, size), names in order, and the error that stopped reading (if any)."""
+    members: dict[str, tuple[int, int]] = {}
+    order: list[str] = []
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tar:
+            for ti in tar:
+                if ti.isfile():
+                    members[ti.name] = (ti.offset_data, ti.size)
+                    order.append(ti.name)
+                    if ti.offset_data + ti.size > len(data):
+                        return members, order, f"member {ti.name} runs past the end of the file"
+    except tarfile.TarError as e:
+        return members, order, str(e) or type(e).__name__
+    return members, order, None
+
+
+def _jpeg_problem(jpg: bytes, deep: bool, shape: tuple[int, int] | None) -> str | None:
+    if not jpg.startswith(SOI):
+        return "not a JPEG (no SOI marker)"
+    if not jpg.endswith(EOI):
+        return "JPEG truncated (no EOI marker)"
+    if deep:
+        import cv2
+        import numpy as np
+        img = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            return "JPEG does not decode"
+        if shape is not None and img.shape[:2] != shape:
+            return f"JPEG is {img.shape[1]}x{img.shape[0]}, manifest says {shape[1]}x{shape[0]}"
+    return None
+
+
+def _check_shard(report: Report, root: str, rel: str, record: dict | None, deep: bool):
+    """Read one shard; check size/sha256 against its record. Returns (bytes, members) or None."""
+    path = storage.join(root, rel)
+    try:
+        data = storage.read_bytes(path)
+    except DatagenError as e:
+        report.bad(rel, f"cannot read: {e}")
+        return None
+    report.shards += 1
+    if record:
+        if record.get("size") is not None and len(data) != record["size"]:
+            how = "truncated" if len(data) < record["size"] else "longer than recorded"
+            report.bad(rel, f"{how}: {len(data)} bytes, dataset.json records {record['size']}")
+        elif record.get("sha256") and hashlib.sha256(data).hexdigest() != record["sha256"]:
+            report.bad(rel, "corrupt: sha256 differs from the one recorded at write time")
+    members, order, err = _members(data)
+    if err:
+        report.bad(rel, f"unreadable tar (truncated or corrupt): {err}")
+    return data, members, order
+
+
+def _folder_listing(report: Report, root: str, sub: str) -> set[str]:
+    names = storage.listdir(storage.join(root, sub), temporary=True)
+    for n in names:
+        if storage.is_temporary(n):
+            report.warnings.append(f"{sub}/{n}: temporary file of an interrupted write (never merged)")
+    return {f"{sub}/{n}" for n in names if n.endswith(".tar") and not storage.is_temporary(n)}
+
+
+def _records(doc: dict, section: str, report: Report) -> dict[str, dict]:
+    sec = doc.get(section)
+    if not isinstance(sec, dict):
+        return {}
+    if sec.get("status") not in (None, "complete"):
+        report.bad(DATASET_JSON, f"the {section} stage did not finish (status {sec.get('status')!r}); rerun it")
+    return {s["path"]: s for s in sec.get("shards", []) if isinstance(s, dict) and s.get("path")}
+
+
+# --- views ---
+
+def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
+    path = storage.join(root, "views.parquet")
+    records = _records(doc, "render", report)
+    if not storage.exists(path):
+        if records:
+            report.bad("views.parquet", "missing (dataset.json records view shards)")
+        return set()
+    t = _table(path, "views").to_pydict()
+    ids = t["view_id"]
+    rows_by_shard: dict[str, list[int]] = {}
+    for k, s in enumerate(t["shard"]):
+        rows_by_shard.setdefault(s, []).append(k)
+    on_disk = _folder_listing(report, root, "views")
+    expected = set(rows_by_shard) | set(records)
+    for rel in sorted(on_disk - expected):
+        report.bad(rel, "extra shard: in no manifest")
+    for rel in sorted(expected):
+        rows = rows_by_shard.get(rel, [])
+        rec = records.get(rel)
+        if rel not in on_disk:
+            report.bad(rel, f"missing shard ({len(rows)} manifest row(s) without their sample)")
+            continue
+        if records and rec is None:
+            report.bad(rel, "not recorded in dataset.json (no checksum)")
+        if rec is not None and rec.get("count") is not None and rec["count"] != len(rows):
+            report.bad(rel, f"dataset.json records {rec['count']} samples, views.parquet has {len(rows)} rows")
+        got = _check_shard(report, root, rel, rec, deep)
+        if got is None:
+            continue
+        data, members, order = got
+        listed = set()
+        for k in rows:
+            vid = ids[k]
+            name = f"{vid}.jpg"
+            listed.update((name, f"{vid}.json"))
+            if name not in members:
+                report.bad(rel, f"manifest row {vid} without its sample ({name} not in the shard)")
+                continue
+            report.samples += 1
+            off, size = members[name]
+            if (off, size) != (t["offset"][k], t["size"][k]):
+                report.bad(rel, f"{name}: at offset {off} size {size}, manifest says "
+                                f"offset {t['offset'][k]} size {t['size'][k]}")
+            jpg = data[off:off + size]
+            report.images += 1
+            why = _jpeg_problem(jpg, deep, (t["height"][k], t["width"][k]))
+            if deep and why is None:
+                report.decoded += 1
+            if why:
+                report.bad(rel, f"{name}: {why}")
+            meta = members.get(f"{vid}.json")
+            if meta is None:
+                report.bad(rel, f"{vid}.json missing")
+            else:
+                try:
+                    js = json.loads(data[meta[0]:meta[0] + meta[1]])
+                    if js.get("view_id") != vid:
+                        report.bad(rel, f"{vid}.json names view {js.get('view_id')!r}")
+                except ValueError:
+                    report.bad(rel, f"{vid}.json is not valid JSON")
+        for name in order:
+            if name not in listed:
+                report.bad(rel, f"{name}: in the shard but not in views.parquet")
+    return set(ids)
+
+
+# --- pairs ---
+
+PAIR_MEMBERS = ("img1.jpg", "img2.jpg", "json")
+
+
+def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: set[str]) -> None:
+    path = storage.join(root, "pairs.parquet")
+    records = _records(doc, "pair", report)
+    if not storage.exists(path):
+        if records:
+            report.bad("pairs.parquet", "missing (dataset.json records pair shards)")
+        return
+    raw = storage.read_bytes(path)
+    want = (doc.get("pair") or {}).get("pairs_parquet_sha256")
+    if want and hashlib.sha256(raw).hexdigest() != want:
+        report.bad("pairs.parquet", "corrupt: sha256 differs from the one recorded in dataset.json")
+    try:
+        table = pq.read_table(io.BytesIO(raw))
+    except pa.ArrowException as e:
+        report.bad("pairs.parquet", f"unreadable Parquet: {e}")
+        return
+    check_table_version(path, table, kind="pairs")
+    t = table.to_pydict()
+    rows_by_shard: dict[str, list[int]] = {}
+    for k, s in enumerate(t["shard"]):
+        rows_by_shard.setdefault(s, []).append(k)
+    if view_ids:
+        unknown = sorted({v for c in ("view1", "view2") for v in t[c]} - view_ids)
+        if unknown:
+            report.bad("pairs.parquet", f"{len(unknown)} pair view(s) not in views.parquet, e.g. {unknown[0]}")
+    on_disk = _folder_listing(report, root, "pairs")
+    expected = set(rows_by_shard) | set(records)
+    for rel in sorted(on_disk - expected):
+        report.bad(rel, "extra shard: in no manifest")
+    for rel in sorted(expected):
+        rows = sorted(rows_by_shard.get(rel, []), key=lambda k: t["index"][k])
+        rec = records.get(rel)
+        if rel not in on_disk:
+            report.bad(rel, f"missing shard ({len(rows)} manifest row(s) without their sample)")
+            continue
+        if records and rec is None:
+            report.bad(rel, "not recorded in dataset.json (no checksum)")
+        if rec is not None and rec.get("count") is not None and rec["count"] != len(rows):
+            report.bad(rel, f"dataset.json records {rec['count']} samples, pairs.parquet has {len(rows)} rows")
+        got = _check_shard(report, root, rel, rec, deep)
+        if got is None:
+            continue
+        data, members, order = got
+        keys = list(dict.fromkeys(n.partition(".")[0] for n in order))
+        listed = set()
+        for k in rows:
+            pid, idx = t["pair_id"][k], t["index"][k]
+            names = [f"{pid}.{ext}" for ext in PAIR_MEMBERS]
+            listed.update(names)
+            if not any(n in members for n in names):
+                report.bad(rel, f"manifest row {pid} without its sample")
+                continue
+            report.samples += 1
+            if idx >= len(keys) or keys[idx] != pid:
+                report.bad(rel, f"{pid}: not at index {idx} of the shard")
+            for n in names:
+                if n not in members:
+                    report.bad(rel, f"{n} missing")
+                    continue
+                off, size = members[n]
+                blob = data[off:off + size]
+                if n.endswith(".jpg"):
+                    report.images += 1
+                    why = _jpeg_problem(blob, deep, None)
+                    if deep and why is None:
+                        report.decoded += 1
+                    if why:
+                        report.bad(rel, f"{n}: {why}")
+                else:
+                    try:
+                        js = json.loads(blob)
+                        if js.get("pair_id") != pid:
+                            report.bad(rel, f"{n} names pair {js.get('pair_id')!r}")
+                    except ValueError:
+                        report.bad(rel, f"{n} is not valid JSON")
+        for name in order:
+            if name not in listed:
+                report.bad(rel, f"{name}: in the shard but not in pairs.parquet")
+
+
+def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
+    """Check every shard of DIR against its manifests; the Report lists what is wrong."""
+    root = os.fspath(data_dir)
+    if not storage.is_url(root):
+        if not os.path.isdir(root):
+            raise DatagenError(f"{root}: not a folder")
+    report = Report(root)
+    doc: dict = {}
+    ds = storage.join(root, DATASET_JSON)
+    if storage.exists(ds):
+        try:
+            doc = json.loads(storage.read_bytes(ds))
+        except (ValueError, UnicodeDecodeError) as e:
+            report.bad(DATASET_JSON, f"not valid JSON: {e}")
+        if doc and doc.get("format_version") != FORMAT_VERSION:
+            raise DatagenError(f"{ds}: written by format version {doc.get('format_version')}, "
+                               f"this datagen reads version {FORMAT_VERSION}")
+    elif storage.exists(storage.join(root, "views.parquet")):
+        report.bad(DATASET_JSON, "missing: no shard checksums to verify against")
+    has_views = storage.exists(storage.join(root, "views.parquet")) or "render" in doc
+    has_pairs = storage.exists(storage.join(root, "pairs.parquet")) or "pair" in doc
+    if not (has_views or has_pairs):
+        raise DatagenError(f"{root}: no datagen dataset here (no views.parquet, pairs.parquet or dataset.json)")
+    view_ids = _verify_views(report, root, doc, deep)
+    _verify_pairs(report, root, doc, deep, view_ids)
+    return report

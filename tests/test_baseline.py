@@ -1,0 +1,86 @@
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.baseline import _angles_of, estimate_rotation, kabsch, ransac_rotation, sift_baseline
+from datagen.perspective import PanoramaSampler
+from datagen.shards import write_shard
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "panoramas"
+PANOS = SHARED if SHARED.is_dir() else ROOT / "datagen" / "data" / "panoramas"
+
+# (yaw1, pitch1, yaw2, pitch2): large-overlap views of one panorama (angles 10-35 deg)
+VIEWS = [(0.0, 0.0, 20.0, 5.0), (-60.0, 10.0, -35.0, -5.0), (100.0, -8.0, 112.0, 12.0), (170.0, 0.0, -165.0, 3.0)]
+
+
+def crops(name="courtyard", size=256, fov=90.0):
+    equi = cv2.imread(str(PANOS / f"{name}.jpg"))
+    s = PanoramaSampler(equi, size, size, fov)
+    for y1, p1, y2, p2 in VIEWS:
+        R = geo.relative_rotation(geo.world_to_camera(y1, p1), geo.world_to_camera(y2, p2))
+        yield s.render(y1, p1), s.render(y2, p2), R, (geo.wrap_deg(y2 - y1), p1, p2)
+
+
+def test_kabsch_and_ransac_recover_a_rotation_with_outliers():
+    rng = np.random.default_rng(0)
+    R = geo.rotation_from_labels(37.0, 10.0, -20.0)
+    a = rng.standard_normal((60, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    np.testing.assert_allclose(kabsch(a[:2], a[:2] @ R.T), R, atol=1e-10)  # the 2-point minimal set
+    b = a @ R.T
+    b[:20] = rng.standard_normal((20, 3))  # a third of outliers
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    est, inl = ransac_rotation(a, b, np.deg2rad(0.5), seed=1)
+    assert geo.rotation_error_deg(est, R) < 1e-6
+    assert inl[20:].all() and inl[:20].sum() <= 1
+
+
+def test_sift_recovers_rotation_of_large_overlap_same_panorama_pairs():
+    K = geo.intrinsics(256, 256, 90.0)
+    errs, angle_errs = [], []
+    for img1, img2, R, angles in crops():
+        assert geo.geodesic_deg(R) < 45
+        r = estimate_rotation(img1, img2, K)
+        assert r["R"] is not None and r["inliers"] >= 10
+        errs.append(geo.rotation_error_deg(r["R"], R))
+        angle_errs.append(np.abs(geo.wrap_deg(np.subtract(_angles_of(r["R"]), angles))).max())
+    assert np.median(errs) < 2.0, errs
+    assert np.median(angle_errs) < 2.0, angle_errs
+
+
+def test_no_texture_is_a_failure_not_a_guess():
+    flat = np.full((128, 128, 3), 127, np.uint8)
+    r = estimate_rotation(flat, flat, geo.intrinsics(128, 128, 90.0))
+    assert r["R"] is None and r["inliers"] == 0
+
+
+def test_sift_baseline_over_a_data_folder(tmp_path):
+    samples, rows = [], []
+    blank = cv2.imencode(".jpg", np.full((256, 256, 3), 90, np.uint8))[1].tobytes()
+    pairs = list(crops())[:2]
+    for k, (img1, img2, R, (y, p1, p2)) in enumerate(pairs + [(None, None, np.eye(3), (0.0, 0.0, 0.0))]):
+        enc = (lambda im: cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
+        meta = {"pair_id": f"p{k}", "view1": f"v{k}a", "view2": f"v{k}b", "split": "test",
+                "rotation": R.ravel().tolist(), "translation_m": 0.0, "overlap": "large",
+                "rel_yaw_deg": y, "pitch1_deg": p1, "pitch2_deg": p2}
+        imgs = {"img1.jpg": enc(img1) if img1 is not None else blank,
+                "img2.jpg": enc(img2) if img2 is not None else blank}
+        samples.append((f"p{k}", {**imgs, "json": json.dumps(meta).encode()}))
+        rows.append({"pair_id": f"p{k}", "split": "test", "shard": "pairs/test-000000.tar"})
+    write_shard(tmp_path / "pairs" / "test-000000.tar", samples)
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "pairs.parquet")
+    t = sift_baseline(tmp_path, json_path=tmp_path / "sift.json")
+    assert t["pairs"] == 3
+    assert t["counts"]["large"] == {"success": 2, "failure": 1} and t["counts"]["none"]["success"] == 0
+    assert t["rotation"]["large"]["n"] == 2 and t["rotation"]["large"]["median"] < 2.0
+    assert json.loads((tmp_path / "sift.json").read_text())["counts"]["all"]["failure"] == 1
+    with pytest.raises(DatagenError, match="no train pairs"):
+        sift_baseline(tmp_path, split="train")

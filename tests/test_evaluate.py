@@ -1,0 +1,117 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.evaluate import (constant_table, decode_logits, evaluate_model, metrics_table, predict,
+                              render_table, table_from_logits)
+from datagen.model import RotationModel
+
+
+def peaked(best_deg, runner_deg=None, runner_gap=9.0):
+    """360 logits whose argmax is the bin of best_deg; the runner-up `runner_gap` below it."""
+    z = np.zeros(360)
+    b = geo.angle_to_bin(best_deg)
+    z[b] = 10.0
+    r = geo.angle_to_bin(runner_deg if runner_deg is not None else best_deg + 180.0)
+    z[r] = 10.0 - runner_gap
+    return z
+
+
+# (true rel_yaw, pitch1, pitch2), overlap, predicted (yaw, p1, p2), the yaw head's runner-up (gap 2)
+CASES = [
+    ((10.5, 0.5, 0.5), 0, (10.5, 0.5, 0.5), 11.5),
+    ((20.5, 0.5, 0.5), 0, (35.5, 0.5, 0.5), 36.5),
+    ((60.5, 0.5, 0.5), 1, (55.5, 0.5, 0.5), 60.5),
+    ((120.5, 0.5, 0.5), 2, (-59.5, 0.5, 0.5), -58.5),
+    ((150.5, 0.5, 0.5), 2, (145.5, 0.5, 0.5), 140.5),
+    ((0.0, 20.5, 20.5), 0, (-0.5, 10.5, 10.5), 0.5),
+]
+
+
+def hand_made():
+    true = np.array([c[0] for c in CASES])
+    overlap = np.array([c[1] for c in CASES])
+    logits = {"rel_yaw": np.stack([peaked(c[2][0], c[3], 2.0) for c in CASES]),
+              "pitch1": np.stack([peaked(c[2][1]) for c in CASES]),
+              "pitch2": np.stack([peaked(c[2][2]) for c in CASES])}
+    true_R = geo.rotation_from_labels(true[:, 0], true[:, 1], true[:, 2])
+    return logits, true_R, overlap, true
+
+
+def test_decode_gives_argmax_bin_centres_and_joint_runner_up():
+    logits, *_ = hand_made()
+    d = decode_logits(logits)
+    np.testing.assert_allclose(d["angles"], [c[2] for c in CASES])
+    # the second most likely triple swaps only the head with the smallest gap (here: yaw)
+    np.testing.assert_allclose(d["angles2"], [(c[3], *c[2][1:]) for c in CASES])
+    np.testing.assert_allclose(d["R"], geo.rotation_from_labels(*np.array([c[2] for c in CASES]).T), atol=1e-12)
+
+
+def test_table_of_hand_made_predictions():
+    # Pure yaw differences under a shared pitch are rotations by exactly that angle, so the geodesic
+    # errors are known: [0, 15, 5, 180, 5, 0.5]; case 6 (true R = I) is a 0.5 deg yaw under pitch 10.5.
+    logits, true_R, overlap, true = hand_made()
+    t = table_from_logits(logits, true_R, overlap, true_angles=true)
+    r = t["rotation"]
+    assert t["n"] == 6
+    assert r["large"]["n"] == 3 and r["small"]["n"] == 1 and r["none"]["n"] == 2 and r["all"]["n"] == 6
+    assert r["large"]["mean"] == pytest.approx((0 + 15 + 0.5) / 3, abs=1e-6)
+    assert r["large"]["median"] == pytest.approx(0.5, abs=1e-6)
+    assert r["large"]["within_10"] == pytest.approx(2 / 3)
+    assert r["small"] == pytest.approx({"n": 1, "mean": 5.0, "median": 5.0, "within_10": 1.0})
+    assert r["none"]["mean"] == pytest.approx((180 + 5) / 2, abs=1e-4)
+    assert r["none"]["within_10"] == 0.5
+    assert r["all"]["mean"] == pytest.approx(205.5 / 6, abs=1e-4)
+    assert r["all"]["median"] == pytest.approx(5.0, abs=1e-6)
+    assert r["all"]["within_10"] == pytest.approx(4 / 6)
+    # top-2: min over the two most likely triples -> [0, 15, 0, 179, 5, 0.5]
+    t2 = t["rotation_top2"]
+    assert t2["small"]["mean"] == pytest.approx(0.0, abs=1e-5)
+    assert t2["none"]["mean"] == pytest.approx((179 + 5) / 2, abs=1e-4)
+    assert t2["all"]["mean"] == pytest.approx(199.5 / 6, abs=1e-4)
+    # per-angle errors: yaw as the rotation; pitches wrong by 10 only in case 6 (where R is nearly right)
+    assert t["rel_yaw"]["all"]["mean"] == pytest.approx(205.5 / 6, abs=1e-9)
+    assert t["pitch1"]["large"]["mean"] == pytest.approx(10 / 3)
+    assert t["pitch2"]["all"]["median"] == 0.0
+    assert t["pitch1"]["all"]["within_10"] == 1.0
+    json.dumps(t)  # JSON-ready
+
+
+def test_empty_class_and_constant_predictor():
+    R = geo.rotation_from_labels(np.array([30.0, -20.0]), np.zeros(2), np.zeros(2))
+    t = metrics_table(R, R, ["large", "large"])
+    assert t["rotation"]["none"] == {"n": 0, "mean": None, "median": None, "within_10": None}
+    assert t["rotation"]["large"]["mean"] == pytest.approx(0.0, abs=1e-5)
+    c = constant_table(R, ["large", "large"], np.array([[30.0, 0, 0], [-20.0, 0, 0]]))
+    assert c["rotation"]["all"]["mean"] == pytest.approx(25.0)
+    assert c["rel_yaw"]["all"]["median"] == pytest.approx(25.0)
+    with pytest.raises(DatagenError, match="overlap class"):
+        metrics_table(R, R, ["big", "large"])
+    with pytest.raises(DatagenError, match="shapes"):
+        metrics_table(R, R[:1], [0, 0])
+    assert render_table(t).row_count == 3  # rotation rows only: no top-2 or angle inputs given
+
+
+def test_predict_keeps_each_pair_once():
+    torch.manual_seed(0)
+    model = RotationModel(64)
+    g = torch.Generator().manual_seed(1)
+
+    def batch(ids):
+        n = len(ids)
+        return {"img1": torch.randn(n, 3, 64, 64, generator=g), "img2": torch.randn(n, 3, 64, 64, generator=g),
+                "rel_yaw_bin": torch.full((n,), 190), "pitch1_bin": torch.full((n,), 180),
+                "pitch2_bin": torch.full((n,), 180), "rotation": torch.eye(3).repeat(n, 1, 1),
+                "overlap": torch.zeros(n, dtype=torch.int64), "pair_id": ids}
+
+    # a padded last batch repeats the first pairs
+    p = predict(model, [batch(["a", "b", "a"]), batch(["c", "a"])])
+    assert p["pair_id"] == ["a", "b", "c"] and p["rel_yaw"].shape == (3, 360)
+    t = evaluate_model(model, None, loader=[batch(["a", "b"]), batch(["c", "a"])], baselines=True)
+    assert t["n"] == 3 and t["constant"]["rotation"]["all"]["mean"] == pytest.approx(0.0, abs=1e-5)
+    # true angles fall back to the label bins' centres: (10.5, 0.5, 0.5)
+    assert set(t) >= {"rotation", "rotation_top2", "rel_yaw", "pitch1", "pitch2"}

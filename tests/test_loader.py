@@ -1,0 +1,291 @@
+"""The streaming loader: exactly-once across ranks x workers, per-epoch order, resume, corrupt shards."""
+from __future__ import annotations
+
+import collections
+import functools
+import http.server
+import json
+import shutil
+import threading
+import warnings
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pytest
+import torch
+
+from datagen import DatagenError
+from datagen import loader as L
+from datagen.loader import PairLoader
+from datagen.manifest import write_table
+from datagen.shards import write_shard
+
+SIZES = (7, 13, 4, 9, 11)  # ragged on purpose: 44 samples
+N = sum(SIZES)
+
+
+def _jpeg(bgr: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    return buf.tobytes()
+
+
+def _sample(pid: str, i: int, bgr1=None):
+    rng = np.random.default_rng(i)
+    img1 = bgr1 if bgr1 is not None else rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    img2 = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    rot = np.eye(3) if i % 2 else np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
+    meta = {"pair_id": pid, "rel_yaw_bin": i % 360, "pitch1_bin": (i * 7) % 360, "pitch2_bin": (i * 11) % 360,
+            "rotation": rot.ravel().tolist(), "overlap": ("large", "small", "none")[i % 3], "split": "train"}
+    return pid, {"img1.jpg": _jpeg(img1), "img2.jpg": _jpeg(img2), "json": json.dumps(meta).encode()}
+
+
+def make_data(root, sizes=SIZES, red_first=False):
+    """DIR/pairs/train-00000k.tar with ragged sizes, and DIR/pairs.parquet naming them."""
+    rows, i = [], 0
+    for k, n in enumerate(sizes):
+        samples = []
+        for j in range(n):
+            red = np.zeros((64, 64, 3), np.uint8)
+            red[..., 2] = 255  # BGR: pure red
+            samples.append(_sample(f"p{i:04d}", i, red if red_first and i == 0 else None))
+            rows.append({"pair_id": f"p{i:04d}", "split": "train", "shard": f"pairs/train-{k:06d}.tar", "index": j})
+            i += 1
+        write_shard(root / "pairs" / f"train-{k:06d}.tar", samples)
+    write_table(root / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    return root
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_data(tmp_path_factory.mktemp("pairs"))
+
+
+def ids(loader):
+    return [b["pair_id"] for b in loader]
+
+
+def flat(batches):
+    return [p for b in batches for p in b]
+
+
+ALL = {f"p{i:04d}" for i in range(N)}
+
+
+@pytest.mark.parametrize("ragged", ["drop", "pad"])
+def test_two_ranks_two_workers_exactly_once(data, ragged):
+    ranks = [PairLoader(data, batch_size=4, image_size=32, shuffle_buffer=8, seed=3, num_workers=2,
+                        rank=r, world_size=2, ragged=ragged) for r in (0, 1)]
+    assert len(ranks[0]) == len(ranks[1]) == (N // 8 if ragged == "drop" else -(-N // 8))
+    for epoch in range(2):
+        got = []
+        for ld in ranks:
+            ld.set_epoch(epoch)
+            batches = ids(ld)
+            assert len(batches) == len(ld)  # same count on both ranks
+            assert all(len(b) == 4 for b in batches)
+            got += flat(batches)
+        count = collections.Counter(got)
+        if ragged == "drop":
+            assert max(count.values()) == 1
+            assert len(ALL - set(count)) == ranks[0].dropped_per_epoch == N % 8
+        else:
+            assert set(count) == ALL
+            assert sum(count.values()) - N == sum(ld.padded_per_epoch for ld in ranks) == -N % 8
+    drops = [ld.stats["dropped_samples"] for ld in ranks]
+    pads = sum(ld.stats["padded_samples"] for ld in ranks)
+    assert (drops, pads) == (([2 * (N % 8)] * 2, 0) if ragged == "drop" else ([0, 0], 2 * (-N % 8)))
+
+
+def test_sources_agree(data, tmp_path):
+    kw = dict(batch_size=4, image_size=32, num_workers=0, ragged="pad", world_size=1)
+    folder = set(flat(ids(PairLoader(data, **kw))))
+    brace = set(flat(ids(PairLoader(str(data / "pairs" / "train-{000000..000004}.tar"), **kw))))
+    listed = set(flat(ids(PairLoader(sorted((data / "pairs").glob("*.tar")), **kw))))
+    assert folder == brace == listed == ALL
+    with pytest.raises(DatagenError, match="no pairs in split 'test'"):
+        PairLoader(data, split="test")
+    with pytest.raises(DatagenError, match="not a data folder"):
+        PairLoader(tmp_path / "missing")
+    with pytest.raises(DatagenError, match="ragged"):
+        PairLoader(data, ragged="wrap")
+    with pytest.raises(DatagenError, match="fewer than"):
+        PairLoader(data, batch_size=40, world_size=2, rank=0)
+
+
+def test_fsspec_and_http_sources(data):
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    for p in [data / "pairs.parquet", *sorted((data / "pairs").glob("*.tar"))]:
+        fs.pipe(f"/ds/{p.relative_to(data)}", p.read_bytes())
+    kw = dict(batch_size=4, image_size=32, num_workers=0, ragged="pad", world_size=1, shuffle=False)
+    assert set(flat(ids(PairLoader("memory://ds", **kw)))) == ALL
+
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(data))
+    handler.log_message = lambda *a, **k: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/pairs/train-{{000000..000004}}.tar"
+        assert set(flat(ids(PairLoader(url, **kw)))) == ALL
+    finally:
+        server.shutdown()
+
+
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")
+def test_epoch_order_reshuffles_and_is_reproducible(data):
+    kw = dict(batch_size=4, image_size=32, shuffle_buffer=8, seed=5, num_workers=2, world_size=1)
+    a = PairLoader(data, **kw)
+    e0, e1 = flat(ids(a)), flat(ids(a))  # the second pass is epoch 1 (auto-advance)
+    assert e0 != e1 and set(e0) == set(e1)
+    assert L.shard_order(5, 5, 0, True) != L.shard_order(5, 5, 1, True)  # shard order too, not only the buffer
+    b = PairLoader(data, **kw)
+    b.set_epoch(1)
+    assert flat(ids(b)) == e1
+    other_seed = PairLoader(data, **{**kw, "seed": 6})
+    assert flat(ids(other_seed)) != e0
+    sets = [set(flat(ids(PairLoader(data, **{**kw, "num_workers": w})))) for w in (0, 1, 3)]
+    assert sets[0] == sets[1] == sets[2] == set(e0)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_mid_epoch_reproduces_sequence(data, workers, monkeypatch):
+    kw = dict(batch_size=4, image_size=32, shuffle_buffer=8, seed=1, num_workers=workers,
+              rank=1, world_size=2, ragged="pad")
+    full = PairLoader(data, **kw)
+    ref0 = list(full)
+    ref1 = ids(full)
+    first = PairLoader(data, **kw)
+    it = iter(first)
+    head = [next(it) for _ in range(3)]  # odd: the two workers consumed 2 and 1
+    state = first.state_dict()
+    it.close()
+    if workers == 0:  # consumed samples are skipped without decoding
+        calls = []
+        real = L.decode_pair
+        monkeypatch.setattr(L, "decode_pair", lambda *a: calls.append(a[0]) or real(*a))
+    resumed = PairLoader(data, **kw)
+    resumed.load_state_dict(state)
+    resumed.set_epoch(0)  # a trainer's usual call: keeps the resumed place
+    tail = list(resumed)
+    if workers == 0:
+        assert len(calls) == (len(ref0) - 3) * 4
+    got = head + tail
+    assert [b["pair_id"] for b in got] == [b["pair_id"] for b in ref0]
+    for a, b in zip(got, ref0):
+        assert torch.equal(a["img1"], b["img1"]) and torch.equal(a["rotation"], b["rotation"])
+    assert ids(resumed) == ref1  # and the next epoch continues as uninterrupted
+    with pytest.raises(DatagenError, match="num_workers"):
+        PairLoader(data, **{**kw, "num_workers": workers + 3}).load_state_dict(state)
+
+
+@pytest.mark.parametrize("source", ["folder", "list"])
+def test_truncated_shard_skipped_and_counted(data, tmp_path, source):
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    bad = root / "pairs" / "train-000001.tar"  # the 13-sample shard
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    src = root if source == "folder" else sorted((root / "pairs").glob("*.tar"))
+    with pytest.warns(RuntimeWarning, match="train-000001.tar: corrupt shard"):
+        ranks = [PairLoader(src, batch_size=4, image_size=32, shuffle_buffer=8, num_workers=2,
+                            rank=r, world_size=2) for r in (0, 1)]
+        batches = [ids(ld) for ld in ranks]
+    assert len(batches[0]) == len(batches[1]) == len(ranks[0]) > 0
+    got = collections.Counter(flat(batches[0] + batches[1]))
+    lost = {f"p{i:04d}" for i in range(7, 20)}
+    for ld in ranks:
+        assert ld.stats["corrupt_shards"] <= 1
+    assert sum(ld.stats["corrupt_shards"] for ld in ranks) >= 1
+    skipped = sum(ld.stats["skipped_samples"] for ld in ranks)
+    assert 0 < skipped <= 13 and not (set(got) - ALL)
+    if source == "list":  # found by the scan: the shard is left out of the plan
+        assert ranks[0].num_samples == N - 13 and not set(got) & lost
+    else:  # found while reading: the samples read before the cut are kept, the rest repeated
+        readable = lost & set(got)
+        assert len(readable) == 13 - skipped
+        assert sum(got.values()) - len(got) == sum(ld.stats["padded_samples"] for ld in ranks) - 0
+
+
+def test_tensors_rgb_and_normalisation(tmp_path):
+    root = make_data(tmp_path, sizes=(3,), red_first=True)
+    ld = PairLoader(root, batch_size=3, image_size=32, shuffle=False, num_workers=0, world_size=1)
+    (b,) = list(ld)
+    assert b["img1"].shape == b["img2"].shape == (3, 3, 32, 32)
+    assert b["img1"].dtype == torch.float32
+    for k in ("rel_yaw_bin", "pitch1_bin", "pitch2_bin", "overlap"):
+        assert b[k].dtype == torch.int64 and b[k].shape == (3,)
+    assert b["rotation"].dtype == torch.float32 and b["rotation"].shape == (3, 3, 3)
+    assert b["pair_id"] == ["p0000", "p0001", "p0002"]
+    assert b["overlap"].tolist() == [0, 1, 2] and b["rel_yaw_bin"].tolist() == [0, 1, 2]
+    assert b["pitch2_bin"].tolist() == [0, 11, 22]
+    assert torch.equal(b["rotation"][1], torch.eye(3))
+    red = b["img1"][0].mean(dim=(1, 2))  # pure red, resized 64 -> 32
+    expect = (torch.tensor([1.0, 0.0, 0.0]) - torch.tensor([0.485, 0.456, 0.406])) / torch.tensor([0.229, 0.224, 0.225])
+    assert torch.allclose(red, expect, atol=0.05), red
+    x = np.random.default_rng(0).integers(0, 256, (2, 3, 5, 7), dtype=np.uint8)
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    assert np.allclose(L.normalise(x), (x / 255 - mean[:, None, None]) / std[:, None, None], atol=1e-5)
+    raw = list(PairLoader(root, batch_size=3, image_size=16, shuffle=False, num_workers=0, world_size=1,
+                          normalize=False))[0]
+    assert raw["img1"].shape == (3, 3, 16, 16)
+    assert 0.95 < raw["img1"][0, 0].mean() <= 1.0 and raw["img1"][0, 1:].max() < 0.05
+
+
+def test_rank_from_environment(data, monkeypatch):
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    ld = PairLoader(data, batch_size=4, num_workers=0)
+    assert (ld.rank, ld.world_size, len(ld)) == (1, 3, N // 12)
+    with pytest.raises(DatagenError, match="rank 3"):
+        PairLoader(data, rank=3)
+
+
+def test_plan_covers_every_position_once():
+    counts = [7, 0, 13, 4]
+    order = [2, 0, 1, 3]
+    pieces = L.segments(counts, order, 0, 24)
+    seen = collections.Counter((i, j) for i, a, b in pieces for j in range(a, b))
+    assert set(seen) == {(i, j) for i, n in enumerate(counts) for j in range(n)}
+    assert max(seen.values()) == 1
+    wrapped = L.segments(counts, order, 20, 30)  # pad: positions past 24 restart the order
+    assert wrapped == [(3, 0, 4), (2, 0, 6)]
+    nb, per_worker = 5, [L.worker_range(5, 1, w, 2, 4) for w in range(2)]
+    assert per_worker == [(20, 32, 3), (32, 40, 2)]
+    order_out = L.buffer_order(50, 8, L._rng(0))
+    assert sorted(order_out) == list(range(50)) and order_out != list(range(50))
+    assert all(o <= k + 8 for k, o in enumerate(order_out))  # a buffer of 8 cannot reach further
+    assert list(L.shuffled(iter(range(50)), order_out, 10)) == order_out[10:]
+
+
+@pytest.mark.parametrize("fmt", ["gnu", "pax", "webdataset"])
+def test_tar_reader_reads_other_writers(tmp_path, fmt):
+    import io
+    import tarfile
+
+    import webdataset as wds
+
+    samples = [_sample(("k" * 120 if fmt != "webdataset" else "k") + str(i), i) for i in range(3)]
+    path = tmp_path / "s.tar"
+    if fmt == "webdataset":
+        with wds.TarWriter(str(path)) as w:
+            for key, parts in samples:
+                w.write({"__key__": key, **parts})
+    else:
+        with tarfile.open(path, "w", format=tarfile.GNU_FORMAT if fmt == "gnu" else tarfile.PAX_FORMAT) as tar:
+            for key, parts in samples:
+                for ext, data in parts.items():
+                    ti = tarfile.TarInfo(f"{key}.{ext}")
+                    ti.size = len(data)
+                    tar.addfile(ti, io.BytesIO(data))
+    with open(path, "rb") as f:
+        got = list(L.tar_samples(f))
+    assert got == samples
+    with open(path, "rb") as f:
+        assert [k for k, _ in L.tar_samples(f, 1, 2)] == [samples[1][0]]
+    assert L.scan_shard(str(path)) == (3, None)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 3 // 5])  # cut inside a sample
+    n, problem = L.scan_shard(str(path))
+    assert n < 3 and problem

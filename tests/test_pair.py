@@ -1,0 +1,406 @@
+"""`datagen pair`: selection, labels against independent recomputation, splits, shards, bad input."""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datagen import DatagenError, FORMAT_VERSION, manifest
+from datagen.catalog import load_catalog
+from datagen.pair import parse_overlap_mix, select_pairs
+from datagen.pairshards import pair_dataset, read_views
+from datagen.shards import read_shard, write_shard
+
+ROOT = Path(__file__).resolve().parents[1]
+PANOS = ROOT.parent / "shared" / "panoramas"
+if not PANOS.is_dir():
+    PANOS = ROOT / "datagen" / "data" / "panoramas"
+
+
+# --- fixtures: a small DIR as `datagen render` writes it (views.parquet, view shards, dataset.json) ---
+
+def write_catalog(path: Path, rows: list[dict]) -> Path:
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, cols)
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, seed=0, size=32,
+                   render=False, pitch_max=30.0, per_shard=25, shuffle_rows=False) -> Path:
+    """Views with random yaw/pitch; JPEGs are real crops when `render`, else small unique images."""
+    out.mkdir(parents=True, exist_ok=True)
+    cat_path = write_catalog(out / "catalog.csv", catalog_rows)
+    cat = load_catalog(cat_path)
+    rng = np.random.default_rng(seed)
+    rows, samples = [], []
+    for p in cat.panoramas:
+        sampler = None
+        if render:
+            from datagen.perspective import PanoramaSampler
+            sampler = PanoramaSampler(cv2.imread(p.path), size, size, 90.0)
+        for k in range(views_per_pano):
+            yaw, pitch = rng.uniform(-180, 180), rng.uniform(-pitch_max, pitch_max)
+            if sampler is not None:
+                img = sampler.render(yaw, pitch, heading_deg=p.heading_deg)
+            else:
+                img = rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)
+            jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+            vid = f"{p.key}-{k:03d}"
+            wy = float((p.heading_deg + yaw + 180) % 360 - 180)
+            R = Rotation.from_euler("YX", [wy, pitch], degrees=True).as_matrix().T
+            rows.append(dict(view_id=vid, pano_id=p.pano_id, scene_id=p.scene_id, yaw_deg=yaw, pitch_deg=pitch,
+                             roll_deg=0.0, fov_deg=90.0, width=size, height=size, heading_deg=p.heading_deg,
+                             pano_pitch_deg=0.0, pano_roll_deg=0.0, world_yaw_deg=wy, east_m=p.east_m,
+                             north_m=p.north_m, up_m=p.up_m, rotation=R.reshape(-1).tolist()))
+            samples.append((vid, {"jpg": jpg, "json": json.dumps({"view_id": vid}).encode()}))
+    for s in range(0, len(samples), per_shard):
+        rel = f"views/views-{s // per_shard:06d}.tar"
+        info = write_shard(out / rel, samples[s:s + per_shard])
+        for r in rows[s:s + per_shard]:
+            m = info.members[r["view_id"]]["jpg"]
+            r.update(shard=rel, offset=m.offset, size=m.size)
+    if shuffle_rows:
+        rows = [rows[i] for i in rng.permutation(len(rows))]
+    manifest.write_table(out / "views.parquet", pa.Table.from_pylist(rows), kind="views")
+    manifest.update_dataset(out, "render", {"catalog": cat.describe(), "seed": seed})
+    return out
+
+
+def street(n=12, spacing=4.0, scenes=3, heading=37.0, latlon=False):
+    """Panoramas along a line; every third has another heading; sample images cycle."""
+    imgs = sorted(PANOS.glob("*.jpg"))
+    rows = []
+    for i in range(n):
+        r = {"pano_id": f"p{i:02d}", "path": str(imgs[i % len(imgs)]), "scene_id": f"s{i * scenes // n}",
+             "heading_deg": heading * (i % 3)}
+        e, nn, u = spacing * i * 0.8, spacing * i * 0.6, 0.1 * i
+        if latlon:
+            lat0, lon0 = 47.0, 8.0
+            r.update(lat=lat0 + nn / 6371000.0 * 180 / math.pi,
+                     lon=lon0 + e / (6371000.0 * math.cos(math.radians(lat0))) * 180 / math.pi, alt_m=400 + u)
+        else:
+            r.update(x_m=e, y_m=nn, z_m=u)
+        rows.append(r)
+    return rows
+
+
+@pytest.fixture(scope="module")
+def street_dir(tmp_path_factory):
+    return make_views_dir(tmp_path_factory.mktemp("street"), street(), views_per_pano=12)
+
+
+def load_pairs(d: Path):
+    return pq.read_table(d / "pairs.parquet").to_pylist()
+
+
+# --- label recomputation, independent of datagen.geometry ---
+
+def _enu_flat(lat, lon, alt, lat0, lon0, alt0):
+    """Local tangent-plane approximation (good to ~1e-6 relative over metres)."""
+    a, f = 6378137.0, 1 / 298.257223563
+    e2 = f * (2 - f)
+    phi = math.radians(lat0)
+    rn = a / math.sqrt(1 - e2 * math.sin(phi) ** 2)
+    rm = rn * (1 - e2) / (1 - e2 * math.sin(phi) ** 2)
+    return np.array([math.radians(lon - lon0) * rn * math.cos(phi), math.radians(lat - lat0) * rm, alt - alt0])
+
+
+def cam_to_world_indep(world_yaw, pitch):
+    # camera axes x right, y down, z forward; world x east, y down, z north.
+    # yaw turns right about the down axis (+y); pitch up about the camera's x axis: R = Ry(yaw) Rx(pitch)
+    return Rotation.from_euler("YX", [world_yaw, pitch], degrees=True).as_matrix()
+
+
+def check_labels(rec, pos_of=None):
+    c1 = cam_to_world_indep(rec["world_yaw1_deg"], rec["pitch1_deg"])
+    c2 = cam_to_world_indep(rec["world_yaw2_deg"], rec["pitch2_deg"])
+    R = c2.T @ c1  # camera-1 coordinates -> world -> camera-2 coordinates
+    np.testing.assert_allclose(np.reshape(rec["rotation"], (3, 3)), R, atol=1e-9)
+    ang = np.degrees(Rotation.from_matrix(R).magnitude())
+    assert rec["angle_deg"] == pytest.approx(ang, abs=1e-6)
+    assert rec["overlap"] == ("large" if ang < 45 else "small" if ang <= 90 else "none")
+    ry = (rec["world_yaw2_deg"] - rec["world_yaw1_deg"] + 180) % 360 - 180
+    assert rec["rel_yaw_deg"] == pytest.approx(ry, abs=1e-9)
+    assert rec["rel_yaw_bin"] == int(math.floor(ry + 180)) % 360
+    assert rec["pitch1_bin"] == int(math.floor(rec["pitch1_deg"] + 180))
+    assert rec["pitch2_bin"] == int(math.floor(rec["pitch2_deg"] + 180))
+    if pos_of is None or rec["pano1"] == rec["pano2"]:
+        assert rec["translation_m"] == 0 and rec["translation"] == [0, 0, 0]
+        return
+    d_enu = pos_of[rec["pano2"]] - pos_of[rec["pano1"]]
+    d_world = np.array([d_enu[0], -d_enu[2], d_enu[1]])  # east, down, north
+    np.testing.assert_allclose(rec["translation"], c1.T @ d_world, atol=2e-3)
+    assert rec["translation_m"] == pytest.approx(np.linalg.norm(d_enu), abs=2e-3)
+
+
+def test_same_pano_labels_and_no_duplicates(tmp_path):
+    d = make_views_dir(tmp_path, street(n=4, scenes=4), views_per_pano=10, pitch_max=45)
+    s = pair_dataset(d, pairs_per_pano=20, test_pairs=10, shard_size=7, workers=1, progress=False)
+    recs = load_pairs(d)
+    assert len(recs) == s.pairs > 0
+    seen = set()
+    for r in recs:
+        assert r["pano1"] == r["pano2"] and r["view1"] != r["view2"]
+        key = frozenset((r["view1"], r["view2"]))
+        assert key not in seen
+        seen.add(key)
+        check_labels(r)
+    # the yaw columns are panorama-frame, the world yaws add the heading
+    views = {v["view_id"]: v for v in pq.read_table(d / "views.parquet").to_pylist()}
+    for r in recs:
+        v = views[r["view1"]]
+        assert r["yaw1_deg"] == v["yaw_deg"] and r["world_yaw1_deg"] == v["world_yaw_deg"]
+    assert any(v["heading_deg"] != 0 for v in views.values())
+
+
+@pytest.mark.parametrize("latlon", [False, True])
+def test_cross_pano_labels_thresholds_and_split(tmp_path, latlon):
+    rows = street(n=12, spacing=4.0, scenes=4, latlon=latlon)
+    d = make_views_dir(tmp_path, rows, views_per_pano=6)
+    s = pair_dataset(d, max_translation=10, min_translation=3, pairs_per_pano=5, cross_pairs_per_pano=6,
+                     test_pairs=20, test_scenes="s3", shard_size=16, workers=1, progress=False)
+    recs = load_pairs(d)
+    if latlon:
+        lat0 = np.mean([r["lat"] for r in rows])
+        lon0 = np.mean([r["lon"] for r in rows])
+        alt0 = np.mean([r["alt_m"] for r in rows])
+        pos_of = {r["pano_id"]: _enu_flat(r["lat"], r["lon"], r["alt_m"], lat0, lon0, alt0) for r in rows}
+    else:
+        pos_of = {r["pano_id"]: np.array([r["x_m"], r["y_m"], r["z_m"]]) for r in rows}
+    cross = [r for r in recs if r["pano1"] != r["pano2"]]
+    assert cross and len(cross) < len(recs)
+    for r in recs:
+        check_labels(r, pos_of)
+    for r in cross:
+        assert 3 - 1e-9 <= r["translation_m"] <= 10 + 1e-9
+    # every neighbour within range at 4 m spacing (4 and 8 m) shows up; 12 m never
+    pano_pairs = {frozenset((r["pano1"], r["pano2"])) for r in cross}
+    assert all(abs(int(a[1:]) - int(b[1:])) in (1, 2) for a, b in pano_pairs)
+    assert any(abs(int(a[1:]) - int(b[1:])) == 2 for a, b in pano_pairs)
+    # split: scene s3 only in test, no cross pair straddles, no panorama in both
+    assert s.test_scenes == ["s3"]
+    split_of_scene, split_of_pano = {}, {}
+    for r in recs:
+        for sc, pa_ in ((r["scene1"], r["pano1"]), (r["scene2"], r["pano2"])):
+            assert split_of_scene.setdefault(sc, r["split"]) == r["split"]
+            assert split_of_pano.setdefault(pa_, r["split"]) == r["split"]
+    assert split_of_scene["s3"] == "test" and {k for k, v in split_of_scene.items() if v == "test"} == {"s3"}
+    assert sum(r["split"] == "test" for r in recs) == 20
+
+
+def test_select_is_row_order_independent_and_default_counts():
+    rng = np.random.default_rng(1)
+    P, V = 30, 12
+    views = {"view_id": np.array([f"p{p}-{v}" for p in range(P) for v in range(V)]),
+             "pano_id": np.repeat([f"p{p}" for p in range(P)], V),
+             "world_yaw_deg": rng.uniform(-180, 180, P * V), "pitch_deg": rng.uniform(-30, 30, P * V),
+             "roll_deg": np.zeros(P * V), "yaw_deg": np.zeros(P * V),
+             "east_m": np.repeat(np.arange(P) * 3.0, V), "north_m": np.zeros(P * V), "up_m": np.zeros(P * V)}
+    a = select_pairs(views, max_translation=7, test_pairs=50, seed=3)
+    perm = rng.permutation(P * V)
+    shuffled = {k: v[perm] for k, v in views.items()}
+    b = select_pairs(shuffled, max_translation=7, test_pairs=50, seed=3)
+    ids = views["view_id"]
+    pa_ = sorted(zip(ids[a.view1], ids[a.view2], a.split))
+    pb = sorted(zip(shuffled["view_id"][b.view1], shuffled["view_id"][b.view2], b.split))
+    assert pa_ == pb
+    c = select_pairs(views, max_translation=7, test_pairs=50, seed=4)
+    assert sorted(zip(ids[c.view1], ids[c.view2])) != [p[:2] for p in pa_]
+    same = views["pano_id"][a.view1] == views["pano_id"][a.view2]
+    train = a.split == 0
+    # default: 5 x views per panorama of each kind, for the training panoramas
+    n_train_panos = len(np.unique(views["pano_id"][a.view1[train]]))
+    assert (same & train).sum() == 5 * V * n_train_panos
+    assert (~same & train).sum() >= 0.9 * 5 * V * n_train_panos
+    assert (a.split == 1).sum() == 50
+
+
+@pytest.mark.parametrize("mix", ["balanced", "large=1,small=1,none=0", "large=2,small=1,none=1"])
+def test_overlap_mix_shares(mix):
+    rng = np.random.default_rng(2)
+    P, V = 20, 40
+    views = {"view_id": np.array([f"p{p}-{v}" for p in range(P) for v in range(V)]),
+             "pano_id": np.repeat([f"p{p}" for p in range(P)], V),
+             "world_yaw_deg": rng.uniform(-180, 180, P * V), "pitch_deg": rng.uniform(-30, 30, P * V),
+             "roll_deg": np.zeros(P * V), "yaw_deg": np.zeros(P * V)}
+    sel = select_pairs(views, overlap_mix=mix, pairs_per_pano=60, test_pairs=0)
+    from datagen.pair import pair_labels
+    lab = pair_labels(views, sel.view1, sel.view2)
+    counts = np.array([(lab["overlap"] == c).sum() for c in ("large", "small", "none")])
+    w = np.array(list(parse_overlap_mix(mix).values()))
+    assert counts.sum() > 300
+    np.testing.assert_allclose(counts / counts.sum(), w, atol=0.01)
+    if mix == "balanced":
+        assert counts.max() - counts.min() <= 1
+    nat = select_pairs(views, pairs_per_pano=60, test_pairs=0)
+    nat_lab = pair_labels(views, nat.view1, nat.view2)
+    assert (nat_lab["overlap"] == "large").mean() < 0.2  # so the mix really changed the shares
+
+
+def test_overlap_mix_parse_errors():
+    for bad in ["large=1,huge=2", "large=x", "large=-1", "large=0,small=0,none=0", "bogus", "large=1,large=2"]:
+        with pytest.raises(DatagenError, match="overlap-mix"):
+            parse_overlap_mix(bad)
+
+
+def test_determinism_workers_and_bytes(tmp_path, street_dir):
+    import shutil
+    outs = []
+    for i, workers in enumerate((1, 2)):
+        d = tmp_path / f"w{workers}"
+        shutil.copytree(street_dir, d)
+        for extra in ("pairs", "pairs.parquet"):
+            assert not (d / extra).exists()
+        pair_dataset(d, max_translation=10, pairs_per_pano=8, cross_pairs_per_pano=8, test_pairs=30,
+                     shard_size=40, workers=workers, progress=False, seed=5)
+        outs.append(d)
+    a, b = outs
+    assert (a / "pairs.parquet").read_bytes() == (b / "pairs.parquet").read_bytes()
+    names = sorted(p.name for p in (a / "pairs").iterdir())
+    assert names == sorted(p.name for p in (b / "pairs").iterdir()) and len(names) > 2
+    for n in names:
+        assert (a / "pairs" / n).read_bytes() == (b / "pairs" / n).read_bytes()
+    # shard sizes equal except the last of each split; recorded checksums match
+    recs = load_pairs(a)
+    sec = manifest.read_dataset(a)["pair"]
+    for split in ("train", "test"):
+        counts = [s["count"] for s in sec["shards"] if s["split"] == split]
+        assert counts and all(c == 40 for c in counts[:-1]) and 0 < counts[-1] <= 40
+        assert sum(counts) == sum(r["split"] == split for r in recs)
+    for s in sec["shards"]:
+        assert hashlib.sha256((a / s["path"]).read_bytes()).hexdigest() == s["sha256"]
+    # image bytes equal the view bytes; sample JSON equals the parquet row; shard/index point to it
+    views = {v["view_id"]: v for v in pq.read_table(a / "views.parquet").to_pylist()}
+
+    def view_bytes(vid):
+        v = views[vid]
+        with open(a / v["shard"], "rb") as f:
+            f.seek(v["offset"])
+            return f.read(v["size"])
+
+    by_id = {r["pair_id"]: r for r in recs}
+    for s in sec["shards"]:
+        for idx, (key, parts) in enumerate(read_shard(a / s["path"])):
+            r = by_id[key]
+            assert r["shard"] == s["path"] and r["index"] == idx
+            assert parts["img1.jpg"] == view_bytes(r["view1"]) and parts["img2.jpg"] == view_bytes(r["view2"])
+            js = json.loads(parts["json"])
+            assert js["rotation"] == pytest.approx(r["rotation"]) and js["view1"] == r["view1"]
+            assert set(js) >= {"rel_yaw_bin", "pitch1_bin", "pitch2_bin", "overlap", "translation_m"}
+    # globally shuffled: the first training shard mixes panoramas and kinds
+    first = [r for r in recs if r["shard"] == "pairs/train-000000.tar"]
+    assert len({r["pano1"] for r in first}) > 3
+    assert 0 < sum(r["pano1"] != r["pano2"] for r in first) < len(first)
+    # another seed changes the output
+    c = tmp_path / "seed6"
+    shutil.copytree(street_dir, c)
+    pair_dataset(c, max_translation=10, pairs_per_pano=8, cross_pairs_per_pano=8, test_pairs=30,
+                 shard_size=40, workers=1, progress=False, seed=6)
+    assert (c / "pairs.parquet").read_bytes() != (a / "pairs.parquet").read_bytes()
+
+
+def test_rerun_skips_and_refuses_different_data(tmp_path, street_dir):
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(street_dir, d)
+    kw = dict(pairs_per_pano=8, test_pairs=10, shard_size=30, workers=1, progress=False)
+    s1 = pair_dataset(d, **kw)
+    assert s1.shards_written > 1 and s1.shards_skipped == 0
+    first = sorted((d / "pairs").iterdir())
+    before = {p.name: p.read_bytes() for p in first}
+    first[0].unlink()  # as if interrupted before this shard
+    s2 = pair_dataset(d, **kw)
+    assert s2.shards_written == 1 and s2.shards_skipped == len(before) - 1
+    assert {p.name: p.read_bytes() for p in (d / "pairs").iterdir()} == before
+    with pytest.raises(DatagenError, match="already holds different pair data"):
+        pair_dataset(d, **dict(kw, seed=1))
+    s3 = pair_dataset(d, **dict(kw, seed=1, shard_size=1000), overwrite=True)
+    assert s3.shards_skipped == 0
+    assert sorted(p.name for p in (d / "pairs").iterdir()) == ["test-000000.tar", "train-000000.tar"]
+
+
+def test_small_data_reports_test_shortfall(tmp_path):
+    d = make_views_dir(tmp_path, street(n=3, scenes=3), views_per_pano=4)
+    s = pair_dataset(d, test_pairs=1000, workers=1, progress=False)
+    assert s.total("test") == 6 and s.total("train") == 12
+    assert any("only 6 test pairs" in n for n in s.notes)
+    assert manifest.read_dataset(d)["pair"]["notes"] == s.notes
+
+
+def _rewrite_views(d: Path, fn, meta=None):
+    t = pq.read_table(d / "views.parquet")
+    rows = t.to_pylist()
+    for r in rows:
+        fn(r)
+    new = pa.Table.from_pylist(rows)
+    if meta is None:
+        manifest.write_table(d / "views.parquet", new, kind="views")
+    else:
+        pq.write_table(new.replace_schema_metadata(meta), d / "views.parquet")
+
+
+def test_bad_inputs(tmp_path):
+    import shutil
+    base = make_views_dir(tmp_path / "base", street(n=4, scenes=2), views_per_pano=4)
+
+    def fresh(name):
+        d = tmp_path / name
+        shutil.copytree(base, d)
+        return d
+
+    kw = dict(workers=1, progress=False)
+    with pytest.raises(DatagenError, match=r"views\.parquet: does not exist"):
+        pair_dataset(tmp_path / "nothing", **kw)
+    d = fresh("nan")
+    _rewrite_views(d, lambda r: r.update(east_m=math.nan) if r["pano_id"] == "p01" else None)
+    with pytest.raises(DatagenError, match=r"views\.parquet: panorama 'p01' has no position"):
+        pair_dataset(d, max_translation=10, **kw)
+    pair_dataset(d, **kw)  # same-panorama pairs need no positions
+    d = fresh("heading")
+    _rewrite_views(d, lambda r: r.update(heading_deg=400.0) if r["pano_id"] == "p02" else None)
+    with pytest.raises(DatagenError, match=r"views\.parquet: heading_deg 400.*outside \[-360, 360\]"):
+        pair_dataset(d, **kw)
+    d = fresh("version")
+    _rewrite_views(d, lambda r: None, meta={b"datagen_format_version": str(FORMAT_VERSION + 1).encode(),
+                                           b"datagen_kind": b"views"})
+    with pytest.raises(DatagenError, match=r"views\.parquet: written by format version"):
+        pair_dataset(d, **kw)
+    d = fresh("stale")
+    (d / "pairs").mkdir()
+    (d / "pairs" / "train-000000.tar").write_bytes(b"not ours")
+    with pytest.raises(DatagenError, match="already holds different pair data"):
+        pair_dataset(d, **kw)
+    pair_dataset(d, overwrite=True, **kw)
+    for bad, match in ((dict(test_scenes="1.5"), "fraction"), (dict(test_scenes="nope"), "unknown scene"),
+                       (dict(min_translation=2), "needs --max-translation"), (dict(shard_size=0), "shard-size"),
+                       (dict(max_translation=-1), "max-translation")):
+        with pytest.raises(DatagenError, match=match):
+            pair_dataset(fresh(f"opt{len(list(tmp_path.iterdir()))}"), **kw, **bad)
+    # the readers agree with what the fixture wrote
+    assert set(read_views(base)["view_id"]) == {f"p{i:02d}-{k:03d}" for i in range(4) for k in range(4)}
+
+
+def test_streamed_tar_equals_shards_module(tmp_path):
+    from datagen.pairshards import write_tar
+    from datagen.shards import tar_bytes
+    rng = np.random.default_rng(0)
+    samples = [(f"train-{i:08d}", {"img1.jpg": rng.bytes(int(rng.integers(1, 3000))),
+                                   "img2.jpg": rng.bytes(512), "json": b"{}"}) for i in range(7)]
+    info = write_tar(tmp_path / "a.tar", samples)
+    want, _ = tar_bytes(samples)
+    got = (tmp_path / "a.tar").read_bytes()
+    assert got == want and info["size"] == len(want)
+    assert info["sha256"] == hashlib.sha256(want).hexdigest()
+    assert [k for k, _ in read_shard(tmp_path / "a.tar")] == [k for k, _ in samples]

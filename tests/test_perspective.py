@@ -1,0 +1,310 @@
+"""The renderer: conventions on known points, seam and pole continuity, no aliasing, map accuracy."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen import perspective
+from datagen.panorama import read_panorama
+from datagen.perspective import PanoramaSampler, e2p
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE, FOV = 256, 90.0
+
+
+def sample_panorama(name: str = "interior") -> np.ndarray:
+    shared = ROOT.parent / "shared" / "panoramas"
+    folder = shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
+    return read_panorama(folder / f"{name}.jpg")
+
+
+def marker_panorama(lon: float, lat: float, width: int = 1024, sigma_px: float = 1.2) -> np.ndarray:
+    """Black panorama with a small round spot centred exactly at (lon, lat).
+
+    The spot is round on the sphere (its intensity falls with the angle to the centre), so
+    near a pole it is wide in the panorama but still round, and centred, in any crop.
+    """
+    h = width // 2
+    lons, lats = geo.pixel_to_lonlat(*np.meshgrid(np.arange(width), np.arange(h)), width, h)
+    cos = geo.lonlat_to_direction(lons, lats) @ geo.lonlat_to_direction(lon, lat)
+    ang = np.arccos(np.clip(cos, -1, 1))
+    sigma = sigma_px * 2 * np.pi / width
+    img = np.round(255 * np.exp(-(ang ** 2) / (2 * sigma ** 2))).astype(np.uint8)
+    return np.dstack([img, img, img])
+
+
+def centroid(img: np.ndarray):
+    w = img[..., 0].astype(np.float64)
+    assert w.sum() > 100, "marker not in the crop"
+    ys, xs = np.mgrid[: w.shape[0], : w.shape[1]]
+    return (w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()
+
+
+def expected_pixel(lon, lat, yaw, pitch, roll, heading=0.0, pano_pitch=0.0, pano_roll=0.0):
+    """Where the marker must land, from the world-frame conventions (not from camera_to_panorama)."""
+    d_world = geo.panorama_to_world(heading, pano_pitch, pano_roll) @ geo.lonlat_to_direction(lon, lat)
+    d_cam = geo.world_to_camera(heading + yaw, pitch, roll) @ d_world
+    u, v, front = geo.project(d_cam, SIZE, SIZE, FOV)
+    assert front
+    return float(u), float(v)
+
+
+# (lon, lat) of the marker; yaw, pitch, roll of the view; heading, pano pitch, pano roll
+KNOWN_POINTS = [
+    ((10, 20), (0, 0, 0), (0, 0, 0)),
+    ((10, 20), (10, 20, 0), (0, 0, 0)),
+    ((35, -5), (20, 10, 30), (0, 0, 0)),           # roll
+    ((-20, 30), (-5, -10, -45), (0, 0, 0)),        # negative pitch and roll
+    ((-170, 5), (175, 0, 20), (0, 0, 0)),          # across the +-180 seam
+    ((60, 62), (40, 45, 10), (0, 0, 0)),           # high pitch (the per-pixel map path)
+    ((100, 80), (90, 85, -30), (0, 0, 0)),         # next to the pole
+    ((40, 10), (15, 5, 15), (30, 0, 0)),           # heading: world yaw 45, marker at world lon 70
+    ((40, 10), (15, 5, 15), (30, 8, -6)),          # tilted panorama
+    ((-120, -40), (-110, -35, 60), (-70, -12, 9)),  # everything at once
+]
+
+
+@pytest.mark.parametrize("marker,view,pano", KNOWN_POINTS)
+def test_marker_lands_where_the_conventions_say(marker, view, pano):
+    img = marker_panorama(*marker)
+    yaw, pitch, roll = view
+    heading, pp, pr = pano
+    # the marker in panorama-frame coordinates is where a world-upright view must find it
+    crop = PanoramaSampler(img, SIZE, SIZE, FOV).render(yaw, pitch, roll, heading_deg=heading,
+                                                        pano_pitch_deg=pp, pano_roll_deg=pr)
+    got = centroid(crop)
+    want = expected_pixel(*marker, yaw, pitch, roll, heading, pp, pr)
+    assert math.dist(got, want) < 0.5, (got, want)
+
+
+def test_yaw_pitch_roll_move_content_as_the_conventions_say():
+    c = (SIZE - 1) / 2
+    s = PanoramaSampler(marker_panorama(10, 0), SIZE, SIZE, FOV)
+    u, v = centroid(s.render(0, 0))
+    assert u > c + 20 and abs(v - c) < 0.5       # lon +10 is right of centre at yaw 0
+    u, v = centroid(s.render(10, 0))
+    assert abs(u - c) < 0.5 and abs(v - c) < 0.5  # yaw + turns right: centred at yaw 10
+
+    s = PanoramaSampler(marker_panorama(0, 10), SIZE, SIZE, FOV)
+    u, v = centroid(s.render(0, 0))
+    assert v < c - 20 and abs(u - c) < 0.5       # lat +10 is above centre at pitch 0
+    u, v = centroid(s.render(0, 10))
+    assert abs(u - c) < 0.5 and abs(v - c) < 0.5  # pitch + looks up
+    u, v = centroid(s.render(0, 0, 30))
+    assert u > c + 10 and v < c - 10             # roll +30: 12 o'clock moves towards 1 o'clock (clockwise)
+
+
+def smooth_panorama(width: int = 1024, seed: int = 0) -> np.ndarray:
+    """Random but smooth, continuous across the seam and over the poles (a sum of spherical waves)."""
+    rng = np.random.default_rng(seed)
+    h = width // 2
+    lon, lat = geo.pixel_to_lonlat(*np.meshgrid(np.arange(width), np.arange(h)), width, h)
+    d = geo.lonlat_to_direction(lon, lat)
+    chans = []
+    for _ in range(3):
+        k = rng.normal(size=(6, 3)) * 4
+        ph = rng.uniform(0, 2 * np.pi, 6)
+        chans.append(sum(np.sin(d @ k[i] + ph[i]) for i in range(6)))
+    img = np.dstack(chans)
+    img = (img - img.min()) / (img.max() - img.min()) * 255
+    return np.round(img).astype(np.uint8)
+
+
+def rolled(img: np.ndarray) -> np.ndarray:
+    """The same panorama turned by half a turn: its longitude L shows the original's L - 180."""
+    return np.roll(img, img.shape[1] // 2, axis=1)
+
+
+@pytest.fixture(params=["wide", "one-turn"])
+def source_mode(request, monkeypatch):
+    """Both source layouts: two turns with a coarse map, and one turn (the layout of fine levels)."""
+    if request.param == "one-turn":
+        monkeypatch.setattr(perspective, "WIDE_MAX_WIDTH", 0)
+    return request.param
+
+
+def test_seam_view_equals_view_of_rolled_panorama(source_mode):
+    for name, img in (("real", sample_panorama("city")), ("smooth", smooth_panorama())):
+        a = PanoramaSampler(img).render(180.0, 5.0, 10.0)          # straddles the seam
+        b = PanoramaSampler(rolled(img)).render(0.0, 5.0, 10.0)     # same content, seam far away
+        diff = np.abs(a.astype(int) - b.astype(int))
+        assert diff.mean() < 0.3 and diff.max() <= 3, (name, diff.mean(), diff.max())
+
+
+def test_no_discontinuity_column_at_the_seam(source_mode):
+    img = smooth_panorama()
+    for yaw in (179.8, 180.0, 180.3):
+        crop = PanoramaSampler(img).render(yaw, 0.0).astype(int)
+        step = np.abs(np.diff(crop, axis=1)).max()  # largest jump between neighbouring columns
+        ref = np.abs(np.diff(PanoramaSampler(img).render(yaw - 180.0, 0.0).astype(int), axis=1)).max()
+        assert step <= ref + 2
+    # a broken seam would show: plain remap of the unpadded panorama blends in black there
+    bad = cv2.remap(img, *[m.astype(np.float32) for m in _naive_map(180.3, 0.0, img.shape[1])],
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).astype(int)
+    assert np.abs(np.diff(bad, axis=1)).max() > step + 20
+
+
+def _naive_map(yaw, pitch, width):
+    rays = geo.camera_rays(SIZE, SIZE, FOV) @ geo.camera_to_panorama(yaw, pitch).T
+    lon, lat = geo.direction_to_lonlat(rays)
+    return geo.lonlat_to_pixel(lon, lat, width, width // 2)
+
+
+@pytest.mark.parametrize("pitch", [90.0, -90.0, 80.0, -75.0])
+def test_pole_views_are_continuous(pitch, source_mode):
+    img = smooth_panorama(seed=1)
+    for yaw in (0.0, 37.0):
+        a = PanoramaSampler(img).render(yaw, pitch)
+        b = PanoramaSampler(rolled(img)).render(yaw + 180.0, pitch)
+        diff = np.abs(a.astype(int) - b.astype(int))
+        assert diff.mean() < 0.3 and diff.max() <= 3, (yaw, diff.mean(), diff.max())
+        # smooth content stays smooth through the pole: no seam or pole artefact
+        jumps = max(np.abs(np.diff(a.astype(int), axis=ax)).max() for ax in (0, 1))
+        assert jumps <= 12
+
+
+def test_pole_pixel_reads_across_the_pole():
+    """An odd-sized zenith crop has a pixel centre exactly on the pole: half its bilinear taps lie
+    beyond row 0, where the padding must continue with the opposite meridian (not black)."""
+    img = smooth_panorama(seed=2)
+    crop = PanoramaSampler(img, 255, 255).render(0.0, 90.0).astype(int)
+    pole = img[0].astype(float).mean(axis=0)  # row 0 circles the pole: its mean is the pole's value
+    assert np.abs(crop[127, 127] - pole).max() <= 4
+    assert np.abs(np.diff(crop, axis=0)).max() <= 12 and np.abs(np.diff(crop, axis=1)).max() <= 12
+
+
+def test_pad_panorama_wraps_and_crosses_the_poles():
+    img = np.random.default_rng(0).integers(0, 255, (6, 12, 3), dtype=np.uint8)
+    for lead, width in ((2, 16), (8, 28)):
+        out = perspective.pad_panorama(img, 2, lead=lead, width=width)
+        cols = (np.arange(width) - lead) % 12
+        assert np.array_equal(out[2:8], img[:, cols])  # columns wrap round the seam
+        for k in range(2):  # row -1-k is row k, half a turn away; likewise at the bottom
+            assert np.array_equal(out[1 - k], img[k, (cols + 6) % 12])
+            assert np.array_equal(out[8 + k], img[5 - k, (cols + 6) % 12])
+
+
+def quadrant_panorama(width: int = 512) -> np.ndarray:
+    colours = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [255, 255, 255]], np.uint8)  # BGR
+    lon, _ = geo.pixel_to_lonlat(np.arange(width), 0, width, width // 2)
+    q = np.clip(((lon + 180) // 90).astype(int), 0, 3)
+    return np.broadcast_to(colours[q][None], (width // 2, width, 3)).copy()
+
+
+def test_zenith_and_nadir_views_show_the_four_quadrants():
+    img = quadrant_panorama()
+    red, green, blue, white = [0, 0, 255], [0, 255, 0], [255, 0, 0], [255, 255, 255]
+    c, d = SIZE // 2, 40
+    # looking up at yaw 0 the image's bottom is lon 0 (the forward direction) and its right lon +90
+    up = PanoramaSampler(img).render(0.0, 90.0)
+    assert up[c + d, c + d].tolist() == blue       # lon 0..90
+    assert up[c - d, c + d].tolist() == white      # lon 90..180
+    assert up[c - d, c - d].tolist() == red        # lon -180..-90
+    assert up[c + d, c - d].tolist() == green      # lon -90..0
+    # looking down the image's top is lon 0, right is still lon +90
+    down = PanoramaSampler(img).render(0.0, -90.0)
+    assert down[c - d, c + d].tolist() == blue
+    assert down[c + d, c + d].tolist() == white
+    assert down[c + d, c - d].tolist() == red
+    assert down[c - d, c - d].tolist() == green
+
+
+def test_fine_checkerboard_does_not_alias(monkeypatch):
+    w = 8192
+    yy, xx = np.ogrid[: w // 2, :w]
+    board = np.where(((yy // 2) + (xx // 2)) % 2 == 0, 255, 0).astype(np.uint8)  # 2 px squares
+    small = cv2.resize(board, (1024, 512), interpolation=cv2.INTER_AREA)
+    views = [(0.0, 0.0, 0.0), (123.0, 25.0, 10.0), (-60.0, -40.0, 0.0)]
+    fine_s, small_s = PanoramaSampler(board), PanoramaSampler(small)
+    assert fine_s.level_shape[:2] == (512, 1024)  # picked the level a 256 px crop needs
+    for view in views:
+        fine, ref = fine_s.render(*view).astype(float), small_s.render(*view).astype(float)
+        assert np.sqrt(((fine - ref) ** 2).mean()) < 2.0
+        assert fine.std() < 2.0 and abs(fine.mean() - 127.5) < 2
+    # contrast: sampling the full-resolution board directly aliases into strong moire
+    monkeypatch.setattr(perspective, "pyramid_level", lambda equi, target: equi)
+    naive = PanoramaSampler(board).render(*views[1]).astype(float)
+    assert naive.std() > 40
+
+
+def _angular_error_px(sampler: PanoramaSampler, r: np.ndarray) -> float:
+    """Largest angle between a map's sampling direction and the exact float64 ray, in level pixels."""
+    mx, my = sampler.sampling_map(r)
+    lh, lw = sampler.level_shape[:2]
+    lon, lat = geo.pixel_to_lonlat(mx.astype(np.float64) - sampler._u0 - 0.5, my.astype(np.float64) - sampler._v0 - 0.5,
+                                   lw, lh)
+    got = geo.lonlat_to_direction(lon, lat)
+    rays = geo.camera_rays(sampler.width, sampler.height, sampler.fov_deg) @ r.T
+    want = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    ang = np.arccos(np.clip((got * want).sum(-1), -1, 1))
+    return float(ang.max() * lw / (2 * np.pi))
+
+
+@pytest.mark.parametrize("width,height,fov,pano_width,coarse", [(256, 256, 90.0, 1024, True),
+                                                                (200, 120, 60.0, 2048, True),
+                                                                (64, 64, 150.0, 512, False)])
+def test_float32_map_matches_float64_reference(width, height, fov, pano_width, coarse, source_mode):
+    s = PanoramaSampler(np.zeros((pano_width // 2, pano_width, 3), np.uint8), width, height, fov)
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for i in range(40):
+        view = (rng.uniform(-180, 180), rng.uniform(-90, 90) if i % 3 == 0 else rng.uniform(-30, 30),
+                rng.uniform(-180, 180) if i % 2 else 0.0)
+        pano = (rng.uniform(-180, 180), rng.uniform(-20, 20), rng.uniform(-20, 20)) if i % 4 == 1 else (0, 0, 0)
+        r = geo.camera_to_panorama(*view, *pano)
+        assert np.allclose(s.rotation(*view, *pano), r, atol=1e-12)
+        worst = max(worst, _angular_error_px(s, r))
+    assert worst < 0.1, worst
+    if source_mode == "wide" and coarse:
+        assert 0 < s.coarse_views < 40  # both map paths were checked
+    else:  # a wide fov (or a one-turn source) always takes the per-pixel map
+        assert s.coarse_views == 0
+
+
+def test_real_panorama_crop_is_deterministic_and_shaped():
+    img = sample_panorama()
+    s = PanoramaSampler(img, 320, 200, 75.0)
+    a = s.render(12.5, -7.0, 3.0)
+    assert a.shape == (200, 320, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, s.render(12.5, -7.0, 3.0))
+    assert np.array_equal(a, e2p(img, 12.5, -7.0, 3.0, fov_deg=75.0, width=320, height=200))
+
+
+def test_channel_agnostic():
+    img = smooth_panorama(512)
+    bgr = PanoramaSampler(img, 64, 64).render(30, 10, 5)
+    gray = PanoramaSampler(img[..., 1], 64, 64).render(30, 10, 5)
+    one = PanoramaSampler(img[..., 1:2], 64, 64).render(30, 10, 5)
+    four = PanoramaSampler(np.dstack([img, img[..., :1]]), 64, 64).render(30, 10, 5)
+    flt = PanoramaSampler(img.astype(np.float32), 64, 64).render(30, 10, 5)
+    assert gray.shape == (64, 64) and one.shape == (64, 64, 1) and four.shape == (64, 64, 4)
+    assert np.array_equal(gray, bgr[..., 1]) and np.array_equal(one[..., 0], gray)
+    assert np.array_equal(four[..., :3], bgr)
+    assert flt.dtype == np.float32 and np.abs(flt - bgr).max() <= 1.0
+
+
+@pytest.mark.parametrize("fov", [0.0, -10.0, 180.0, 200.0])
+def test_fov_outside_open_interval_is_an_error(fov):
+    with pytest.raises(DatagenError, match="fov"):
+        PanoramaSampler(np.zeros((64, 128, 3), np.uint8), 32, 32, fov)
+
+
+def test_bad_panorama_shape_is_an_error():
+    with pytest.raises(DatagenError, match="2:1"):
+        PanoramaSampler(np.zeros((64, 100, 3), np.uint8))
+
+
+def test_per_view_rotation_equals_geometry():
+    """geometry.camera_to_panorama_one (the renderer's scalar fast path) is camera_to_panorama."""
+    rng = np.random.default_rng(7)
+    for i in range(200):
+        a = rng.uniform(-180, 180, 6) * np.array([1, 0.5, 1, 1, 0.5, 1])
+        if i % 3 == 0:
+            a[4:] = 0.0  # untilted: the shortcut Ry(h)^T Ry(h + yaw) = Ry(yaw)
+        assert np.allclose(geo.camera_to_panorama_one(*a), geo.camera_to_panorama(*a), atol=1e-12)

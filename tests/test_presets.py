@@ -1,0 +1,76 @@
+"""Pipeline presets: the shipped ones, the format's errors, and `datagen run`."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from datagen import DatagenError
+from datagen.cli import app
+from datagen.presets import load_preset, preset_names, run_preset
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def test_shipped_presets():
+    assert {"indoor", "outdoor"} <= set(preset_names())
+    indoor, outdoor = load_preset("indoor"), load_preset("outdoor")
+    assert (indoor.render["pitch_min"], indoor.render["pitch_max"], indoor.pair["max_translation"]) == (-30, 30, 3)
+    assert (outdoor.render["pitch_min"], outdoor.render["pitch_max"], outdoor.pair["max_translation"]) == (-45, 45, 10)
+    assert load_preset(ROOT / "pipelines" / "outdoor.toml").render == outdoor.render
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("[render]\nsize = 64\nsizee = 3\n", "unknown key 'sizee' in [render]"),
+    ("[render]\nsize = 64\n[pair]\nmax_translaton = 3\n", "unknown key 'max_translaton' in [pair]"),
+    ("[render]\nsize = 64\n[train]\nepochs = 1\n", "unknown key 'train'"),
+    ("[pair]\nmax_translation = 3\n", "no [render] table"),
+    ("[render\nsize = 64\n", "not valid TOML"),
+    ("render = 3\n", "'render' must be a table"),
+    ("[render]\nout = 'x'\n", "unknown key 'out' in [render]"),
+])
+def test_bad_presets_name_file_and_key(tmp_path, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(DatagenError) as e:
+        load_preset(p)
+    assert needle in str(e.value) and str(p) in str(e.value)
+    r = runner.invoke(app, ["run", str(p), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and r.output.startswith("error: ") and needle in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_preset_name():
+    with pytest.raises(DatagenError, match="no such preset"):
+        load_preset("underwater")
+
+
+def test_run_render_only_preset_with_overrides(tmp_path):
+    p = tmp_path / "tiny.toml"
+    p.write_text('description = "tiny"\n[render]\nviews_per_pano = 3\nsize = 32\npitch_min = -5\npitch_max = 5\n'
+                 'seed = 1\nworkers = 1\n')
+    out = tmp_path / "o"
+    r = runner.invoke(app, ["run", str(p), "--out", str(out), "--seed", "7"])
+    assert r.exit_code == 0, r.output
+    render = json.loads((out / "dataset.json").read_text())["render"]
+    assert render["params"]["seed"] == 7 and render["params"]["size"] == 32 and render["views"] == 9
+    pitch = pq.read_table(out / "views.parquet")["pitch_deg"].to_numpy()
+    assert pitch.min() >= -5 and pitch.max() <= 5
+    assert not (out / "pairs.parquet").exists()
+
+
+def test_run_renders_then_pairs(tmp_path):
+    pytest.importorskip("datagen.pair")
+    p = tmp_path / "both.toml"
+    p.write_text("[render]\nviews_per_pano = 6\nsize = 32\nworkers = 1\n"
+                 "[pair]\nmax_translation = 3.0\npairs_per_pano = 5\ntest_pairs = 2\nshard_size = 10\n")
+    s = run_preset(p, tmp_path / "o", progress=False)
+    assert s.render.views == 18 and s.pair is not None
+    pairs = pq.read_table(tmp_path / "o" / "pairs.parquet")
+    assert pairs.num_rows > 0
+    # the embedded samples have no positions: every pair is within one panorama
+    assert pairs["pano1"].to_pylist() == pairs["pano2"].to_pylist()

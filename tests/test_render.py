@@ -1,0 +1,305 @@
+"""`datagen render`: determinism, manifests that point at the right bytes, resume, and bad input."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from datagen import DatagenError, FORMAT_VERSION
+from datagen import manifest
+from datagen.cli import app
+from datagen.geometry import wrap_deg, world_to_camera
+from datagen.panorama import read_panorama
+from datagen.perspective import PanoramaSampler
+from datagen.render import JSON_FIELDS, VIEW_SCHEMA, draw_views, render_dataset
+from datagen.shards import read_shard, sha256_file
+from datagen.storage import read_range
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(views_per_pano=4, size=64, progress=False)
+
+
+def sample_dir() -> Path:
+    shared = ROOT.parent / "shared" / "panoramas"
+    return shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
+
+
+@pytest.fixture(scope="module")
+def panos(tmp_path_factory) -> Path:
+    """Three small (256x128) real panoramas: enough for 64-pixel crops, fast to decode."""
+    d = tmp_path_factory.mktemp("panos")
+    for name in ("interior", "city", "courtyard"):
+        img = cv2.imread(str(sample_dir() / f"{name}.jpg"))
+        cv2.imwrite(str(d / f"{name}.jpg"), cv2.resize(img, (256, 128), interpolation=cv2.INTER_AREA))
+    return d
+
+
+def files(d: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_worker_count_does_not_change_a_byte(tmp_path, panos):
+    a = render_dataset(panos, tmp_path / "w1", workers=1, panos_per_shard=1, **SMALL)
+    b = render_dataset(panos, tmp_path / "w2", workers=2, panos_per_shard=1, **SMALL)
+    assert a.views == b.views == 12 and a.shards == b.shards == 3
+    fa, fb = files(tmp_path / "w1"), files(tmp_path / "w2")
+    assert "views.parquet" in fa and "views/views-000002.tar" in fa
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        assert fa[k] == fb[k], k
+
+
+def test_manifest_points_at_the_jpeg_bytes_and_json_matches(tmp_path, panos):
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, panos_per_shard=2, **SMALL)
+    views = manifest.read_table(out / "views.parquet", kind="views").to_pylist()
+    assert [c for c in VIEW_SCHEMA.names] == manifest.read_table(out / "views.parquet").column_names
+    assert len({v["view_id"] for v in views}) == 12 and all("." not in v["view_id"] for v in views)
+    members = {}
+    for shard in sorted((out / "views").glob("*.tar")):
+        for key, parts in read_shard(shard):
+            members[key] = parts
+    assert set(members) == {v["view_id"] for v in views}
+    for v in views:
+        data = read_range(out / v["shard"], v["offset"], v["size"])
+        assert data == members[v["view_id"]]["jpg"]
+        assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (64, 64, 3)
+        meta = json.loads(members[v["view_id"]]["json"])
+        assert list(meta) == JSON_FIELDS
+        for f in JSON_FIELDS:
+            if isinstance(v[f], float) and np.isnan(v[f]):
+                assert meta[f] is None
+            else:
+                assert meta[f] == v[f], f
+    doc = json.loads((out / "dataset.json").read_text())
+    assert doc["format_version"] == FORMAT_VERSION
+    for s in doc["render"]["shards"]:
+        assert sha256_file(out / s["path"]) == s["sha256"] and (out / s["path"]).stat().st_size == s["size"]
+    # rows in shard order, then by position inside the shard
+    keyed = [(v["shard"], v["offset"]) for v in views]
+    assert keyed == sorted(keyed)
+
+
+def test_angles_in_range_uniform_and_seeded_per_panorama(tmp_path, panos):
+    from scipy.stats import kstest
+    yaw, pitch = draw_views(3, "interior", 2000, -10.0, 20.0)
+    assert yaw.min() >= -180 and yaw.max() < 180 and pitch.min() >= -10 and pitch.max() <= 20
+    assert kstest(yaw, "uniform", args=(-180, 360)).pvalue > 1e-3
+    assert kstest(pitch, "uniform", args=(-10, 30)).pvalue > 1e-3
+    assert not np.allclose(draw_views(4, "interior", 5, -10, 20)[0], yaw[:5])
+    assert not np.allclose(draw_views(3, "city", 5, -10, 20)[0], yaw[:5])
+    # a panorama's views do not depend on the other panoramas or their order
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(panos / "interior.jpg", one)
+    a = render_dataset(one, tmp_path / "a", seed=3, pitch_min=-10, pitch_max=20, workers=1, **SMALL)
+    b = render_dataset(panos, tmp_path / "b", seed=3, pitch_min=-10, pitch_max=20, workers=1, **SMALL)
+    ta = pq.read_table(tmp_path / "a" / "views.parquet").to_pylist()
+    tb = [r for r in pq.read_table(tmp_path / "b" / "views.parquet").to_pylist() if r["pano_id"] == "interior"]
+    assert a.views == 4 and [r["yaw_deg"] for r in ta] == [r["yaw_deg"] for r in tb]
+    assert np.allclose([r["yaw_deg"] for r in ta], draw_views(3, "interior", 4, -10, 20)[0])
+
+
+def test_heading_tilt_and_positions_are_recorded_and_rendered(tmp_path, panos):
+    cat = tmp_path / "cat.csv"
+    cat.write_text("pano_id,path,scene_id,lat,lon,alt_m,heading_deg,pano_pitch_deg,pano_roll_deg\n"
+                   f"room 1,{panos}/interior.jpg,house,47.0,8.0,400,90,4,-2\n"
+                   f"room.2,{panos}/city.jpg,house,47.0001,8.0,400,-30,0,0\n")
+    out = tmp_path / "o"
+    render_dataset(cat, out, workers=1, quality=90, **SMALL)
+    rows = pq.read_table(out / "views.parquet").to_pylist()
+    r = rows[0]
+    assert r["view_id"] == "room-1_0000" and rows[4]["view_id"] == "room-2_0000"
+    assert (r["pano_id"], r["scene_id"], r["heading_deg"], r["pano_pitch_deg"], r["pano_roll_deg"]) == \
+        ("room 1", "house", 90.0, 4.0, -2.0)
+    for row in rows:
+        assert row["world_yaw_deg"] == pytest.approx(float(wrap_deg(row["heading_deg"] + row["yaw_deg"])))
+        rot = world_to_camera(row["world_yaw_deg"], row["pitch_deg"], 0.0).ravel()
+        assert np.allclose(row["rotation"], rot, atol=1e-12)
+    # the two panoramas are ~11 m apart along north, around the centroid
+    assert rows[4]["north_m"] - r["north_m"] == pytest.approx(11.12, abs=0.05)
+    assert abs(r["north_m"] + rows[4]["north_m"]) < 1e-6 and abs(r["east_m"]) < 1e-6
+    doc = json.loads((out / "dataset.json").read_text())["render"]
+    assert doc["catalog"]["positions"] == "wgs84"
+    assert doc["catalog"]["origin"]["lat"] == pytest.approx(47.00005)
+    # the crop is exactly what the renderer gives for this pose with the tilt compensated
+    equi = read_panorama(panos / "interior.jpg")
+    crop = PanoramaSampler(equi, 64, 64, 90.0).render(r["yaw_deg"], r["pitch_deg"], 0.0, heading_deg=90.0,
+                                                      pano_pitch_deg=4.0, pano_roll_deg=-2.0)
+    ok, jpg = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert read_range(out / r["shard"], r["offset"], r["size"]) == jpg.tobytes()
+    untilted = PanoramaSampler(equi, 64, 64, 90.0).render(r["yaw_deg"], r["pitch_deg"], 0.0)
+    assert np.abs(untilted.astype(int) - crop.astype(int)).mean() > 2  # the tilt really was applied
+
+
+def test_rerun_resumes_completed_units_only(tmp_path, panos):
+    out = tmp_path / "o"
+    first = render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    assert first.resumed_units == 0 and first.rendered_units == 3
+    before = files(out)
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "views").glob("*.tar")}
+    again = render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    assert again.resumed_units == 3 and again.rendered_units == 0 and again.views == 12
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    (out / "views" / "views-000001.tar").unlink()
+    with open(out / "views" / "views-000002.tar", "r+b") as f:
+        f.truncate(1000)  # a damaged shard is redone too
+    third = render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    assert third.resumed_units == 1 and third.rendered_units == 2
+    assert files(out) == before
+
+
+def test_different_parameters_are_refused_unless_overwrite(tmp_path, panos):
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, **SMALL)
+    with pytest.raises(DatagenError, match=r"dataset.json: output folder holds a different dataset \(size: 64 -> 32"):
+        render_dataset(panos, out, workers=1, **{**SMALL, "size": 32})
+    s = render_dataset(panos, out, workers=1, overwrite=True, **{**SMALL, "size": 32})
+    assert s.rendered_units == 1
+    assert set(pq.read_table(out / "views.parquet")["width"].to_pylist()) == {32}
+
+
+def test_interrupted_run_with_other_parameters_is_refused(tmp_path, panos):
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    (out / "dataset.json").unlink()  # as if the run stopped before the merge
+    with pytest.raises(DatagenError, match="parts/views-000000.parquet: output folder holds a different dataset"):
+        render_dataset(panos, out, workers=1, panos_per_shard=1, seed=1, **SMALL)
+
+
+def test_library_is_silent_without_progress(tmp_path, panos, capsys):
+    render_dataset(panos, tmp_path / "o", workers=1, **SMALL)
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == ""
+
+
+def test_reader_refuses_another_format_version(tmp_path):
+    t = pa.table({"a": [1]})
+    p = tmp_path / "views.parquet"
+    manifest.write_table(p, t, kind="views")
+    assert manifest.read_table(p, kind="views").num_rows == 1
+    pq.write_table(t.replace_schema_metadata({b"datagen_format_version": b"999", b"datagen_kind": b"views"}), p)
+    with pytest.raises(DatagenError, match="format version 999"):
+        manifest.read_table(p, kind="views")
+    pq.write_table(t, p)
+    with pytest.raises(DatagenError, match="not a datagen manifest"):
+        manifest.read_table(p)
+    (tmp_path / "dataset.json").write_text(json.dumps({"format_version": 999}))
+    with pytest.raises(DatagenError, match="dataset.json: written by format version 999"):
+        manifest.read_dataset(tmp_path)
+
+
+# --- through the command line ---
+
+runner = CliRunner()
+
+
+def cli(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_cli_embedded_default_needs_no_panoramas(tmp_path):
+    out = tmp_path / "o"
+    r = cli("render", "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1)
+    assert r.exit_code == 0, r.output
+    assert "rendered 6 views of 3 panoramas" in r.output
+    t = pq.read_table(out / "views.parquet")
+    assert sorted(set(t["pano_id"].to_pylist())) == ["city", "courtyard", "interior"]
+    assert json.loads((out / "dataset.json").read_text())["render"]["catalog"]["kind"] == "embedded"
+
+
+def _bad_folder(tmp_path, panos, kind):
+    d = tmp_path / "in"
+    d.mkdir()
+    shutil.copy(panos / "city.jpg", d / "city.jpg")
+    bad = d / "zz_bad.jpg"
+    if kind == "unreadable":
+        bad.write_bytes(b"this is a text file, not an image\n" * 10)
+    elif kind == "garbage":
+        bad.write_bytes(np.random.default_rng(0).bytes(2000))
+    elif kind == "truncated":
+        data = (panos / "interior.jpg").read_bytes()
+        bad.write_bytes(data[: len(data) // 2])
+    elif kind == "not21":
+        cv2.imwrite(str(bad), np.zeros((100, 300, 3), np.uint8))
+    return d, bad
+
+
+@pytest.mark.parametrize("kind,needle", [("unreadable", "not a readable image"), ("garbage", "not a readable image"),
+                                         ("truncated", "truncated"), ("not21", "not a 2:1")])
+def test_cli_bad_image_fails_cleanly_or_is_skipped(tmp_path, panos, kind, needle):
+    d, bad = _bad_folder(tmp_path, panos, kind)
+    out = tmp_path / "o"
+    r = cli("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1)
+    assert r.exit_code == 2
+    assert r.output.startswith("error: ") and r.output.count("\n") == 1
+    assert str(bad) in r.output and needle in r.output
+    assert not [p for p in out.rglob("*") if p.is_file()]  # nothing under a final name, no temporaries
+    r = cli("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1,
+            "--on-error", "skip")
+    assert r.exit_code == 0, r.output
+    assert "skipped 1 panorama" in r.output
+    render = json.loads((out / "dataset.json").read_text())["render"]
+    assert [s["path"] for s in render["skipped"]] == [str(bad)] and render["views"] == 2
+    assert set(pq.read_table(out / "views.parquet")["pano_id"].to_pylist()) == {"city"}
+    pano_rows = pq.read_table(out / "panoramas.parquet").to_pylist()
+    assert [(p["pano_id"], p["views"], bool(p["skipped"])) for p in pano_rows] == [("city", 2, False), ("zz_bad", 0, True)]
+
+
+def _catalog(tmp_path, panos, text):
+    p = tmp_path / "cat.csv"
+    p.write_text(text.format(d=panos))
+    return p
+
+
+@pytest.mark.parametrize("make,args,needle", [
+    (lambda t, p: (t / "empty").mkdir() or t / "empty", [], "no panorama images"),
+    (lambda t, p: _catalog(t, p, "pano_id,file\na,{d}/city.jpg\n"), [], "missing column(s) path"),
+    (lambda t, p: _catalog(t, p, "pano_id,path\na,{d}/city.jpg\na,{d}/interior.jpg\n"), [], "duplicate pano_id 'a'"),
+    (lambda t, p: _catalog(t, p, "pano_id,path\na,{d}/nope.jpg\n"), [], "nope.jpg: panorama file does not exist"),
+    (lambda t, p: _catalog(t, p, "pano_id,path,x_m,y_m\na,{d}/city.jpg,1,nan\n"), [], "position y_m"),
+    (lambda t, p: _catalog(t, p, "pano_id,path,heading_deg\na,{d}/city.jpg,400\n"), [], "heading_deg 400"),
+    (lambda t, p: p, ["--fov", 0], "fov 0 is outside (0, 180)"),
+    (lambda t, p: p, ["--fov", 180], "fov 180 is outside (0, 180)"),
+    (lambda t, p: p, ["--pitch-min", -100], "pitch-min -100 is outside [-90, 90]"),
+    (lambda t, p: p, ["--pitch-max", 95], "pitch-max 95 is outside [-90, 90]"),
+    (lambda t, p: p, ["--pitch-min", 10, "--pitch-max", 0], "pitch-min is above pitch-max"),
+    (lambda t, p: p, ["--views-per-pano", 0], "views-per-pano 0 is outside"),
+])
+def test_cli_bad_input_one_line_error_exit_2(tmp_path, panos, make, args, needle):
+    src = make(tmp_path, panos)
+    out = tmp_path / "o"
+    r = cli("render", "--panoramas", src, "--out", out, "--size", 32, "--views-per-pano", 2, "--workers", 1, *args)
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith("error: ") and r.output.count("\n") == 1, r.output
+    assert needle in r.output
+    if not args:  # input problems name the folder or catalog
+        assert str(src.resolve()) in r.output
+    assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]
+
+
+def test_cli_skip_with_nothing_left_is_an_error(tmp_path):
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "a.jpg").write_bytes(b"not an image")
+    out = tmp_path / "o"
+    r = cli("render", "--panoramas", d, "--out", out, "--size", 32, "--views-per-pano", 2, "--on-error", "skip")
+    assert r.exit_code == 2 and "all 1 panorama(s) were skipped" in r.output and str(d / "a.jpg") in r.output
+    assert not (out / "views.parquet").exists() and not (out / "dataset.json").exists()
+
+
+def test_overwrite_replaces_a_dataset_from_another_version(tmp_path, panos):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "dataset.json").write_text(json.dumps({"format_version": 999, "render": {}}))
+    with pytest.raises(DatagenError, match="format version 999"):
+        render_dataset(panos, out, workers=1, **SMALL)
+    render_dataset(panos, out, workers=1, overwrite=True, **SMALL)
+    assert manifest.read_dataset(out, required="render")["render"]["views"] == 12

@@ -1,0 +1,45 @@
+"""The executor never changes the bytes: render and pair give identical folders locally with 1 or 2
+workers and on Ray."""
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pytest
+
+from datagen.pair import pair_dataset
+from datagen.render import render_dataset
+from datagen.verify import verify_dataset
+from scale_support import PANORAMAS, ray_session  # noqa: F401  (fixture)
+
+
+def tree(d: Path) -> dict[str, str]:
+    """relative path -> sha256 of every file under d."""
+    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def panos(tmp_path_factory):
+    src = tmp_path_factory.mktemp("panos")
+    for p in sorted(PANORAMAS.glob("*.jpg"))[:3]:
+        shutil.copy(p, src / p.name)
+    return src
+
+
+def _build(panos, out, **kw):
+    render_dataset(panos, out, views_per_pano=4, size=64, panos_per_shard=1, progress=False, **kw)
+    pair_dataset(out, test_pairs=2, shard_size=4, progress=False, **kw)
+    return tree(out)
+
+
+def test_workers_and_ray_give_identical_bytes(panos, tmp_path, ray_session):
+    one = _build(panos, tmp_path / "w1", workers=1)
+    two = _build(panos, tmp_path / "w2", workers=2)
+    ray = _build(panos, tmp_path / "ray", workers=2, executor="ray")
+    assert any(k.startswith("views/") for k in one) and any(k.startswith("pairs/") for k in one)
+    assert len([k for k in one if k.startswith("views/")]) == 3  # 3 units: the pool really splits work
+    assert one == two
+    assert one == ray
+    assert verify_dataset(tmp_path / "ray", deep=True).ok

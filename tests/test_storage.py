@@ -1,0 +1,213 @@
+"""storage: local and object-storage writes are atomic; failures name the path and leave nothing."""
+from __future__ import annotations
+
+import errno
+import io
+import os
+import tempfile
+
+import pytest
+
+from datagen import DatagenError, storage
+from datagen.shards import read_shard, write_shard
+from scale_support import bucket, s3_endpoint  # noqa: F401  (fixtures)
+
+
+# ---- object storage (moto's S3 server) -----------------------------------------------------------
+
+def test_s3_roundtrip(bucket):
+    base = storage.join(bucket, "run", "views")
+    assert base == f"{bucket}/run/views"
+    storage.makedirs(base)  # a prefix: nothing to create, no error
+    storage.write_bytes(storage.join(base, "a.bin"), b"0123456789")
+    storage.write_text(storage.join(base, "b.txt"), "héllo")
+    with storage.atomic_write(storage.join(base, "c.txt"), "w") as f:
+        f.write("text mode")
+    assert storage.listdir(base) == ["a.bin", "b.txt", "c.txt"]
+    assert storage.read_bytes(storage.join(base, "a.bin")) == b"0123456789"
+    assert storage.read_bytes(storage.join(base, "b.txt")).decode() == "héllo"
+    assert storage.read_range(storage.join(base, "a.bin"), 3, 4) == b"3456"
+    assert storage.size(storage.join(base, "a.bin")) == 10
+    with storage.open_read(storage.join(base, "c.txt")) as f:
+        f.seek(5)
+        assert f.read() == b"mode"
+    with pytest.raises(DatagenError, match="truncated"):
+        storage.read_range(storage.join(base, "a.bin"), 8, 4)
+    storage.remove(storage.join(base, "a.bin"))
+    storage.remove(storage.join(base, "a.bin"))  # already gone: fine
+    assert not storage.exists(storage.join(base, "a.bin"))
+    assert storage.listdir(base) == ["b.txt", "c.txt"]
+    assert storage.listdir(storage.join(bucket, "nothing-here")) == []
+
+
+def test_s3_shard_roundtrip(bucket):
+    samples = [("k0", {"jpg": b"\xff\xd8abc\xff\xd9", "json": b"{}"}), ("k1", {"jpg": b"\xff\xd8\xff\xd9"})]
+    info = write_shard(storage.join(bucket, "s", "views-000000.tar"), samples)
+    local = write_shard(os.path.join(tempfile.mkdtemp(), "views-000000.tar"), samples)
+    assert info.sha256 == local.sha256
+    data = storage.read_bytes(storage.join(bucket, "s", "views-000000.tar"))
+    m = info.members["k0"]["jpg"]
+    assert data[m.offset:m.offset + m.size] == b"\xff\xd8abc\xff\xd9"
+    assert read_shard(storage.join(bucket, "s", "views-000000.tar")) == samples
+
+
+def test_s3_failed_block_uploads_nothing(bucket):
+    path = storage.join(bucket, "x", "out.tar")
+    storage.write_bytes(path, b"old")
+    with pytest.raises(RuntimeError):
+        with storage.atomic_write(path) as f:
+            f.write(b"new, half")
+            raise RuntimeError("killed mid-write")
+    assert storage.read_bytes(path) == b"old"
+    with pytest.raises(RuntimeError):
+        with storage.atomic_write(storage.join(bucket, "x", "fresh.tar")) as f:
+            f.write(b"partial")
+            raise RuntimeError("killed mid-write")
+    assert storage.listdir(storage.join(bucket, "x")) == ["out.tar"]
+
+
+def test_s3_interrupted_upload(bucket, monkeypatch):
+    """The connection drops during the PUT: a clear error naming the object, no object left."""
+    import botocore.exceptions
+    import s3fs
+
+    real = s3fs.S3FileSystem._call_s3
+
+    async def drop_put(self, method, *args, **kwargs):
+        if method == "put_object":
+            raise botocore.exceptions.ConnectionClosedError(endpoint_url="http://s3/put")
+        return await real(self, method, *args, **kwargs)
+
+    monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", drop_put)
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+    path = storage.join(bucket, "y", "views-000001.tar")
+    with pytest.raises(DatagenError, match=r"views-000001\.tar: cannot write"):
+        storage.write_bytes(path, b"x" * 1000)
+    monkeypatch.undo()
+    assert not storage.exists(path)
+    assert storage.listdir(storage.join(bucket, "y")) == []
+
+
+def test_s3_missing_bucket_is_a_clear_error(s3_endpoint):
+    with pytest.raises(DatagenError, match="no-such-bucket-zz/a.bin: cannot write"):
+        storage.write_bytes("s3://no-such-bucket-zz/a.bin", b"data")
+    with pytest.raises(DatagenError, match="no-such-bucket-zz/a.bin: cannot read"):
+        storage.read_bytes("s3://no-such-bucket-zz/a.bin")
+
+
+def test_endpoint_comes_from_the_environment(bucket, monkeypatch):
+    """AWS_ENDPOINT_URL alone points s3:// at the local server (no code change for real S3)."""
+    storage.write_bytes(f"{bucket}/e.bin", b"e")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")  # nothing listens there
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+    with pytest.raises(DatagenError, match="e.bin: cannot read"):
+        storage.read_bytes(f"{bucket}/e.bin")
+
+
+def test_memory_url_and_join():
+    storage.write_bytes("memory://dg-test/a/b.bin", b"xyz")
+    assert storage.read_bytes(storage.join("memory://dg-test", "a", "b.bin")) == b"xyz"
+    assert storage.join("memory://dg-test/", "/a/", "b.bin") == "memory://dg-test/a/b.bin"
+    assert storage.join("/tmp/x", "a", "b") == "/tmp/x/a/b"
+    assert not storage.is_url("file:///tmp/x") and storage.is_url("s3://b/k")
+
+
+# ---- local disk ---------------------------------------------------------------------------------
+
+class _FullDisk(io.RawIOBase):
+    """A file that accepts `room` bytes, then fails like a full disk."""
+
+    def __init__(self, f, room):
+        self.f, self.room = f, room
+
+    def writable(self):
+        return True
+
+    def write(self, b):
+        if len(b) > self.room:
+            self.f.write(bytes(b[:self.room]))
+            self.f.flush()
+            self.room = 0
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= len(b)
+        return self.f.write(b)
+
+    def fileno(self):
+        return self.f.fileno()
+
+    def flush(self):
+        if not self.f.closed:
+            self.f.flush()
+
+    def close(self):
+        self.f.close()
+        super().close()
+
+
+def test_disk_full_leaves_nothing(tmp_path, monkeypatch):
+    real_fdopen = os.fdopen
+    monkeypatch.setattr(storage.os, "fdopen", lambda fd, mode: _FullDisk(real_fdopen(fd, mode), 100))
+    target = tmp_path / "views" / "views-000000.tar"
+    with pytest.raises(DatagenError, match=r"views-000000\.tar: cannot write: No space left on device"):
+        write_shard(target, [("k", {"jpg": b"\xff" * 5000})])
+    assert os.listdir(target.parent) == []  # neither the final name nor the temporary file
+    # an existing file is untouched by a failed overwrite
+    monkeypatch.undo()
+    storage.write_bytes(target, b"complete")
+    monkeypatch.setattr(storage.os, "fdopen", lambda fd, mode: _FullDisk(real_fdopen(fd, mode), 3))
+    with pytest.raises(DatagenError, match="No space left"):
+        storage.write_bytes(target, b"much longer content")
+    assert target.read_bytes() == b"complete" and os.listdir(target.parent) == ["views-000000.tar"]
+
+
+def test_disk_full_at_fsync(tmp_path, monkeypatch):
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(storage.os, "fsync", full)
+    with pytest.raises(DatagenError, match=r"m\.parquet: cannot write: No space left"):
+        storage.write_bytes(tmp_path / "m.parquet", b"x" * 10)
+    assert os.listdir(tmp_path) == []
+
+
+def test_permission_denied_creating_the_file(tmp_path, monkeypatch):
+    """A read-only folder (simulated: tests run as root, which bypasses the mode bits)."""
+    def denied(*a, **k):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+    monkeypatch.setattr(storage.tempfile, "mkstemp", denied)
+    with pytest.raises(DatagenError, match=r"views\.parquet: cannot write: Permission denied"):
+        storage.write_bytes(tmp_path / "views.parquet", b"x")
+    assert os.listdir(tmp_path) == []
+
+
+def test_permission_denied_on_rename(tmp_path, monkeypatch):
+    def denied(a, b):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+    monkeypatch.setattr(storage.os, "replace", denied)
+    with pytest.raises(DatagenError, match=r"x\.tar: cannot write: Permission denied"):
+        storage.write_bytes(tmp_path / "x.tar", b"data")
+    assert os.listdir(tmp_path) == []
+
+
+def test_path_under_a_file(tmp_path):
+    (tmp_path / "f").write_bytes(b"")
+    with pytest.raises(DatagenError, match=r"f/sub/x\.bin: cannot write"):
+        storage.write_bytes(tmp_path / "f" / "sub" / "x.bin", b"data")
+    with pytest.raises(DatagenError, match="cannot create folder"):
+        storage.makedirs(tmp_path / "f" / "sub")
+
+
+def test_interrupted_local_write_leaves_no_final_name(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        with storage.atomic_write(tmp_path / "a.tar") as f:
+            f.write(b"half")
+            raise KeyboardInterrupt
+    assert os.listdir(tmp_path) == []
+
+
+def test_temporaries_are_hidden_and_removable(tmp_path):
+    storage.write_bytes(tmp_path / "views-000000.tar", b"ok")
+    (tmp_path / "views-000001.tar.tmp-abc123").write_bytes(b"killed")  # a kill -9 leftover
+    assert storage.listdir(tmp_path) == ["views-000000.tar"]
+    assert storage.listdir(tmp_path, temporary=True) == ["views-000000.tar", "views-000001.tar.tmp-abc123"]
+    assert storage.remove_temporaries(tmp_path) == ["views-000001.tar.tmp-abc123"]
+    assert sorted(os.listdir(tmp_path)) == ["views-000000.tar"]

@@ -1,0 +1,146 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from datagen import DatagenError
+from datagen.train import load_checkpoint, lr_factor, train
+
+torch.set_num_threads(2)
+
+
+class TinyLoader:
+    """Stands in for PairLoader: a fixed set of pairs, reshuffled per epoch from (seed, epoch),
+    with the same set_epoch / len / state_dict / load_state_dict contract."""
+
+    def __init__(self, n=6, batch_size=2, size=64, seed=0):
+        g = np.random.default_rng(123)
+        self.img1 = torch.from_numpy(g.standard_normal((n, 3, size, size)).astype(np.float32))
+        self.img2 = torch.from_numpy(g.standard_normal((n, 3, size, size)).astype(np.float32))
+        self.bins = torch.from_numpy(g.integers(0, 360, (n, 3)))
+        self.n, self.bs, self.seed = n, batch_size, seed
+        self.epoch, self.pos = 0, 0
+
+    def set_epoch(self, e):
+        self.epoch, self.pos = e, 0
+
+    def __len__(self):
+        return self.n // self.bs
+
+    def state_dict(self):
+        return {"epoch": self.epoch, "pos": self.pos}
+
+    def load_state_dict(self, s):
+        self.epoch, self.pos = s["epoch"], s["pos"]
+
+    def __iter__(self):
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+        while self.pos < len(self):
+            idx = torch.from_numpy(order[self.pos * self.bs:(self.pos + 1) * self.bs])
+            self.pos += 1
+            yield {"img1": self.img1[idx], "img2": self.img2[idx], "rel_yaw_bin": self.bins[idx, 0],
+                   "pitch1_bin": self.bins[idx, 1], "pitch2_bin": self.bins[idx, 2],
+                   "rotation": torch.eye(3).repeat(len(idx), 1, 1), "overlap": torch.zeros(len(idx), dtype=torch.int64),
+                   "pair_id": [f"p{i}" for i in idx.tolist()]}
+
+
+class FixedBatch(TinyLoader):
+    def __iter__(self):
+        idx = torch.arange(self.bs)
+        for _ in range(6):
+            yield {"img1": self.img1[idx], "img2": self.img2[idx], "rel_yaw_bin": self.bins[idx, 0],
+                   "pitch1_bin": self.bins[idx, 1], "pitch2_bin": self.bins[idx, 2]}
+
+    def __len__(self):
+        return 6
+
+
+def test_lr_schedule_holds_then_decays_linearly_to_min():
+    total = 100
+    f = [lr_factor(s, total, 5e-4, 5e-6) for s in range(total)]
+    assert f[0] == f[50] == 1.0
+    assert f[99] == pytest.approx(0.01)
+    assert all(a >= b for a, b in zip(f, f[1:]))
+    assert f[75] == pytest.approx(1 - (75 - 50) / 49 * 0.99)
+
+
+def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
+    summary = train(None, tmp_path / "run", loader=FixedBatch(batch_size=4), steps=6, image_size=64, log_every=1,
+                    checkpoint_every=0)
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(1, 7))
+    assert lines[-1]["loss"] < 0.5 * lines[0]["loss"]
+    assert {"loss_rel_yaw", "loss_pitch1", "loss_pitch2", "lr", "pairs_per_s"} <= set(lines[0])
+    assert summary["steps"] == 6 and summary["device"] == "cpu"
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["image_size"] == 64 and cfg["parameters"] == summary["parameters"]
+
+
+def test_resume_continues_exactly(tmp_path):
+    # 5 steps over 3-batch epochs straight, vs 2 steps (stopped mid-epoch 1), then resumed to 5.
+    opts = dict(steps=5, image_size=64, log_every=1, checkpoint_every=0, seed=3)
+    train(None, tmp_path / "a", loader=TinyLoader(), **opts)
+    first = train(None, tmp_path / "b", loader=TinyLoader(), stop_after=2, **opts)
+    assert first["stopped_early"] and first["steps"] == 2
+    ck = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert ck["step"] == 2 and ck["epoch"] == 0 and ck["loader"] == {"epoch": 0, "pos": 2}
+    with pytest.raises(DatagenError, match="holds a run"):
+        train(None, tmp_path / "b", loader=TinyLoader(), **opts)
+    second = train(None, tmp_path / "b", loader=TinyLoader(), resume=True, **opts)
+    assert second["steps"] == 5 and not second["stopped_early"]
+
+    a, b = load_checkpoint(tmp_path / "a" / "checkpoint.pt"), load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    for k, v in a["model"].items():
+        torch.testing.assert_close(b["model"][k], v, rtol=0, atol=0, msg=k)
+    assert a["scheduler"] == b["scheduler"]
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=0, atol=0)
+    assert a["loader"] == b["loader"] and a["epoch"] == b["epoch"] == 1
+    la = (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()
+    lb = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["loss"] for x in la] == [json.loads(x)["loss"] for x in lb]
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(DatagenError, match="no checkpoint"):
+        train(None, tmp_path / "none", loader=TinyLoader(), resume=True, steps=1, image_size=64)
+
+
+def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
+    # render + pair a tiny dataset, train through the real PairLoader, resume, evaluate
+    from typer.testing import CliRunner
+
+    from datagen.cli import app
+    from datagen.pair import pair_dataset
+    from datagen.render import render_dataset
+
+    data = tmp_path / "data"
+    render_dataset(None, data, views_per_pano=8, size=64, workers=1, progress=False)
+    pair_dataset(data, test_pairs=6, test_scenes="interior", workers=1, progress=False)
+    run = tmp_path / "run"
+    cli = CliRunner()
+    args = ["train", str(data), "--out", str(run), "--steps", "3", "--batch-size", "4", "--image-size", "64",
+            "--workers", "0", "--checkpoint-every", "0"]
+    r = cli.invoke(app, args[:5] + ["2"] + args[6:])
+    assert r.exit_code == 0, r.output
+    assert "trained 2/2 steps" in r.output
+    r = cli.invoke(app, args + ["--resume"])
+    assert r.exit_code == 0, r.output
+    from datagen.loader import PairLoader
+    nb = len(PairLoader(data, batch_size=4, image_size=64, num_workers=0))
+    ck = load_checkpoint(run / "checkpoint.pt")
+    # the resumed run went on from the loader's saved place (a fresh loader would stand at batch 1)
+    assert ck["step"] == 3 and (ck["loader"]["epoch"], ck["loader"]["batches"]) == divmod(3, nb)
+    r = cli.invoke(app, ["eval", str(run), str(data), "--workers", "0"])
+    assert r.exit_code == 0, r.output
+    table = json.loads((run / "eval.json").read_text())
+    import pyarrow.parquet as pq
+    n_test = pq.read_table(data / "pairs.parquet", columns=["split"]).column("split").to_pylist().count("test")
+    assert n_test > 0 and table["n"] == n_test == table["rotation"]["all"]["n"]  # each test pair once
+    assert "median" in r.output
+    r = cli.invoke(app, ["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2"), "--steps", "1"])
+    assert r.exit_code == 2 and "error:" in r.output
+
