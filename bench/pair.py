@@ -31,7 +31,7 @@ if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 from datagen.pair import pair_labels, select_pairs  # noqa: E402
-from datagen.pairshards import build_pairs, read_views, write_pair_shard, _sample_json  # noqa: E402
+from datagen.pairshards import build_pairs, read_views, shard_columns, write_pair_shard  # noqa: E402
 
 GOAL_SECONDS, GOAL_RATIO = 10.0, 2.0
 
@@ -96,13 +96,14 @@ def make_view_dir(root: Path, n_panos: int, views_per_pano: int) -> Path:
 
 
 def plain_copy(units, out: Path) -> int:
+    """The same JPEG bytes, read with seek/read and written to one file per shard (fsync'd)."""
     total = 0
-    for data_dir, rel, samples in units:
+    for data_dir, rel, cols in units:
         handles = {}
-        target = out / (rel.replace("/", "_") + ".bin")
-        with open(target, "wb") as f:
-            for _, _, *imgs in samples:
-                for s, off, size in imgs:
+        with open(out / (rel.replace("/", "_") + ".bin"), "wb") as f:
+            for k in range(len(cols["pair_id"])):
+                for j in "12":
+                    s, off, size = str(cols[f"_src{j}"][k]), int(cols[f"_off{j}"][k]), int(cols[f"_size{j}"][k])
                     src = handles.get(s) or handles.setdefault(s, open(os.path.join(data_dir, s), "rb"))
                     src.seek(off)
                     f.write(src.read(size))
@@ -123,11 +124,8 @@ def bench_write(repeats: int) -> bool:
         rows = build_pairs(views, sel, shard_size=500, seed=0)
         units = []
         for rel in sorted(set(rows["shard"].tolist())):
-            ks = np.flatnonzero(rows["shard"] == rel)
-            units.append((str(d), rel, [(rows["pair_id"][k], _sample_json(rows, k),
-                                         *((views["shard"][r], int(views["offset"][r]), int(views["size"][r]))
-                                           for r in (rows["_row1"][k], rows["_row2"][k]))) for k in ks]))
-        img_bytes = sum(s[2][2] + s[3][2] for u in units for s in u[2])
+            units.append((str(d), rel, shard_columns(rows, views, np.flatnonzero(rows["shard"] == rel))))
+        img_bytes = sum(int(u[2]["_size1"].sum() + u[2]["_size2"].sum()) for u in units)
         t_ours = t_copy = np.inf
         for _ in range(repeats):
             out = tmp / "copy"

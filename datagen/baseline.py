@@ -125,7 +125,7 @@ def _read_json(path):
     return json.loads(storage.read_bytes(path))
 
 
-def test_pairs(data, split: str = "test"):
+def read_pairs(data, split: str = "test"):
     """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order."""
     import pyarrow.parquet as pq
     data = os.fspath(data)
@@ -180,7 +180,7 @@ def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio:
     pred, true, ov, pa, ta = [], [], [], [], []
     counts = {g: {"success": 0, "failure": 0} for g in GROUPS}
     n = 0
-    for meta, b1, b2 in test_pairs(data, split):
+    for meta, b1, b2 in read_pairs(data, split):
         if limit is not None and n >= limit:
             break
         n += 1

@@ -213,15 +213,18 @@ def train_cmd(
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoint.pt, config.json, metrics.jsonl."),
     epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (default 20; --steps wins)."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps in all."),
-    batch_size: int = typer.Option(20, "--batch-size", help="Pairs per batch (per GPU under torchrun)."),
-    lr: float = typer.Option(5e-4, "--lr", help="Adam learning rate; held for half the steps, then linear to 5e-6."),
-    image_size: int = typer.Option(128, "--image-size", help="Input side in pixels, a multiple of 64."),
-    workers: int = typer.Option(2, "--workers", help="Loader worker processes."),
-    seed: int = typer.Option(0, "--seed", help="Fixes initialisation and data order."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Pairs per batch, per GPU under "
+                                             "torchrun (default 20; on --resume: the run's)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default 5e-4); held for half "
+                                       "the steps, then linear to 5e-6."),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="Input side in pixels, a multiple of "
+                                             "64 (default 128)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Loader worker processes (default 2)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Fixes initialisation and data order (default 0)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start over in an OUT that holds a run."),
-    checkpoint_every: int = typer.Option(500, "--checkpoint-every", help="Steps between checkpoints "
-                                         "(also at each epoch end; 0: only at the end)."),
+    checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Steps between checkpoints "
+                                                   "(default 500; also at each epoch end; 0: only at the end)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:1 (default: CUDA if present)."),
 ) -> None:
     """Train the dense-correlation-volume rotation model (multi-GPU: torchrun --nproc-per-node N)."""
@@ -325,8 +328,8 @@ def demo(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace what is already in --out."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
 ) -> None:
-    """The indoor preset on the embedded sample panoramas (no download): render, then pair."""
-    from .presets import run_preset
+    """The pipeline on embedded data (no download): the sample panoramas and a procedural street world."""
+    from .demo import run_demo
     with _user_errors():
-        summary = run_preset("indoor", out, workers=workers, overwrite=overwrite, progress=sys.stderr.isatty())
+        summary = run_demo(out, workers=workers, overwrite=overwrite, progress=sys.stderr.isatty())
     typer.echo(str(summary))

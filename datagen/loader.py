@@ -3,13 +3,15 @@
 Each epoch is a pure function of (seed, epoch): the shard order is shuffled, the shards' samples are
 laid end to end, and every (rank, worker) gets one contiguous range of that sequence, sized in
 whole batches. So no sample is read twice, none is missed (except the documented ragged remainder)
-and every rank yields exactly `len(loader)` batches. Inside a worker the pipeline is
+and every rank yields exactly `len(loader)` batches. Each worker runs a webdataset pipeline
 
     ranges -> read_ranges (tar members, still encoded) -> shuffled (seeded buffer)
-           -> decoded (cv2, RGB, resize) -> batched + normalised
+           -> decoded (cv2: decode, INTER_AREA resize) -> batched (planar RGB uint8)
 
-The shuffle buffer's output order is computed up front from its seed, so a resumed job knows which
-samples it already consumed and drops them before decoding.
+and hands the image planes over in shared memory; the main process converts them to normalised
+float32 (on the GPU when `device` is CUDA). The shuffle buffer's output order is computed up
+front from its seed, so a resumed job knows which samples it already consumed and drops them
+before decoding.
 
 Ragged policy: "drop" gives each rank floor(N / (world_size * batch_size)) full batches and leaves
 out the tail of the epoch's (shuffled) order; "pad" gives ceil(...) batches and fills the last ones
@@ -766,9 +768,8 @@ class PairLoader:
             raise DatagenError("loader state does not match this loader (" + "; ".join(diff) + ")")
         if not 0 <= int(d["batches"]) <= self._nb:
             raise DatagenError(f"loader state: batches {d['batches']} not in 0..{self._nb}")
+        # a state saved after an epoch's last batch stays there: iterating yields nothing and moves on
         self.epoch, self._consumed = int(d["epoch"]), int(d["batches"])
-        if self._consumed == self._nb:
-            self.epoch, self._consumed = self.epoch + 1, 0
 
     def _spec(self) -> EpochSpec:
         return EpochSpec([sh.url for sh in self.shards], [sh.count for sh in self.shards], self.epoch,
@@ -786,6 +787,9 @@ class PairLoader:
                 _warn(message)
 
     def __iter__(self) -> Iterator[dict]:
+        if self._consumed >= self._nb:  # resumed at the very end of an epoch
+            self.epoch, self._consumed = self.epoch + 1, 0
+            return
         spec = self._spec()
         if spec.skip_batches == 0:
             self.stats["dropped_samples"] += self.dropped_per_epoch

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import json
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -116,10 +118,13 @@ def read_ranges(path: str, ranges: list[tuple[int, int]], gap: int = 1 << 16) ->
     """Byte ranges of one file, reading nearby ranges as one block (few syscalls, no seeks back)."""
     out: dict[tuple[int, int], memoryview] = {}
     todo = sorted(set(ranges))
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError as e:
-        raise DatagenError(f"{path}: cannot read view shard: {e.strerror or e}") from e
+    if storage.is_url(path):  # object storage (s3://...): one ranged GET per merged block
+        fd = None
+    else:
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError as e:
+            raise DatagenError(f"{path}: cannot read view shard: {e.strerror or e}") from e
     try:
         i = 0
         while i < len(todo):
@@ -127,7 +132,7 @@ def read_ranges(path: str, ranges: list[tuple[int, int]], gap: int = 1 << 16) ->
             while j + 1 < len(todo) and todo[j + 1][0] - hi <= gap and todo[j + 1][0] + todo[j + 1][1] - lo <= 1 << 24:
                 j += 1
                 hi = max(hi, todo[j][0] + todo[j][1])
-            block = os.pread(fd, hi - lo, lo)
+            block = os.pread(fd, hi - lo, lo) if fd is not None else storage.read_range(path, lo, hi - lo)
             if len(block) != hi - lo:
                 raise DatagenError(f"{path}: truncated view shard (wanted bytes {lo}..{hi}, got {len(block)})")
             mv = memoryview(block)
@@ -135,7 +140,8 @@ def read_ranges(path: str, ranges: list[tuple[int, int]], gap: int = 1 << 16) ->
                 out[(off, size)] = mv[off - lo: off - lo + size]
             i = j + 1
     finally:
-        os.close(fd)
+        if fd is not None:
+            os.close(fd)
     return out
 
 
@@ -193,8 +199,19 @@ def write_tar(path, samples: list[tuple[str, dict[str, bytes]]]) -> dict:
     pieces.append(bytes(end))
     total += end
     h = hashlib.sha256()
-    for p in pieces:
-        h.update(p)
+
+    def digest():  # hashlib drops the GIL on large buffers: hashing overlaps the writes and fsync
+        for p in pieces:
+            h.update(p)
+
+    hasher = threading.Thread(target=digest, daemon=True)
+    hasher.start()
+    if storage.is_url(path):  # object storage: atomic_write buffers and sends one PUT
+        with atomic_write(path) as f:
+            for p in pieces:
+                f.write(p)
+        hasher.join()
+        return {"count": len(samples), "size": total, "sha256": h.hexdigest()}
     with atomic_write(path) as f:
         f.flush()
         fd = f.fileno()
@@ -205,6 +222,7 @@ def write_tar(path, samples: list[tuple[str, dict[str, bytes]]]) -> dict:
             if done < want:  # short write: finish the rest plainly
                 f.write(b"".join(bytes(p) for p in batch)[done:])
                 f.flush()
+    hasher.join()
     return {"count": len(samples), "size": total, "sha256": h.hexdigest()}
 
 
@@ -212,17 +230,19 @@ _ZEROS = memoryview(bytes(_BLOCK))
 
 
 def write_pair_shard(unit: tuple) -> dict:
-    """One work unit: (data_dir, shard relpath, [(pair_id, json, (shard, off, size), (shard, off, size))])."""
-    data_dir, rel, samples = unit
+    """One work unit: (data_dir, shard relpath, shard_columns(...)); JSON built here, in the worker."""
+    data_dir, rel, cols = unit
     wanted: dict[str, list[tuple[int, int]]] = {}
-    for _, _, v1, v2 in samples:
-        for s, off, size in (v1, v2):
-            wanted.setdefault(s, []).append((off, size))
-    got = {s: read_ranges(os.path.join(data_dir, s), r) for s, r in sorted(wanted.items())}
+    for j in ("1", "2"):
+        for src, off, size in zip(cols[f"_src{j}"].tolist(), cols[f"_off{j}"].tolist(), cols[f"_size{j}"].tolist()):
+            wanted.setdefault(src, []).append((off, size))
+    got = {src: read_ranges(storage.join(data_dir, src), r) for src, r in sorted(wanted.items())}
+    src = {j: (cols[f"_src{j}"].tolist(), cols[f"_off{j}"].tolist(), cols[f"_size{j}"].tolist()) for j in "12"}
     out = []
-    for pair_id, js, (s1, o1, n1), (s2, o2, n2) in samples:
-        out.append((pair_id, {"img1.jpg": got[s1][(o1, n1)], "img2.jpg": got[s2][(o2, n2)], "json": js}))
-    info = write_tar(os.path.join(data_dir, rel), out)
+    for k, (pair_id, js) in enumerate(zip(cols["pair_id"].tolist(), sample_jsons(cols))):
+        img = [got[src[j][0][k]][(src[j][1][k], src[j][2][k])] for j in "12"]
+        out.append((pair_id, {"img1.jpg": img[0], "img2.jpg": img[1], "json": js}))
+    info = write_tar(storage.join(data_dir, rel), out)
     return {"path": rel, **info}
 
 
@@ -245,9 +265,11 @@ def pairs_table(rows: dict[str, np.ndarray]) -> pa.Table:
     for name in (*LABEL_COLUMNS, "shard", "index"):
         v = rows[name]
         if name in ("rotation", "translation"):
-            cols[name] = pa.array([list(map(float, r)) for r in v], type=pa.list_(pa.float64()))
+            flat = np.ascontiguousarray(v, dtype=np.float64)
+            offsets = np.arange(0, flat.size + 1, flat.shape[1], dtype=np.int32)
+            cols[name] = pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat.reshape(-1)))
         elif v.dtype.kind in "US" or v.dtype == object:
-            cols[name] = pa.array(v.astype(str).tolist(), type=pa.string())
+            cols[name] = pa.array(v.astype(str), type=pa.string())
         elif v.dtype.kind in "iu":
             cols[name] = pa.array(v.astype(np.int64))
         else:
@@ -255,15 +277,24 @@ def pairs_table(rows: dict[str, np.ndarray]) -> pa.Table:
     return pa.table(cols)
 
 
-def _sample_json(rows: dict[str, np.ndarray], k: int) -> bytes:
-    rec = {}
-    for name in (*LABEL_COLUMNS, "shard", "index"):
-        v = rows[name][k]
-        rec[name] = [float(x) for x in v] if name in ("rotation", "translation") else (
-            v.item() if hasattr(v, "item") else v)
-        if isinstance(rec[name], str):
-            rec[name] = str(rec[name])
-    return manifest.json_bytes(rec)
+def sample_jsons(cols: dict[str, np.ndarray]) -> list[bytes]:
+    """Each pair's JSON (the pairs.parquet columns, same order); numpy -> Python once per column."""
+    names = (*LABEL_COLUMNS, "shard", "index")
+    lists = [cols[name].tolist() for name in names]  # floats, ints, str; rotation/translation as lists
+    dumps = json.JSONEncoder(ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode
+    return [dumps(dict(zip(names, values))).encode("utf-8") for values in zip(*lists)]
+
+
+def shard_columns(rows: dict[str, np.ndarray], views: dict[str, np.ndarray], ks) -> dict[str, np.ndarray]:
+    """One shard's work: its label columns plus where each view's JPEG lies (numpy, cheap to pickle)."""
+    ks = np.arange(ks.start, ks.stop) if isinstance(ks, range) else np.asarray(ks)
+    cols = {name: rows[name][ks] for name in (*LABEL_COLUMNS, "shard", "index")}
+    for j in ("1", "2"):
+        r = rows[f"_row{j}"][ks]
+        cols[f"_src{j}"] = views["shard"][r]
+        cols[f"_off{j}"] = np.asarray(views["offset"], np.int64)[r]
+        cols[f"_size{j}"] = np.asarray(views["size"], np.int64)[r]
+    return cols
 
 
 def build_pairs(views, sel, *, shard_size: int, seed: int) -> dict[str, np.ndarray]:
@@ -278,9 +309,10 @@ def build_pairs(views, sel, *, shard_size: int, seed: int) -> dict[str, np.ndarr
     split_col, pid, shard, index = [], [], [], []
     for split, idx in parts:
         k = np.arange(len(idx))
-        split_col.append(np.full(len(idx), split, dtype=object))
-        pid.append(np.array([f"{split}-{i:08d}" for i in k], dtype=object))
-        shard.append(np.array([f"{PAIRS_DIR}/{shard_name(split, s)}" for s in k // shard_size], dtype=object))
+        split_col.append(np.full(len(idx), split))
+        pid.append(np.char.add(f"{split}-", np.char.zfill(k.astype(str), 8)) if len(k) else np.zeros(0, str))
+        names = np.array([f"{PAIRS_DIR}/{shard_name(split, i)}" for i in range(-(-len(idx) // shard_size))])
+        shard.append(names[k // shard_size])
         index.append(k % shard_size)
     rows["split"] = np.concatenate(split_col).astype(str)
     rows["pair_id"] = np.concatenate(pid).astype(str)
@@ -348,9 +380,9 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     manifest.update_dataset(data_dir, "pair", section)
 
     units, done = [], {}
-    by_shard: dict[str, list[int]] = {}
-    for k, s in enumerate(rows["shard"].tolist()):
-        by_shard.setdefault(s, []).append(k)
+    sh = rows["shard"]
+    cut = np.flatnonzero(np.r_[True, sh[1:] != sh[:-1], True]) if len(sh) else np.zeros(1, np.int64)
+    by_shard = {str(sh[a]): range(a, b) for a, b in zip(cut[:-1], cut[1:])}  # rows are in shard order
     for rel in shard_rel:
         path = data_dir / rel
         if same_plan and path.exists():
@@ -362,14 +394,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                 done[rel] = {"path": rel, "count": len(by_shard[rel]), "size": path.stat().st_size,
                              "sha256": sha256_file(path)}
                 continue
-        ks = by_shard[rel]
-        samples = [(rows["pair_id"][k], _sample_json(rows, k),
-                    (views["shard"][rows["_row1"][k]], int(views["offset"][rows["_row1"][k]]),
-                     int(views["size"][rows["_row1"][k]])),
-                    (views["shard"][rows["_row2"][k]], int(views["offset"][rows["_row2"][k]]),
-                     int(views["size"][rows["_row2"][k]])))
-                   for k in ks]
-        units.append((str(data_dir), rel, samples))
+        units.append((str(data_dir), rel, shard_columns(rows, views, by_shard[rel])))
 
     n_workers = ex.default_workers() if workers is None else max(1, int(workers))
     bar = None

@@ -99,10 +99,12 @@ def read_panorama(source, *, name: str | None = None, min_width: int | None = No
     # libjpeg scales in the DCT (a proper reduction); OpenCV would shrink other formats with
     # plain bilinear resizing, which aliases, so those are area-averaged here instead
     dct = kind == "jpeg"
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[factor if dct else 1])
+    # an EXIF orientation would turn the panorama on its side: equirectangular images are never rotated
+    flags = _REDUCED[factor if dct else 1] | cv2.IMREAD_IGNORE_ORIENTATION
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None or img.size == 0:
         raise DatagenError(f"{label}: not a readable image")
-    if size is None:
+    if size is None or factor == 1:
         _check_size(label, img.shape[1], img.shape[0])
     if factor > 1 and (not dct or img.shape[1] != 2 * img.shape[0]):
         # (DCT scaling rounds each side up: keep the 2:1 grid exact)

@@ -214,6 +214,10 @@ def train(data, out, *, loader: Iterable | None = None, resume: bool = False, ov
         torch.set_rng_state(state["rng"])
         if state.get("loader") is not None and hasattr(loader, "load_state_dict"):
             loader_state = state["loader"]
+            saved_world = len(loader_state) if isinstance(loader_state, list) else 1
+            if saved_world != world:  # each rank's place in the epoch depends on the world size
+                raise DatagenError(f"{ckpt_path}: saved by {saved_world} process(es), resumed with {world}; "
+                                   f"resume with the same number of processes")
             if distributed:
                 loader_state = loader_state[rank]
             if hasattr(loader, "set_epoch"):

@@ -84,3 +84,19 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
     assert json.loads((tmp_path / "sift.json").read_text())["counts"]["all"]["failure"] == 1
     with pytest.raises(DatagenError, match="no train pairs"):
         sift_baseline(tmp_path, split="train")
+
+
+def test_essential_matrix_branch_recovers_rotation_with_translation():
+    # Two cameras 1 m apart in the procedural street (datagen.synth): a rotation plus a translation.
+    from datagen import synth
+    scene = synth.make_scene("street", 0)
+    c1 = np.array([0.5, 0.0, 1.6])
+    c2 = c1 + np.array([0.6, 0.8, 0.0])
+    K = geo.intrinsics(256, 256, 90.0)
+    for y1, p1, y2, p2 in [(0.0, 0.0, 15.0, 5.0), (90.0, 5.0, 100.0, -5.0)]:
+        a = synth.render_pinhole(scene, c1, geo.camera_to_world(y1, p1), 256, 256, 90.0)
+        b = synth.render_pinhole(scene, c2, geo.camera_to_world(y2, p2), 256, 256, 90.0)
+        R = geo.relative_rotation(geo.world_to_camera(y1, p1), geo.world_to_camera(y2, p2))
+        r = estimate_rotation(a, b, K, translation=True)
+        assert r["R"] is not None and r["inliers"] >= 10
+        assert geo.rotation_error_deg(r["R"], R) < 2.0

@@ -177,6 +177,12 @@ def test_resume_mid_epoch_reproduces_sequence(data, workers, monkeypatch):
     for a, b in zip(got, ref0):
         assert torch.equal(a["img1"], b["img1"]) and torch.equal(a["rotation"], b["rotation"])
     assert ids(resumed) == ref1  # and the next epoch continues as uninterrupted
+    at_end = PairLoader(data, **kw)  # a state saved right after an epoch's last batch
+    at_end.load_state_dict({**state, "batches": len(ref0)})
+    at_end.set_epoch(0)
+    assert ids(at_end) == [] and at_end.epoch == 1
+    at_end.set_epoch(1)  # what a trainer does next: a no-op, epoch 1 is not replayed twice
+    assert ids(at_end) == ref1 and at_end.epoch == 2
     with pytest.raises(DatagenError, match="num_workers"):
         PairLoader(data, **{**kw, "num_workers": workers + 3}).load_state_dict(state)
 

@@ -363,6 +363,10 @@ def test_bad_inputs(tmp_path):
     kw = dict(workers=1, progress=False)
     with pytest.raises(DatagenError, match=r"views\.parquet: does not exist"):
         pair_dataset(tmp_path / "nothing", **kw)
+    from typer.testing import CliRunner
+    from datagen.cli import app
+    res = CliRunner().invoke(app, ["pair", str(tmp_path / "nothing")])
+    assert res.exit_code == 2 and "error:" in res.output and "views.parquet: does not exist" in res.output
     d = fresh("nan")
     _rewrite_views(d, lambda r: r.update(east_m=math.nan) if r["pano_id"] == "p01" else None)
     with pytest.raises(DatagenError, match=r"views\.parquet: panorama 'p01' has no position"):

@@ -155,3 +155,19 @@ def test_needed_width():
     assert needed_width(100, 90.0) == 400
     assert needed_width(255, 90.0) == 1020
     assert needed_width(1, 179.0) == 4  # rounded up to an even width
+
+
+def _with_exif_orientation(data: bytes, orientation: int) -> bytes:
+    tiff = (b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01"
+            + b"\x01\x12\x00\x03\x00\x00\x00\x01" + struct.pack(">H", orientation) + b"\x00\x00"
+            + b"\x00\x00\x00\x00")
+    payload = b"Exif\x00\x00" + tiff
+    return data[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + data[2:]
+
+
+def test_exif_orientation_is_ignored():
+    data = _with_exif_orientation(jpeg(gradient(128, 64)), 6)  # "rotate 90 degrees"
+    assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape[:2] == (128, 64)  # OpenCV turns it
+    img = read_panorama(data)
+    assert img.shape == (64, 128, 3)
+    assert np.array_equal(img, read_panorama(jpeg(gradient(128, 64))))

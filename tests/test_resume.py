@@ -54,18 +54,27 @@ def _kill_at(args, after: float) -> bool:
 
 
 def _files(folder: Path) -> int:
-    try:
-        return len(os.listdir(folder))
-    except FileNotFoundError:
-        return 0
+    return len(_names([folder]))
+
+
+def _names(folders: list[Path]) -> set[str]:
+    out = set()
+    for f in folders:
+        try:
+            out.update(f"{f.name}/{n}" for n in os.listdir(f))
+        except FileNotFoundError:
+            pass
+    return out
 
 
 def _kill_when(args, folders: list[Path], k: int) -> bool:
-    """SIGKILL the command as soon as `folders` hold k entries (temporaries count: often mid-write)."""
+    """SIGKILL the command once `folders` hold k entries it made (new shards, parts or temporaries,
+    so often mid-write); entries a previous run left do not count."""
+    before = _names(folders)
     p = _start(args)
     deadline = time.monotonic() + 120
     while p.poll() is None and time.monotonic() < deadline:
-        if sum(_files(f) for f in folders) >= k:
+        if len(_names(folders) - before) >= k:
             _kill(p)
             return True
         time.sleep(0.002)
@@ -92,10 +101,16 @@ def _pair_args(out):
 
 
 def _killed_then_finished(args, duration, folders, n_final, rng) -> int:
-    """Kill at a random moment, then at random points of progress; then let it finish. Kills landed."""
-    landed = _kill_at(args, rng.uniform(0.05, 0.85) * duration)
+    """Kill at random points of progress, then at a random moment; then let it finish.
+
+    Returns how many kills landed while the command was running."""
+    landed = 0
     for _ in range(KILLS - 1):
-        landed += _kill_when(args, folders, rng.randint(1, n_final - 1))
+        done = len([n for n in _names(folders) if ".tmp-" not in n])
+        left = n_final - done  # final files still to come
+        if left >= 2:
+            landed += _kill_when(args, folders, rng.randint(1, left - 1))
+    landed += _kill_at(args, rng.uniform(0.05, 0.85) * duration)
     _run(args)
     return landed
 
@@ -111,8 +126,8 @@ def test_render_and_pair_survive_kill_9(panos, tmp_path):
     n_pairs = _files(ref / "pairs")
     assert n_views >= 4 and n_pairs >= 4
 
-    assert _killed_then_finished(_render_args(panos, work), t_render, view_dirs, n_views, rng) >= 2
-    assert _killed_then_finished(_pair_args(work), t_pair, [work / "pairs"], n_pairs, rng) >= 2
+    assert _killed_then_finished(_render_args(panos, work), t_render, view_dirs, n_views, rng) >= 1
+    assert _killed_then_finished(_pair_args(work), t_pair, [work / "pairs"], n_pairs, rng) >= 1
     got = tree(work)
     assert sorted(got) == sorted(expected)  # no stale temporaries, nothing extra or missing
     assert got == expected

@@ -78,8 +78,8 @@ def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
 
 
 def test_resume_continues_exactly(tmp_path):
-    # 5 steps over 3-batch epochs straight, vs 2 steps (stopped mid-epoch 1), then resumed to 5.
-    opts = dict(steps=5, image_size=64, log_every=1, checkpoint_every=0, seed=3)
+    # 4 steps over 3-batch epochs straight, vs 2 steps (stopped mid-epoch 0), then resumed to 4.
+    opts = dict(steps=4, image_size=64, log_every=1, checkpoint_every=0, seed=3)
     train(None, tmp_path / "a", loader=TinyLoader(), **opts)
     first = train(None, tmp_path / "b", loader=TinyLoader(), stop_after=2, **opts)
     assert first["stopped_early"] and first["steps"] == 2
@@ -88,7 +88,7 @@ def test_resume_continues_exactly(tmp_path):
     with pytest.raises(DatagenError, match="holds a run"):
         train(None, tmp_path / "b", loader=TinyLoader(), **opts)
     second = train(None, tmp_path / "b", loader=TinyLoader(), resume=True, **opts)
-    assert second["steps"] == 5 and not second["stopped_early"]
+    assert second["steps"] == 4 and not second["stopped_early"]
 
     a, b = load_checkpoint(tmp_path / "a" / "checkpoint.pt"), load_checkpoint(tmp_path / "b" / "checkpoint.pt")
     for k, v in a["model"].items():
@@ -127,7 +127,8 @@ def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
     r = cli.invoke(app, args[:5] + ["2"] + args[6:])
     assert r.exit_code == 0, r.output
     assert "trained 2/2 steps" in r.output
-    r = cli.invoke(app, args + ["--resume"])
+    # resume with only the new step count: batch size, image size and workers come from the run
+    r = cli.invoke(app, ["train", str(data), "--out", str(run), "--steps", "3", "--resume"])
     assert r.exit_code == 0, r.output
     from datagen.loader import PairLoader
     nb = len(PairLoader(data, batch_size=4, image_size=64, num_workers=0))
