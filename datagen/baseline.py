@@ -15,7 +15,6 @@ import io
 import json
 import os
 import tarfile
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -121,10 +120,6 @@ def estimate_rotation(img1: np.ndarray, img2: np.ndarray, K: np.ndarray, *, tran
 
 # --- over a data folder ---
 
-def _read_json(path):
-    return json.loads(storage.read_bytes(path))
-
-
 def read_pairs(data, split: str = "test"):
     """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order."""
     import pyarrow.parquet as pq
@@ -164,10 +159,10 @@ def _view_fov(data) -> dict[str, float]:
     return dict(zip(t["view_id"], t["fov_deg"]))
 
 
-def _decode(b: bytes) -> np.ndarray:
+def _decode(b: bytes, where: str) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
-        raise DatagenError("undecodable JPEG in a pair shard")
+        raise DatagenError(f"{where}: undecodable JPEG")
     return img
 
 
@@ -184,7 +179,8 @@ def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio:
         if limit is not None and n >= limit:
             break
         n += 1
-        img1, img2 = _decode(b1), _decode(b2)
+        where = f"{data}: pair {meta.get('pair_id')}"
+        img1, img2 = _decode(b1, where), _decode(b2, where)
         h, w = img1.shape[:2]
         K = geo.intrinsics(w, h, float(fovs.get(meta.get("view1"), DEFAULT_FOV)))
         r = estimate_rotation(img1, img2, K, translation=float(meta["translation_m"]) > 0, ratio=ratio,

@@ -665,7 +665,9 @@ def _identity(x):
 
 
 def _worker_init(_):
-    cv2.setNumThreads(1)  # one process per core already
+    # Deliberately no cv2.setNumThreads here: after a fork from a process whose OpenCV thread pool
+    # is running, reconfiguring the pool in the child hangs (tested). Decoding is single-threaded.
+    pass
 
 
 def _warn(message: str) -> None:

@@ -9,23 +9,21 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
-import math
 import os
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from . import DatagenError, FORMAT_VERSION
+from . import DatagenError
 from . import executor as ex
 from . import geometry as geo
 from . import manifest
 from .pair import LABEL_COLUMNS, SPLITS, _rng, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs
-from .shards import sha256_file, shard_name, write_shard
+from .shards import sha256_file, shard_name
 from . import storage
 from .storage import atomic_write, listdir, remove, remove_temporaries
 

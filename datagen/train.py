@@ -325,7 +325,7 @@ def demo_train(out, *, overwrite: bool = False, seed: int = 0, progress: bool = 
     Options (defaults in DEMO): steps, image_size, batch_size, views_per_pano, view_size,
     overlap_mix, test_scenes, test_pairs, lr, workers.
     """
-    from .evaluate import constant_table, evaluate, evaluate_model
+    from .evaluate import evaluate, evaluate_model
     from .pair import pair_dataset
     from .render import render_dataset
 

@@ -7,7 +7,6 @@ import http.server
 import json
 import shutil
 import threading
-import warnings
 
 import cv2
 import numpy as np
@@ -295,3 +294,22 @@ def test_tar_reader_reads_other_writers(tmp_path, fmt):
     path.write_bytes(data[: len(data) * 3 // 5])  # cut inside a sample
     n, problem = L.scan_shard(str(path))
     assert n < 3 and problem
+
+
+def test_workers_survive_opencv_threads_in_parent(data):
+    """A parent whose OpenCV thread pool is running (as after any cv2 work) must not hang its workers."""
+    import subprocess
+    import sys
+
+    code = (
+        "import cv2, numpy as np\n"
+        "x = np.zeros((1024, 2048, 3), np.uint8)\n"
+        "m = (np.random.rand(2, 512, 512) * 1000).astype(np.float32)\n"
+        "for _ in range(3): cv2.remap(x, m[0], m[1], cv2.INTER_LINEAR)  # starts the pool\n"
+        "from datagen.loader import PairLoader\n"
+        f"ld = PairLoader({str(data)!r}, batch_size=4, image_size=32, num_workers=2, world_size=1)\n"
+        "print(sum(len(b['pair_id']) for b in ld))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.split()[-1]) == N // 4 * 4
