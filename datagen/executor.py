@@ -55,8 +55,13 @@ def _map_local(fn, units, workers, on_done):
         if on_done:
             for f in futures:
                 f.add_done_callback(lambda f: on_done(f.result()) if not f.exception() else None)
-        for f in futures:
-            yield f.result()
+        try:
+            for f in futures:
+                yield f.result()
+        except BaseException:
+            # fail fast: a broken unit (or Ctrl-C) should not wait for every queued one
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
 
 
 # ---- Ray ----------------------------------------------------------------------------------------

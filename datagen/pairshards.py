@@ -385,8 +385,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         path = data_dir / rel
         if same_plan and path.exists():
             rec = recorded.get(rel)
-            if rec and rec.get("size") == path.stat().st_size:
-                done[rel] = rec
+            if rec and rec.get("size") == path.stat().st_size and rec.get("sha256") == sha256_file(path):
+                done[rel] = rec  # unchanged since written: keep it (a damaged one is rewritten)
                 continue
             if not rec:
                 done[rel] = {"path": rel, "count": len(by_shard[rel]), "size": path.stat().st_size,

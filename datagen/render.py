@@ -329,6 +329,11 @@ def _clear(out: Path) -> None:
                 remove(out / sub / name)
     for name in (VIEWS_TABLE, PANORAMAS_TABLE, manifest.DATASET_JSON):
         remove(out / name)
+    from .pairshards import PAIRS_DIR, PAIRS_PARQUET
+    for name in listdir(out / PAIRS_DIR):
+        if name.endswith(".tar") or ".tmp-" in name:
+            remove(out / PAIRS_DIR / name)
+    remove(out / PAIRS_PARQUET)
 
 
 def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_pano=100, size=256, fov=90.0,

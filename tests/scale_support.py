@@ -76,4 +76,6 @@ def bucket(s3_endpoint):
 @pytest.fixture(scope="session")
 def ray_session():
     pytest.importorskip("ray")
-    return start_ray()
+    ray = start_ray()
+    yield ray
+    ray.shutdown()  # before pytest's summary: the raylet writes to our stderr while it lives

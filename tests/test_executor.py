@@ -100,3 +100,21 @@ def test_ray_missing_is_a_clear_error(monkeypatch):
 def test_unknown_executor():
     with pytest.raises(DatagenError, match="unknown executor 'spark'"):
         map_units(abs, [1], executor="spark")
+
+
+def fail_first_else_sleep(args) -> int:
+    folder, i = args
+    if i == 0:
+        raise ValueError("unit 0 is broken")
+    time.sleep(0.5)
+    Path(folder, f"ran-{i}").touch()
+    return i
+
+
+def test_local_pool_fails_fast_without_running_the_queue(tmp_path):
+    units = [(str(tmp_path), i) for i in range(12)]
+    with pytest.raises(ValueError, match="unit 0 is broken"):
+        list(map_units(fail_first_else_sleep, units, workers=2))
+    # queued units are cancelled: only those already handed to a worker may still run
+    time.sleep(1.5)
+    assert len(list(tmp_path.glob("ran-*"))) < 8

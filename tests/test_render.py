@@ -303,3 +303,13 @@ def test_overwrite_replaces_a_dataset_from_another_version(tmp_path, panos):
         render_dataset(panos, out, workers=1, **SMALL)
     render_dataset(panos, out, workers=1, overwrite=True, **SMALL)
     assert manifest.read_dataset(out, required="render")["render"]["views"] == 12
+
+
+def test_overwrite_removes_pairs_built_on_the_old_views(tmp_path, panos):
+    from datagen.pair import pair_dataset
+    out = tmp_path / "out"
+    render_dataset(panos, out, workers=1, **SMALL)
+    pair_dataset(out, test_pairs=4, shard_size=8, workers=1, progress=False)
+    assert (out / "pairs.parquet").exists() and list((out / "pairs").glob("*.tar"))
+    render_dataset(panos, out, workers=1, overwrite=True, **{**SMALL, "size": 32})
+    assert not (out / "pairs.parquet").exists() and not list((out / "pairs").glob("*.tar"))
