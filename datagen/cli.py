@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 from contextlib import contextmanager
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -31,8 +32,7 @@ def main() -> None:  # pragma: no cover - entry point
     app()
 
 
-# ---- render (issue: foundation) --------------------------------------------------------------
-from enum import Enum  # noqa: E402
+# ---- render, run --------------------------------------------------------------
 
 
 class OnError(str, Enum):
@@ -94,7 +94,7 @@ def run(
     typer.echo(str(summary))
 
 
-# ---- pair, synth, export, stats, preview (issue: pair) ------------------------------------------
+# ---- pair, synth, export, stats, preview ------------------------------------------
 @app.command()
 def pair(
     data_dir: str = typer.Argument(..., metavar="DIR", help="Folder (or URL) written by `datagen render`."),
@@ -206,7 +206,7 @@ def preview(
         path = preview_pairs(data_dir, out, n=n, seed=seed, pair_ids=pair_id)
     typer.echo(f"wrote {path}")
 
-# ---- train, eval, baseline (issue: loader and trainer) -------------------------------------------
+# ---- train, eval, baseline, demo-train -------------------------------------------
 @app.command("train")
 def train_cmd(
     data: str = typer.Argument(..., metavar="DATA", help="Folder with pairs.parquet + pair shards (or shard pattern)."),
@@ -306,7 +306,7 @@ def demo_train_cmd(
     typer.echo(f"-> {out / 'demo.json'}")
 
 
-# ---- verify (issue: scale out) ----------------------------------------------------------------
+# ---- verify ----------------------------------------------------------------
 @app.command("verify")
 def verify_cmd(
     data_dir: str = typer.Argument(..., metavar="DIR", help="dataset folder or URL (s3://bucket/prefix, ...)"),

@@ -6,10 +6,11 @@ whole batches. So no sample is read twice, none is missed (except the documented
 and every rank yields exactly `len(loader)` batches. Each worker runs a webdataset pipeline
 
     ranges -> read_ranges (tar members, still encoded) -> shuffled (seeded buffer)
-           -> decoded (cv2: decode, INTER_AREA resize) -> batched (planar RGB uint8)
+           -> decoded (cv2: DCT-scaled decode, INTER_AREA resize)
+           -> batched (planar RGB, normalised float32, written into a shared-memory slot)
 
-and hands the image planes over in shared memory; the main process converts them to normalised
-float32 (on the GPU when `device` is CUDA). The shuffle buffer's output order is computed up
+and the main process hands the slot out as the batch's tensor without a copy (for a CUDA device
+the slot holds uint8, normalised on the GPU). The shuffle buffer's output order is computed up
 front from its seed, so a resumed job knows which samples it already consumed and drops them
 before decoding.
 
@@ -29,6 +30,7 @@ import os
 import random
 import sys
 import warnings
+import weakref
 from dataclasses import dataclass
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 from urllib.parse import urlparse
@@ -405,9 +407,50 @@ def shuffled(items: Iterable[Any], order: Sequence[int], skip: int = 0) -> Itera
         raise RuntimeError(f"shuffle got {i} items, expected {len(order)}")
 
 
-def decode_image(data: bytes, size: int) -> np.ndarray:
-    """JPEG bytes -> BGR uint8 (size, size, 3), resized with INTER_AREA (RGB comes in collate)."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (DHT, JPG, DAC are not)
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a JPEG's frame header (a walk over the segments before it); None when
+    `data` is not a JPEG or the header is not found."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 9 <= n:
+        if data[i] != 0xFF:
+            return None
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte
+            i += 1
+        elif m in _SOF:
+            return int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+        elif 0xD0 <= m <= 0xD8 or m == 0x01:  # markers without a length
+            i += 2
+        else:
+            i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return None
+
+
+def dct_factor(height: int, width: int, size: int) -> int:
+    """The largest libjpeg scale-down (1, 2, 4, 8) that still gives at least size x size pixels."""
+    for k in (8, 4, 2):
+        if -(-height // k) >= size and -(-width // k) >= size:
+            return k
+    return 1
+
+
+def decode_image(data: bytes, size: int, dct: bool = True) -> np.ndarray:
+    """JPEG bytes -> BGR uint8 (size, size, 3) (RGB comes with the planes).
+
+    With `dct`, libjpeg decodes at 1/2, 1/4 or 1/8 scale (DCT scaling, as PIL's draft mode) when the
+    image is at least that many times `size`: a 256 crop for 128 decodes ~25 % faster and needs no
+    resize. What is left over is resized with INTER_AREA, which is all that happens without `dct`."""
+    k = 1
+    if dct:
+        hw = jpeg_size(data)
+        k = dct_factor(*hw, size) if hw else 1
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[k] if k > 1 else cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("not a decodable image")
     if img.shape[0] != size or img.shape[1] != size:
@@ -415,26 +458,26 @@ def decode_image(data: bytes, size: int) -> np.ndarray:
     return img
 
 
-def decode_pair(key: str, parts: Mapping[str, bytes], size: int) -> dict:
+def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = True) -> dict:
     meta = json.loads(parts["json"])
     return {
-        "img1": decode_image(parts["img1.jpg"], size),
-        "img2": decode_image(parts["img2.jpg"], size),
+        "img1": decode_image(parts["img1.jpg"], size, dct),
+        "img2": decode_image(parts["img2.jpg"], size, dct),
         "rel_yaw_bin": int(meta["rel_yaw_bin"]),
         "pitch1_bin": int(meta["pitch1_bin"]),
         "pitch2_bin": int(meta["pitch2_bin"]),
-        "rotation": np.asarray(meta["rotation"], np.float32).reshape(3, 3),
+        "rotation": meta["rotation"],
         "overlap": OVERLAP[meta["overlap"]],
         "pair_id": key,
     }
 
 
-def decoded(samples: Iterable[tuple[str, dict]], size: int, counters: Counters) -> Iterator[dict]:
+def decoded(samples: Iterable[tuple[str, dict]], size: int, counters: Counters, dct: bool = True) -> Iterator[dict]:
     """Decoded samples; one that fails to decode is replaced by the previous good one (counted)."""
     last, pending = None, 0
     for key, parts in samples:
         try:
-            out = decode_pair(key, parts, size)
+            out = decode_pair(key, parts, size, dct)
         except Exception as e:
             counters.add("skipped_samples")
             counters.add("padded_samples")
@@ -453,46 +496,75 @@ def decoded(samples: Iterable[tuple[str, dict]], size: int, counters: Counters) 
         raise DatagenError("no decodable sample in this worker's range")
 
 
-def planar_rgb(images: Sequence[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
-    """BGR (S,S,3) images -> one uint8 (B,3,S,S) RGB array (cv2.split straight into the planes)."""
-    h, w = images[0].shape[:2]
-    out = np.empty((len(images), 3, h, w), np.uint8) if out is None else out
-    for i, img in enumerate(images):
-        cv2.split(img, [out[i, 2], out[i, 1], out[i, 0]])
+def blob_params(dtype, normalize: bool = True):
+    """cv2 settings that turn BGR uint8 images into planar RGB `dtype`: uint8 as they are, float32
+    ImageNet-normalised ((x/255 - mean) / std), or in [0, 1] when not `normalize`."""
+    p = cv2.dnn.Image2BlobParams()
+    p.swapRB = True
+    if np.dtype(dtype) == np.uint8:
+        p.ddepth = cv2.CV_8U
+    else:
+        p.ddepth = cv2.CV_32F
+        std, mean = (IMAGENET_STD, IMAGENET_MEAN) if normalize else (np.ones(3), np.zeros(3))
+        p.scalefactor = (*(1 / (255 * std)).tolist(), 0.0)
+        p.mean = (*(255 * mean).tolist(), 0.0)  # subtracted before scaling
+    return p
+
+
+def planes(images: Sequence[np.ndarray], out: np.ndarray, params) -> np.ndarray:
+    """BGR (S,S,3) images -> `out` (B,3,S,S), RGB, in one cv2 pass straight into `out` (a worker's
+    shared-memory slot): normalising here costs the worker what a separate pass costs the main
+    process twice over (a second trip through 8 MB of memory per batch)."""
+    res = cv2.dnn.blobFromImagesWithParams(list(images), out, params)
+    if res is not out:  # written elsewhere (a binding that could not use `out`): still correct
+        out[...] = res
     return out
 
 
-def collate(samples: list[dict], planes: np.ndarray | None = None) -> dict:
-    """A batch as numpy, images uint8 (B,3,S,S) RGB, written into `planes` (2,B,3,S,S) when given
-    (a worker's shared-memory slot; the batch then carries no image bytes)."""
-    imgs = [planar_rgb([s[k] for s in samples], None if planes is None else planes[i])
-            for i, k in enumerate(("img1", "img2"))]
+def planar_rgb(images: Sequence[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
+    """BGR (S,S,3) images -> one uint8 (B,3,S,S) RGB array."""
+    h, w = images[0].shape[:2]
+    out = np.empty((len(images), 3, h, w), np.uint8) if out is None else out
+    return planes(images, out, blob_params(np.uint8))
+
+
+def collate(samples: list[dict], images: np.ndarray, params) -> dict:
+    """A batch as numpy; the images go into `images` (2,B,3,S,S) (a worker's shared-memory slot or a
+    pooled array), so the batch itself carries no image bytes."""
+    for i, k in enumerate(("img1", "img2")):
+        planes([s[k] for s in samples], images[i], params)
     return {
-        **({"img1": imgs[0], "img2": imgs[1]} if planes is None else {}),
         **{k: np.array([s[k] for s in samples], np.int64) for k in ("rel_yaw_bin", "pitch1_bin", "pitch2_bin")},
-        "rotation": np.stack([s["rotation"] for s in samples]),
+        "rotation": np.array([s["rotation"] for s in samples], np.float32).reshape(-1, 3, 3),
         "overlap": np.array([s["overlap"] for s in samples], np.int64),
         "pair_id": [s["pair_id"] for s in samples],
     }
 
 
 class SlotRing:
-    """Shared-memory slots through which workers hand over a batch's image planes (uint8).
+    """Shared-memory slots through which workers hand over a batch's images, already in their final
+    form (normalised float32, or uint8 for a CUDA device).
 
-    Pickling 2 MB of planes through the DataLoader's pipe, or a fresh torch shared-memory segment
-    per batch, costs about as much as decoding the batch; a slot is written once by its worker and
-    read once by the main process, which converts it to float32 (a copy it makes anyway) and
-    frees it. A semaphore per worker counts its free slots; the main process takes a worker's
-    batches in order, so a worker waiting for a slot always gets one."""
+    Pickling 8 MB through the DataLoader's pipe, or a fresh shared-memory segment per batch, costs
+    about as much as decoding the batch. On the CPU a slot becomes the batch's tensor as it is (no
+    copy) and goes back to its worker when that tensor and all its views are gone. A caller that
+    keeps many batches would starve the worker, so past `keep` live slots per worker a batch is
+    copied out and its slot freed at once. A semaphore per worker counts its free slots and a
+    shared flag per slot says which are free."""
 
-    def __init__(self, workers: int, slots: int, shape: tuple[int, ...]):
+    def __init__(self, workers: int, slots: int, shape: tuple[int, ...], dtype=torch.float32, keep: int = 2):
         import multiprocessing
 
-        self.slots = slots
-        self.data = torch.empty((workers, slots, *shape), dtype=torch.uint8).share_memory_()
-        self.free = [multiprocessing.get_context().Semaphore(slots) for _ in range(workers)]
-        self._next = 0
+        # keep + the 2 batches a torch DataLoader has in flight per worker (prefetch_factor)
+        self.slots, self.keep = max(slots, keep + 2), keep
+        self.data = torch.empty((workers, self.slots, *shape), dtype=dtype).share_memory_()
+        self.busy = torch.zeros((workers, self.slots), dtype=torch.uint8).share_memory_()
+        self.free = [multiprocessing.get_context().Semaphore(self.slots) for _ in range(workers)]
+        self.held: list[set[int]] = [set() for _ in range(workers)]  # main process: slots the caller has
         self._np = None
+
+    def __getstate__(self):
+        return {**self.__dict__, "_np": None}
 
     def array(self) -> np.ndarray:
         if self._np is None:
@@ -500,13 +572,29 @@ class SlotRing:
         return self._np
 
     def claim(self, worker: int) -> tuple[int, np.ndarray]:
-        """(slot, planes) for this worker's next batch; waits while all its slots are in use."""
+        """(slot, array) for this worker's next batch; waits while all its slots are in use."""
         self.free[worker].acquire()
-        j, self._next = self._next, (self._next + 1) % self.slots
+        busy = self.busy.numpy()[worker]
+        j = int(np.flatnonzero(busy == 0)[0])
+        busy[j] = 1
         return j, self.array()[worker, j]
 
-    def release(self, worker: int) -> None:
+    def release(self, worker: int, j: int) -> None:
+        self.held[worker].discard(j)
+        self.busy.numpy()[worker, j] = 0
         self.free[worker].release()
+
+    def take(self, worker: int, j: int, copy: bool = False) -> torch.Tensor:
+        """The slot as a tensor: the shared memory itself, freed when the tensor is gone; a copy
+        (and the slot freed now) when `copy` or the caller already holds `keep` of this worker's."""
+        if copy or len(self.held[worker]) >= self.keep:
+            t = torch.from_numpy(self.array()[worker, j].copy())
+            self.release(worker, j)
+            return t
+        view = self.array()[worker, j]  # an array object of its own: it lives as long as the tensor's storage
+        self.held[worker].add(j)
+        weakref.finalize(view, self.release, worker, j)
+        return torch.from_numpy(view)
 
 
 _SCALE = (1 / (IMAGENET_STD * 255)).reshape(1, 3, 1, 1)
@@ -544,31 +632,23 @@ def normalise(images: np.ndarray, normalize: bool = True, out: np.ndarray | None
 
 
 def to_tensors(batch: dict, normalize: bool = True, device: torch.device | None = None,
-               pool: BufferPool | None = None, ring: SlotRing | None = None) -> dict:
-    """The numpy batch as torch tensors on `device` (images from the batch or from its ring slot,
-    which is freed here); on CUDA the uint8 images travel (pinned) and are converted there."""
+               ring: SlotRing | None = None) -> dict:
+    """The numpy batch as torch tensors on `device`. The images are already final on the CPU (the
+    worker's slot itself, see SlotRing.take, or the batch's pooled `_images`); for CUDA they are
+    uint8, pinned (a copy: the slot is free after it), then normalised on the GPU."""
     cuda = device is not None and device.type == "cuda"
-    slot = batch.pop("_slot", None)
-    if slot is not None:
-        planes = ring.array()[slot[0], slot[1]]
-        batch["img1"], batch["img2"] = planes[0], planes[1]
-    out = {}
-    try:
-        for k, v in batch.items():
-            if k in ("img1", "img2"):
-                if cuda:
-                    x = torch.from_numpy(v).pin_memory()  # a copy: the slot is free after this
-                    out[k] = x
-                else:
-                    buf = pool.get(v.shape, np.float32) if pool is not None else None
-                    out[k] = torch.from_numpy(normalise(v, normalize, buf))
-            elif isinstance(v, np.ndarray):
-                out[k] = torch.from_numpy(v)
-            else:
-                out[k] = v
-    finally:
-        if slot is not None:
-            ring.release(slot[0])
+    slot, images = batch.pop("_slot", None), batch.pop("_images", None)
+    if slot is not None and cuda:
+        images = torch.from_numpy(ring.array()[slot]).pin_memory()
+        ring.release(*slot)
+    elif slot is not None:
+        images = ring.take(*slot)
+    else:
+        images = torch.from_numpy(images)
+        images = images.pin_memory() if cuda else images
+    out = {"img1": images[0], "img2": images[1]}
+    for k, v in batch.items():
+        out[k] = torch.from_numpy(v) if isinstance(v, np.ndarray) else v
     if cuda:
         scale, shift = ((torch.as_tensor(a, device=device) for a in (_SCALE, _SHIFT)) if normalize else
                         (torch.tensor(1 / 255, device=device), torch.tensor(0.0, device=device)))
@@ -597,14 +677,17 @@ class EpochSpec:
     batch_size: int
     image_size: int
     ragged: str
+    normalize: bool = True
+    planes: str = "float32"  # what the worker writes: "float32" (final) or "uint8" (for a CUDA device)
+    dct: bool = True  # decode_image's DCT scaling
 
 
 class PairDataset(torch.utils.data.IterableDataset):
     """One rank's epoch as batches; a worker of a torch DataLoader (batch_size=None) makes its share."""
 
-    def __init__(self, spec: EpochSpec, ring: SlotRing | None = None):
+    def __init__(self, spec: EpochSpec, ring: SlotRing | None = None, pool: BufferPool | None = None):
         super().__init__()
-        self.spec, self.ring = spec, ring
+        self.spec, self.ring, self.pool = spec, ring, pool
 
     def __iter__(self) -> Iterator[dict]:
         s = self.spec
@@ -626,12 +709,18 @@ class PairDataset(torch.utils.data.IterableDataset):
         skip = len(range(worker, s.skip_batches, n_workers)) * s.batch_size
         counters = Counters()
 
+        params = blob_params(s.planes, s.normalize)
+        pool = self.pool or BufferPool()
+        shape = (2, s.batch_size, 3, s.image_size, s.image_size)
+
         def batch(samples):
             if ring is None:
-                b = collate(samples)
+                images = pool.get(shape, np.dtype(s.planes))
+                b = collate(samples, images, params)
+                b["_images"] = images
             else:
-                j, planes = ring.claim(tid)
-                b = collate(samples, planes)
+                j, images = ring.claim(tid)
+                b = collate(samples, images, params)
                 b["_slot"] = (tid, j)
             b["_stats"] = counters.take()
             return b
@@ -640,7 +729,7 @@ class PairDataset(torch.utils.data.IterableDataset):
             lambda: iter(pieces),
             lambda src: read_ranges(src, counters, fallback=[s.urls[i] for i in order]),
             lambda src: shuffled(src, out_order, skip),
-            lambda src: decoded(src, s.image_size, counters),
+            lambda src: decoded(src, s.image_size, counters, s.dct),
             wds.batched(s.batch_size, collation_fn=batch, partial=False),
         )
         return iter(pipeline)
@@ -685,7 +774,7 @@ class PairLoader:
     def __init__(self, source, *, split: str = "train", batch_size: int = 20, image_size: int = 128,
                  shuffle: bool = True, shuffle_buffer: int = 1000, seed: int = 0, num_workers: int = 2,
                  rank: int | None = None, world_size: int | None = None, ragged: str = "drop",
-                 normalize: bool = True, device=None):
+                 normalize: bool = True, device=None, dct_scaling: bool = True):
         if ragged not in RAGGED:
             raise DatagenError(f"ragged={ragged!r}: expected one of {', '.join(RAGGED)}")
         for name, v in (("batch_size", batch_size), ("image_size", image_size), ("shuffle_buffer", shuffle_buffer)):
@@ -695,7 +784,7 @@ class PairLoader:
             raise DatagenError(f"num_workers must be >= 0, got {num_workers}")
         self.batch_size, self.image_size, self.shuffle = int(batch_size), int(image_size), bool(shuffle)
         self.shuffle_buffer, self.seed, self.num_workers = int(shuffle_buffer), int(seed), int(num_workers)
-        self.ragged, self.normalize = ragged, bool(normalize)
+        self.ragged, self.normalize, self.dct_scaling = ragged, bool(normalize), bool(dct_scaling)
         self.device = torch.device(device) if device is not None else None
         if self.device is not None and self.device.type == "cuda" and not torch.cuda.is_available():
             raise DatagenError(f"device={device!r} but CUDA is not available (use device=None or 'cpu')")
@@ -777,7 +866,10 @@ class PairLoader:
         return EpochSpec([sh.url for sh in self.shards], [sh.count for sh in self.shards], self.epoch,
                          self._consumed, self.seed, self.shuffle, self.shuffle_buffer, self.rank,
                          self.world_size, max(1, self.num_workers), self.batch_size, self.image_size,
-                         self.ragged)
+                         self.ragged, self.normalize, "uint8" if self._cuda() else "float32", self.dct_scaling)
+
+    def _cuda(self) -> bool:
+        return self.device is not None and self.device.type == "cuda"
 
     def _absorb(self, stats: dict) -> None:
         for k, v in stats["counts"].items():
@@ -798,8 +890,9 @@ class PairLoader:
             self.stats["padded_samples"] += self.padded_per_epoch
         ring = None
         if self.num_workers > 0:
-            ring = SlotRing(self.num_workers, 3, (2, self.batch_size, 3, self.image_size, self.image_size))
-        dataset = PairDataset(spec, ring)
+            ring = SlotRing(self.num_workers, 4, (2, self.batch_size, 3, self.image_size, self.image_size),
+                            torch.uint8 if self._cuda() else torch.float32)
+        dataset = PairDataset(spec, ring, self._pool)
         if self.num_workers == 0:
             it = iter(dataset)
         else:
@@ -812,7 +905,7 @@ class PairLoader:
                 self._consumed += 1
                 self.stats["batches"] += 1
                 self.stats["samples"] += len(batch["pair_id"])
-                yield to_tensors(batch, self.normalize, self.device, self._pool, ring)
+                yield to_tensors(batch, self.normalize, self.device, ring)
             if self._consumed != self._nb:
                 raise RuntimeError(f"rank {self.rank} made {self._consumed} batches, planned {self._nb}")
             self.epoch, self._consumed = self.epoch + 1, 0

@@ -145,3 +145,32 @@ def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
     r = cli.invoke(app, ["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2"), "--steps", "1"])
     assert r.exit_code == 2 and "error:" in r.output
 
+
+
+def test_demo_data_holds_out_the_fixed_scenes_and_tables_split_real_from_synth(tmp_path):
+    # the demo's split rule and per-group tables on a tiny version of its data (no training)
+    import pyarrow.parquet as pq
+
+    from datagen.pair import pair_dataset
+    from datagen.render import render_dataset
+    from datagen.train import build_model, demo_catalog, demo_test_scenes, split_tables
+
+    catalog = demo_catalog(tmp_path / "panos", synth_scenes=2, synth_width=64, synth_seed=5)
+    rows = catalog.read_text().splitlines()
+    assert rows[0] == "pano_id,path,scene_id,heading_deg" and len(rows) == 1 + 3 + 2 * 2
+    test = demo_test_scenes("interior", 2, 1, 5)
+    assert test == ["interior", "synth_room_5_1", "synth_street_5_1"]
+    data = tmp_path / "data"
+    render_dataset(catalog, data, views_per_pano=6, size=64, workers=1, progress=False)
+    pair_dataset(data, overlap_mix="large=1", test_pairs=12, test_scenes=test, workers=1, progress=False)
+    t = pq.read_table(data / "pairs.parquet", columns=["split", "scene1", "pano1", "pano2"]).to_pydict()
+    assert {s for s, sp in zip(t["scene1"], t["split"]) if sp == "test"} <= set(test)
+    assert not {s for s, sp in zip(t["scene1"], t["split"]) if sp == "train"} & set(test)
+    assert t["pano1"] == t["pano2"]  # same-panorama pairs only
+    torch.manual_seed(0)
+    tables = split_tables(build_model({"image_size": 64}), data, image_size=64, workers=0, baselines=True)
+    n_real = sum(sp == "test" and s == "interior" for s, sp in zip(t["scene1"], t["split"]))
+    n_synth = t["split"].count("test") - n_real
+    assert n_real and n_synth
+    assert tables["real"]["model"]["n"] == tables["real"]["constant"]["rotation"]["all"]["n"] == n_real
+    assert tables["synth"]["model"]["rotation"]["all"]["n"] == n_synth
