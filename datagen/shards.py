@@ -10,7 +10,6 @@ import io
 import os
 import tarfile
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from . import DatagenError
 from .storage import atomic_write, open_read

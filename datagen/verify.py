@@ -137,19 +137,16 @@ def _records(doc: dict, section: str, report: Report) -> dict[str, dict]:
 
 # --- views ---
 
-def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
-    path = storage.join(root, "views.parquet")
-    records = _records(doc, "render", report)
-    if not storage.exists(path):
-        if records:
-            report.bad("views.parquet", "missing (dataset.json records view shards)")
-        return set()
-    t = _table(path, "views").to_pydict()
-    ids = t["view_id"]
+def _shards(report: Report, root: str, folder: str, t: dict, records: dict, deep: bool):
+    """(shard, its manifest rows, its checked contents) for every shard a manifest or record names.
+
+    Extra, missing and unrecorded shards and count mismatches are reported here, once for both
+    views/ and pairs/.
+    """
     rows_by_shard: dict[str, list[int]] = {}
     for k, s in enumerate(t["shard"]):
         rows_by_shard.setdefault(s, []).append(k)
-    on_disk = _folder_listing(report, root, "views")
+    on_disk = _folder_listing(report, root, folder)
     expected = set(rows_by_shard) | set(records)
     for rel in sorted(on_disk - expected):
         report.bad(rel, "extra shard: in no manifest")
@@ -162,11 +159,22 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
         if records and rec is None:
             report.bad(rel, "not recorded in dataset.json (no checksum)")
         if rec is not None and rec.get("count") is not None and rec["count"] != len(rows):
-            report.bad(rel, f"dataset.json records {rec['count']} samples, views.parquet has {len(rows)} rows")
+            report.bad(rel, f"dataset.json records {rec['count']} samples, {folder}.parquet has {len(rows)} rows")
         got = _check_shard(report, root, rel, rec, deep)
-        if got is None:
-            continue
-        data, members, order = got
+        if got is not None:
+            yield rel, rows, got
+
+
+def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
+    path = storage.join(root, "views.parquet")
+    records = _records(doc, "render", report)
+    if not storage.exists(path):
+        if records:
+            report.bad("views.parquet", "missing (dataset.json records view shards)")
+        return set()
+    t = _table(path, "views").to_pydict()
+    ids = t["view_id"]
+    for rel, rows, (data, members, order) in _shards(report, root, "views", t, records, deep):
         listed = set()
         for k in rows:
             vid = ids[k]
@@ -226,31 +234,12 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: se
         return
     check_table_version(path, table, kind="pairs")
     t = table.to_pydict()
-    rows_by_shard: dict[str, list[int]] = {}
-    for k, s in enumerate(t["shard"]):
-        rows_by_shard.setdefault(s, []).append(k)
     if view_ids:
         unknown = sorted({v for c in ("view1", "view2") for v in t[c]} - view_ids)
         if unknown:
             report.bad("pairs.parquet", f"{len(unknown)} pair view(s) not in views.parquet, e.g. {unknown[0]}")
-    on_disk = _folder_listing(report, root, "pairs")
-    expected = set(rows_by_shard) | set(records)
-    for rel in sorted(on_disk - expected):
-        report.bad(rel, "extra shard: in no manifest")
-    for rel in sorted(expected):
-        rows = sorted(rows_by_shard.get(rel, []), key=lambda k: t["index"][k])
-        rec = records.get(rel)
-        if rel not in on_disk:
-            report.bad(rel, f"missing shard ({len(rows)} manifest row(s) without their sample)")
-            continue
-        if records and rec is None:
-            report.bad(rel, "not recorded in dataset.json (no checksum)")
-        if rec is not None and rec.get("count") is not None and rec["count"] != len(rows):
-            report.bad(rel, f"dataset.json records {rec['count']} samples, pairs.parquet has {len(rows)} rows")
-        got = _check_shard(report, root, rel, rec, deep)
-        if got is None:
-            continue
-        data, members, order = got
+    for rel, rows, (data, members, order) in _shards(report, root, "pairs", t, records, deep):
+        rows = sorted(rows, key=lambda k: t["index"][k])
         keys = list(dict.fromkeys(n.partition(".")[0] for n in order))
         listed = set()
         for k in rows:

@@ -100,7 +100,7 @@ def test_angles_in_range_uniform_and_seeded_per_panorama(tmp_path, panos):
     one.mkdir()
     shutil.copy(panos / "interior.jpg", one)
     a = render_dataset(one, tmp_path / "a", seed=3, pitch_min=-10, pitch_max=20, workers=1, **SMALL)
-    b = render_dataset(panos, tmp_path / "b", seed=3, pitch_min=-10, pitch_max=20, workers=1, **SMALL)
+    render_dataset(panos, tmp_path / "b", seed=3, pitch_min=-10, pitch_max=20, workers=1, **SMALL)
     ta = pq.read_table(tmp_path / "a" / "views.parquet").to_pylist()
     tb = [r for r in pq.read_table(tmp_path / "b" / "views.parquet").to_pylist() if r["pano_id"] == "interior"]
     assert a.views == 4 and [r["yaw_deg"] for r in ta] == [r["yaw_deg"] for r in tb]
