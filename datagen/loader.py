@@ -28,6 +28,7 @@ import json
 import logging
 import os
 import random
+import re
 import sys
 import warnings
 import weakref
@@ -39,7 +40,6 @@ import cv2
 import numpy as np
 import torch
 import webdataset as wds
-from webdataset.tariterators import base_plus_ext
 
 from . import DatagenError
 from .manifest import check_table_version
@@ -125,6 +125,7 @@ def expand_urls(source: str | Sequence[str]) -> list[str]:
 # pair's decode time; this one reads what webdataset shards hold (ustar, GNU long names, pax paths).
 
 BLOCK = 512
+_ZERO_BLOCK = bytes(BLOCK)
 
 
 class TarError(Exception):
@@ -161,9 +162,9 @@ def tar_members(f) -> Iterator[tuple[str, int, bool]]:
         block = f.read(BLOCK)
         if len(block) != BLOCK:  # every writer ends a tar with zero blocks: without them it was cut
             raise TarError("cut short (no end-of-archive marker)" if not block else "truncated header")
-        if block.count(0) == BLOCK:
+        if block == _ZERO_BLOCK:
             return
-        if _octal(block[148:156]) != sum(block[:148]) + 256 + sum(block[156:]):
+        if _octal(block[148:156]) != int(np.frombuffer(block, np.uint8).sum()) - sum(block[148:156]) + 256:
             raise TarError("bad header checksum")
         size, kind = _octal(block[124:136]), block[156:157]
         name = block[:100].split(b"\0", 1)[0]
@@ -195,12 +196,20 @@ def tar_members(f) -> Iterator[tuple[str, int, bool]]:
             _skip(f, padded, seekable)
 
 
+def split_name(name: str) -> tuple[str | None, str | None]:
+    """(key, extension) as webdataset's base_plus_ext splits a member name ("dir/k.img1.jpg" ->
+    "dir/k", "img1.jpg"), without its regex; (None, None) when the base name has no extension."""
+    base = name.rfind("/") + 1
+    dot = name.find(".", base)
+    return (name[:dot], name[dot + 1:]) if dot > base else (None, None)
+
+
 def tar_samples(stream, start: int = 0, stop: int | None = None) -> Iterator[tuple[str, dict]]:
     """(key, {ext: bytes}) for samples start..stop-1 of a tar; earlier samples' data is skipped
     (seeked over where the stream seeks)."""
     key, parts, index = None, None, -1
     for name, size, is_file, read in tar_members(stream):
-        k, ext = base_plus_ext(name) if is_file else (None, None)
+        k, ext = split_name(name) if is_file else (None, None)
         if k is None:
             continue
         if k != key:
@@ -234,7 +243,7 @@ def scan_shard(url: str) -> tuple[int, str | None]:
     try:
         with open_url(url) as f:
             for name, _, is_file, _ in tar_members(f):
-                k, ext = base_plus_ext(name) if is_file else (None, None)
+                k, ext = split_name(name) if is_file else (None, None)
                 if k is None:
                     continue
                 if k != key:
@@ -458,16 +467,34 @@ def decode_image(data: bytes, size: int, dct: bool = True) -> np.ndarray:
     return img
 
 
+LABELS = ("rel_yaw_bin", "pitch1_bin", "pitch2_bin", "overlap", "rotation")
+_LABEL_RE = re.compile(rb'"(' + "|".join(LABELS).encode() + rb')"\s*:\s*("[^"\\]*"|\[[^\]]*\]|-?\d+)\s*[,}]')
+
+
+def pair_labels(data: bytes) -> dict:
+    """The batch's fields from a sample's JSON: found by one regex over the bytes, the rest left
+    unparsed (json.loads of the whole ~900 bytes `datagen pair` writes costs 4x more). Anything the
+    regex does not take plainly (floats for bins, escapes, a field missing) goes through json.loads."""
+    found = dict(_LABEL_RE.findall(data))
+    try:
+        if len(found) == len(LABELS):
+            rot = found[b"rotation"]
+            return {"rel_yaw_bin": int(found[b"rel_yaw_bin"]), "pitch1_bin": int(found[b"pitch1_bin"]),
+                    "pitch2_bin": int(found[b"pitch2_bin"]), "overlap": OVERLAP[found[b"overlap"][1:-1].decode()],
+                    "rotation": [float(x) for x in rot[1:-1].split(b",")] if rot != b"[]" else []}
+    except (KeyError, ValueError):
+        pass
+    meta = json.loads(data)
+    return {"rel_yaw_bin": int(meta["rel_yaw_bin"]), "pitch1_bin": int(meta["pitch1_bin"]),
+            "pitch2_bin": int(meta["pitch2_bin"]), "overlap": OVERLAP[meta["overlap"]],
+            "rotation": [float(x) for x in meta["rotation"]]}
+
+
 def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = True) -> dict:
-    meta = json.loads(parts["json"])
     return {
+        **pair_labels(parts["json"]),
         "img1": decode_image(parts["img1.jpg"], size, dct),
         "img2": decode_image(parts["img2.jpg"], size, dct),
-        "rel_yaw_bin": int(meta["rel_yaw_bin"]),
-        "pitch1_bin": int(meta["pitch1_bin"]),
-        "pitch2_bin": int(meta["pitch2_bin"]),
-        "rotation": meta["rotation"],
-        "overlap": OVERLAP[meta["overlap"]],
         "pair_id": key,
     }
 
@@ -513,8 +540,7 @@ def blob_params(dtype, normalize: bool = True):
 
 def planes(images: Sequence[np.ndarray], out: np.ndarray, params) -> np.ndarray:
     """BGR (S,S,3) images -> `out` (B,3,S,S), RGB, in one cv2 pass straight into `out` (a worker's
-    shared-memory slot): normalising here costs the worker what a separate pass costs the main
-    process twice over (a second trip through 8 MB of memory per batch)."""
+    shared-memory slot), so that the main process does no image work at all."""
     res = cv2.dnn.blobFromImagesWithParams(list(images), out, params)
     if res is not out:  # written elsewhere (a binding that could not use `out`): still correct
         out[...] = res
@@ -566,6 +592,21 @@ class SlotRing:
     def __getstate__(self):
         return {**self.__dict__, "_np": None}
 
+    def fits(self, workers: int, shape: tuple[int, ...], dtype) -> bool:
+        return tuple(self.data.shape) == (workers, self.slots, *shape) and self.data.dtype == dtype
+
+    def reset(self) -> bool:
+        """Ready for a new set of workers (the last ones have exited); False while the caller still
+        holds one of its slots (a new ring is needed then). Reusing saves ~25 ms per worker and epoch:
+        allocating shared memory and faulting its pages in again."""
+        import multiprocessing
+
+        if any(self.held):
+            return False
+        self.busy.zero_()
+        self.free = [multiprocessing.get_context().Semaphore(self.slots) for _ in self.free]
+        return True
+
     def array(self) -> np.ndarray:
         if self._np is None:
             self._np = self.data.numpy()
@@ -593,7 +634,7 @@ class SlotRing:
             return t
         view = self.array()[worker, j]  # an array object of its own: it lives as long as the tensor's storage
         self.held[worker].add(j)
-        weakref.finalize(view, self.release, worker, j)
+        weakref.finalize(view, self.release, worker, j).atexit = False
         return torch.from_numpy(view)
 
 
@@ -806,6 +847,7 @@ class PairLoader:
         self.padded_per_epoch = max(0, (self.rank + 1) * self._nb * self.batch_size - pad_from)  # this rank
         self.epoch, self._consumed = 0, 0
         self._pool = BufferPool()
+        self._ring, self._ring_free = None, False  # shared-memory slots, kept across epochs
 
     def _resolve(self, source, split) -> list[Shard]:
         if isinstance(source, Mapping):
@@ -888,10 +930,7 @@ class PairLoader:
         if spec.skip_batches == 0:
             self.stats["dropped_samples"] += self.dropped_per_epoch
             self.stats["padded_samples"] += self.padded_per_epoch
-        ring = None
-        if self.num_workers > 0:
-            ring = SlotRing(self.num_workers, 4, (2, self.batch_size, 3, self.image_size, self.image_size),
-                            torch.uint8 if self._cuda() else torch.float32)
+        ring = self._slot_ring() if self.num_workers > 0 else None
         dataset = PairDataset(spec, ring, self._pool)
         if self.num_workers == 0:
             it = iter(dataset)
@@ -913,3 +952,12 @@ class PairLoader:
             shutdown = getattr(it, "_shutdown_workers", None)
             if shutdown:
                 shutdown()
+                self._ring_free = True  # its workers are gone: the next epoch may reuse it
+
+    def _slot_ring(self) -> SlotRing:
+        shape = (2, self.batch_size, 3, self.image_size, self.image_size)
+        dtype = torch.uint8 if self._cuda() else torch.float32
+        ring, free, self._ring_free = self._ring, self._ring_free, False
+        if not (ring is not None and free and ring.fits(self.num_workers, shape, dtype) and ring.reset()):
+            ring = self._ring = SlotRing(self.num_workers, 4, shape, dtype)
+        return ring

@@ -313,3 +313,81 @@ def test_workers_survive_opencv_threads_in_parent(data):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert int(out.stdout.split()[-1]) == N // 4 * 4
+
+
+def test_dct_scaled_decode(tmp_path):
+    """JPEGs at least 2x the training size decode at reduced scale; the pixels stay close to a full
+    decode + INTER_AREA, and anything else takes the full path."""
+    rng = np.random.default_rng(0)
+    smooth = cv2.GaussianBlur(rng.integers(0, 256, (256, 192, 3), dtype=np.uint8), (0, 0), 3)
+    data = _jpeg(smooth)
+    assert L.jpeg_size(data) == (256, 192)
+    assert L.jpeg_size(b"not a jpeg") is None and L.jpeg_size(data[:4]) is None
+    assert [L.dct_factor(256, 256, s) for s in (128, 64, 32, 16, 129, 300)] == [2, 4, 8, 8, 1, 1]
+    assert L.dct_factor(256, 192, 96) == 2 and L.dct_factor(256, 190, 96) == 1  # ceil(190/2) = 95 < 96
+    full = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    for size in (96, 64, 32):
+        exact = L.decode_image(data, size, dct=False)
+        assert np.array_equal(exact, cv2.resize(full, (size, size), interpolation=cv2.INTER_AREA))
+        fast = L.decode_image(data, size)
+        assert fast.shape == (size, size, 3) and fast.dtype == np.uint8
+        diff = np.abs(fast.astype(int) - exact)
+        assert diff.mean() < 2 and not np.array_equal(fast, exact)  # close, and really another path
+    odd = _jpeg(smooth[:200, :150])  # 150 px is under 2 x 96: full decode
+    assert np.array_equal(L.decode_image(odd, 96), L.decode_image(odd, 96, dct=False))
+    png = cv2.imencode(".png", smooth)[1].tobytes()  # not a JPEG: decoded in full
+    assert np.array_equal(L.decode_image(png, 64), L.decode_image(png, 64, dct=False))
+
+
+def test_planes_match_reference_normalisation():
+    rng = np.random.default_rng(1)
+    imgs = [rng.integers(0, 256, (8, 8, 3), dtype=np.uint8) for _ in range(3)]
+    rgb = np.stack([im[..., ::-1].transpose(2, 0, 1) for im in imgs])
+    assert np.array_equal(L.planar_rgb(imgs), rgb)
+    for normalize in (True, False):
+        out = np.full((3, 3, 8, 8), np.nan, np.float32)
+        assert L.planes(imgs, out, L.blob_params(np.float32, normalize)) is out
+        assert np.allclose(out, L.normalise(rgb, normalize), atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")
+def test_slots_handed_out_without_copy_never_overwritten(data):
+    """Batches from the workers' shared-memory slots equal the in-process ones, even when the caller
+    keeps every batch (past `keep`, batches are copied out so the workers never stall), and a slot
+    goes back to its worker once its tensors are gone."""
+    import gc
+
+    kw = dict(batch_size=4, image_size=32, shuffle_buffer=8, seed=2, world_size=1)
+    ref = list(PairLoader(data, num_workers=0, **kw))
+    ld = PairLoader(data, num_workers=1, **kw)
+    kept = list(ld)  # all 11 batches held: 2 share the slots, the rest are copies
+    assert len(kept) == len(ref) == N // 4
+    for a, b in zip(kept, ref):
+        assert a["pair_id"] == b["pair_id"]
+        for k in ("img1", "img2", "rotation", "rel_yaw_bin", "overlap"):
+            assert torch.equal(a[k], b[k]), k
+        assert a["img1"].dtype == torch.float32 and a["img1"].shape == (4, 3, 32, 32)
+    ring = ld._ring
+    assert len(ring.held[0]) == ring.keep  # the caller holds slots: the next epoch needs a new ring
+    before = [b["img1"].clone() for b in kept]
+    second = ids(ld)
+    assert ld._ring is not ring and all(torch.equal(a["img1"], b) for a, b in zip(kept, before))
+    del kept, a, b
+    gc.collect()
+    assert not any(ring.held)  # tensors gone: slots freed
+    ring = ld._ring
+    third = ids(ld)  # nothing held: the same ring serves the next epoch
+    assert ld._ring is ring and set(flat(second)) == set(flat(third))
+
+
+def test_pair_labels_fast_path_agrees_with_json():
+    meta = {"pair_id": "a", "rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": "small",
+            "rotation": [0.5, -1e-3, 2.0, 0, 1, 0, -0.25, 3.5e10, 1], "translation": [1, 2, 3], "view1": "rotation"}
+    want = {"rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": 1,
+            "rotation": [0.5, -1e-3, 2.0, 0.0, 1.0, 0.0, -0.25, 3.5e10, 1.0]}
+    for text in (json.dumps(meta, separators=(",", ":")), json.dumps(meta, indent=2),
+                 json.dumps({**meta, "rel_yaw_bin": 359.0}),  # not an int literal: the json.loads path
+                 json.dumps({k: meta[k] for k in reversed(list(meta))})):
+        assert L.pair_labels(text.encode()) == want
+    with pytest.raises(KeyError):
+        L.pair_labels(json.dumps({k: v for k, v in meta.items() if k != "overlap"}).encode())
