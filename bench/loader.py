@@ -290,7 +290,7 @@ def main():
               "loader's output, so the goal is measured against it (ratio); 'vs floor' = against decode only")
         print(f"{'workers':>7} {'floor':>7} {'cpu':>5} {'floor+norm':>10} {'cpu':>5} {'loader':>7} {'cpu':>5} "
               f"{'ratio':>6} {'cpu ratio':>9} {'vs floor':>8} {'cpu':>5} {'naive':>7} {'cpu':>5}")
-        ok = True
+        ok = ok_raw = True
         for w in [int(x) for x in args.workers.split(",")]:
             runs = {"floor": [], "floor+norm": [], "loader": [], "naive": []}
             for r in range(args.repeats):  # interleaved, best of: other processes share the CPU
@@ -303,10 +303,13 @@ def main():
             cpu_ratio = best["floor+norm"][1] / best["loader"][1]
             raw, raw_cpu = best["loader"][0] / best["floor"][0], best["floor"][1] / best["loader"][1]
             ok &= ratio >= GOAL
+            ok_raw &= raw >= GOAL
             print(f"{w:>7} {best['floor'][0]:>7.0f} {best['floor'][1]:>5.0f} {best['floor+norm'][0]:>10.0f} "
                   f"{best['floor+norm'][1]:>5.0f} {best['loader'][0]:>7.0f} {best['loader'][1]:>5.0f} "
                   f"{ratio:>6.0%} {cpu_ratio:>9.0%} {raw:>8.0%} {raw_cpu:>5.0%} "
                   f"{best['naive'][0]:>7.0f} {best['naive'][1]:>5.0f}", flush=True)
+        print(f"{'PASS' if ok_raw else 'MISS'}: loader >= {GOAL:.0%} of the decode+resize-only floor at every "
+              "worker count (the issue's definition of the floor)")
         if not args.memory:
             print(f"{'PASS' if ok else 'MISS'}: loader >= {GOAL:.0%} of floor+norm at every worker count "
                   "(memory run skipped)")

@@ -294,7 +294,8 @@ def demo_train_cmd(
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Pairs per batch (default 8)."),
     seed: int = typer.Option(0, "--seed", help="Seed for data, initialisation and order."),
 ) -> None:
-    """A CPU-sized training on the embedded samples: errors of constant, untrained and trained model."""
+    """A CPU-sized training on data from the embedded default (real + procedural scenes): errors of
+    constant, untrained and trained model on held-out scenes."""
     from .train import demo_lines, demo_train
     with _user_errors():
         r = demo_train(out, overwrite=overwrite, seed=seed, steps=steps, image_size=image_size,
