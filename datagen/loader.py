@@ -43,6 +43,7 @@ import webdataset as wds
 
 from . import DatagenError
 from .manifest import check_table_version
+from .panorama import jpeg_size
 
 log = logging.getLogger(__name__)
 
@@ -417,30 +418,6 @@ def shuffled(items: Iterable[Any], order: Sequence[int], skip: int = 0) -> Itera
 
 
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
-_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (DHT, JPG, DAC are not)
-
-
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(height, width) from a JPEG's frame header (a walk over the segments before it); None when
-    `data` is not a JPEG or the header is not found."""
-    if data[:2] != b"\xff\xd8":
-        return None
-    i, n = 2, len(data)
-    while i + 9 <= n:
-        if data[i] != 0xFF:
-            return None
-        m = data[i + 1]
-        if m == 0xFF:  # fill byte
-            i += 1
-        elif m in _SOF:
-            return int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
-        elif 0xD0 <= m <= 0xD8 or m == 0x01:  # markers without a length
-            i += 2
-        else:
-            i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
-    return None
-
-
 def dct_factor(height: int, width: int, size: int) -> int:
     """The largest libjpeg scale-down (1, 2, 4, 8) that still gives at least size x size pixels."""
     for k in (8, 4, 2):

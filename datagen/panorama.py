@@ -29,26 +29,24 @@ def needed_width(width: int, fov_deg: float) -> int:
     return w + (w & 1)
 
 
-def _jpeg_size(data: bytes):
-    """(width, height) from the first SOF marker, or None if the stream ends before one."""
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a JPEG's frame header (a walk over the segments before it); None when
+    `data` is not a JPEG or the stream ends before the header."""
+    if data[:2] != b"\xff\xd8":
+        return None
     i, n = 2, len(data)
-    while i + 4 <= n:
+    while i + 9 <= n:
         if data[i] != 0xFF:
             return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte
             i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+        elif m in _SOF:
+            return int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+        elif 0xD0 <= m <= 0xD8 or m == 0x01:  # markers without a length
             i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
-        if marker in _SOF:
-            if i + 9 > n:
-                return None
-            h, w = struct.unpack(">HH", data[i + 5:i + 9])
-            return w, h
-        i += 2 + length
+        else:
+            i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
     return None
 
 
@@ -63,7 +61,8 @@ def _jpeg_complete(data: bytes) -> bool:
 def _header(data: bytes):
     """(kind, (width, height) or None, complete) from the container's header."""
     if data[:3] == b"\xff\xd8\xff":
-        return "jpeg", _jpeg_size(data), _jpeg_complete(data)
+        hw = jpeg_size(data)
+        return "jpeg", hw and hw[::-1], _jpeg_complete(data)
     if data[:8] == _PNG_SIG:
         size = struct.unpack(">II", data[16:24]) if len(data) >= 24 and data[12:16] == b"IHDR" else None
         return "png", size, data.rstrip(b"\x00").endswith(b"IEND\xaeB`\x82")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import shutil
 import socket
 import uuid
 from pathlib import Path
@@ -79,3 +80,12 @@ def ray_session():
     ray = start_ray()
     yield ray
     ray.shutdown()  # before pytest's summary: the raylet writes to our stderr while it lives
+
+
+@pytest.fixture(scope="module")
+def panos(tmp_path_factory):
+    """Three of the sample panoramas in a folder of their own."""
+    src = tmp_path_factory.mktemp("panos")
+    for p in sorted(PANORAMAS.glob("*.jpg"))[:3]:
+        shutil.copy(p, src / p.name)
+    return src

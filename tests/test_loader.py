@@ -256,7 +256,7 @@ def test_plan_covers_every_position_once():
     assert max(seen.values()) == 1
     wrapped = L.segments(counts, order, 20, 30)  # pad: positions past 24 restart the order
     assert wrapped == [(3, 0, 4), (2, 0, 6)]
-    nb, per_worker = 5, [L.worker_range(5, 1, w, 2, 4) for w in range(2)]
+    per_worker = [L.worker_range(5, 1, w, 2, 4) for w in range(2)]
     assert per_worker == [(20, 32, 3), (32, 40, 2)]
     order_out = L.buffer_order(50, 8, L._rng(0))
     assert sorted(order_out) == list(range(50)) and order_out != list(range(50))

@@ -5,16 +5,14 @@ from __future__ import annotations
 import hashlib
 import os
 import random
-import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import pytest
 
-from scale_support import PANORAMAS
+from scale_support import panos  # noqa: F401  (fixture)
 
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]
 KILLS = 3  # per stage
@@ -81,14 +79,6 @@ def _kill_when(args, folders: list[Path], k: int) -> bool:
     if p.poll() is None:
         _kill(p)
     return False
-
-
-@pytest.fixture(scope="module")
-def panos(tmp_path_factory):
-    src = tmp_path_factory.mktemp("panos")
-    for p in sorted(PANORAMAS.glob("*.jpg"))[:3]:
-        shutil.copy(p, src / p.name)
-    return src
 
 
 def _render_args(panos, out):

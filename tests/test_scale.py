@@ -3,29 +3,19 @@ workers and on Ray."""
 from __future__ import annotations
 
 import hashlib
-import shutil
 from pathlib import Path
 
-import pytest
 
 from datagen.pair import pair_dataset
 from datagen.render import render_dataset
 from datagen.verify import verify_dataset
-from scale_support import PANORAMAS, ray_session  # noqa: F401  (fixture)
+from scale_support import panos, ray_session  # noqa: F401  (fixtures)
 
 
 def tree(d: Path) -> dict[str, str]:
     """relative path -> sha256 of every file under d."""
     return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(d.rglob("*")) if p.is_file()}
-
-
-@pytest.fixture(scope="module")
-def panos(tmp_path_factory):
-    src = tmp_path_factory.mktemp("panos")
-    for p in sorted(PANORAMAS.glob("*.jpg"))[:3]:
-        shutil.copy(p, src / p.name)
-    return src
 
 
 def _build(panos, out, **kw):
