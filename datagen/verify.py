@@ -135,6 +135,32 @@ def _records(doc: dict, section: str, report: Report) -> dict[str, dict]:
     return {s["path"]: s for s in sec.get("shards", []) if isinstance(s, dict) and s.get("path")}
 
 
+def _check_jpeg(report: Report, rel: str, name: str, jpg: bytes, deep: bool, hw) -> None:
+    report.images += 1
+    why = _jpeg_problem(jpg, deep, hw)
+    if deep and why is None:
+        report.decoded += 1
+    if why:
+        report.bad(rel, f"{name}: {why}")
+
+
+def _check_json(report: Report, rel: str, name: str, blob: bytes, field: str, want: str) -> None:
+    """A sample's JSON member must parse and name its own sample."""
+    try:
+        got = json.loads(blob).get(field)
+    except ValueError:
+        report.bad(rel, f"{name} is not valid JSON")
+        return
+    if got != want:
+        report.bad(rel, f"{name} names {field.split('_')[0]} {got!r}")
+
+
+def _extra_members(report: Report, rel: str, order, listed: set, manifest_name: str) -> None:
+    for name in order:
+        if name not in listed:
+            report.bad(rel, f"{name}: in the shard but not in {manifest_name}")
+
+
 # --- views ---
 
 def _shards(report: Report, root: str, folder: str, t: dict, records: dict, deep: bool):
@@ -188,26 +214,13 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
             if (off, size) != (t["offset"][k], t["size"][k]):
                 report.bad(rel, f"{name}: at offset {off} size {size}, manifest says "
                                 f"offset {t['offset'][k]} size {t['size'][k]}")
-            jpg = data[off:off + size]
-            report.images += 1
-            why = _jpeg_problem(jpg, deep, (t["height"][k], t["width"][k]))
-            if deep and why is None:
-                report.decoded += 1
-            if why:
-                report.bad(rel, f"{name}: {why}")
+            _check_jpeg(report, rel, name, data[off:off + size], deep, (t["height"][k], t["width"][k]))
             meta = members.get(f"{vid}.json")
             if meta is None:
                 report.bad(rel, f"{vid}.json missing")
             else:
-                try:
-                    js = json.loads(data[meta[0]:meta[0] + meta[1]])
-                    if js.get("view_id") != vid:
-                        report.bad(rel, f"{vid}.json names view {js.get('view_id')!r}")
-                except ValueError:
-                    report.bad(rel, f"{vid}.json is not valid JSON")
-        for name in order:
-            if name not in listed:
-                report.bad(rel, f"{name}: in the shard but not in views.parquet")
+                _check_json(report, rel, f"{vid}.json", data[meta[0]:meta[0] + meta[1]], "view_id", vid)
+        _extra_members(report, rel, order, listed, "views.parquet")
     return set(ids)
 
 
@@ -259,22 +272,10 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: se
                 off, size = members[n]
                 blob = data[off:off + size]
                 if n.endswith(".jpg"):
-                    report.images += 1
-                    why = _jpeg_problem(blob, deep, None)
-                    if deep and why is None:
-                        report.decoded += 1
-                    if why:
-                        report.bad(rel, f"{n}: {why}")
+                    _check_jpeg(report, rel, n, blob, deep, None)
                 else:
-                    try:
-                        js = json.loads(blob)
-                        if js.get("pair_id") != pid:
-                            report.bad(rel, f"{n} names pair {js.get('pair_id')!r}")
-                    except ValueError:
-                        report.bad(rel, f"{n} is not valid JSON")
-        for name in order:
-            if name not in listed:
-                report.bad(rel, f"{name}: in the shard but not in pairs.parquet")
+                    _check_json(report, rel, n, blob, "pair_id", pid)
+        _extra_members(report, rel, order, listed, "pairs.parquet")
 
 
 def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
