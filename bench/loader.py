@@ -6,7 +6,7 @@ Builds pair shards of real 256x256 q95 crops (PanoramaSampler over the sample pa
 with every pairs.parquet column, as `datagen pair` writes it), then for each worker count measures,
 interleaved, in the same run:
   floor       the same JPEG pairs decoded and resized in W processes, nothing else, by the loader's
-              own decode (datagen.loader.decode_image: libjpeg DCT scaling 256 -> 128, the fastest
+              own decode (datagen.loader.pairloader.decode_image: libjpeg DCT scaling 256 -> 128, the fastest
               way to these pixels; --exact: full decode + INTER_AREA, for floor and loader alike);
   floor+norm  the floor plus planar RGB ImageNet-normalised float32 at 128, written as batches
               into 4 reused (2, 20, 3, 128, 128) arrays: the loader's output;
@@ -38,10 +38,10 @@ import pyarrow as pa
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from datagen.loader import PairLoader, blob_params, decode_image, normalise, planes  # noqa: E402
-from datagen.pair import LABEL_COLUMNS  # noqa: E402
-from datagen.manifest import write_table  # noqa: E402
-from datagen.shards import write_shard  # noqa: E402
+from datagen.loader.pairloader import PairLoader, blob_params, decode_image, normalise, planes  # noqa: E402
+from datagen.pairs.select import LABEL_COLUMNS  # noqa: E402
+from datagen.shards.manifest import write_table  # noqa: E402
+from datagen.shards.tar import write_shard  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, BATCH, GOAL = 128, 20, 0.90
@@ -56,7 +56,7 @@ def panoramas() -> list[Path]:
 
 def render_views(per_pano: int, seed: int = 0) -> list[bytes]:
     try:
-        from datagen.perspective import PanoramaSampler
+        from datagen.views.perspective import PanoramaSampler
     except ImportError:
         PanoramaSampler = None
     rng = np.random.default_rng(seed)

@@ -28,8 +28,8 @@ import numpy as np  # noqa: E402
 
 cv2.setNumThreads(1)
 
-from datagen.panorama import read_panorama  # noqa: E402
-from datagen.perspective import PanoramaSampler  # noqa: E402
+from datagen.sources.panorama import read_panorama  # noqa: E402
+from datagen.views.perspective import PanoramaSampler  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, FOV, QUALITY = 256, 90.0, 95

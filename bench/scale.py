@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from datagen.executor import map_units, ray_init  # noqa: E402
-from datagen.render import render_dataset  # noqa: E402
+from datagen.views.render import render_dataset  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "panoramas"
 PANOS = SHARED if SHARED.is_dir() else ROOT / "datagen" / "data" / "panoramas"

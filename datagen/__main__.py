@@ -1,3 +1,3 @@
-from .cli import app
+from datagen.cli import app
 
 app(prog_name="datagen")

@@ -19,9 +19,9 @@ import tarfile
 import cv2
 import numpy as np
 
-from . import DatagenError, storage
-from . import geometry as geo
-from .evaluate import GROUPS, metrics_table
+from datagen import DatagenError, storage
+from datagen import geometry as geo
+from datagen.evaluate import GROUPS, metrics_table
 
 RATIO = 0.75
 MIN_INLIERS = 10

@@ -13,7 +13,7 @@ from typing import Optional
 
 import typer
 
-from . import DatagenError
+from datagen import DatagenError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Perspective crops of 360-degree panoramas, pairs and shards for relative-rotation learning.")
@@ -66,7 +66,7 @@ def render(
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
 ) -> None:
     """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
-    from .render import render_dataset
+    from datagen.views.render import render_dataset
     with _user_errors():
         summary = render_dataset(panoramas, out, views_per_pano=views_per_pano, size=size, fov=fov,
                                  pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
@@ -87,7 +87,7 @@ def run(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
 ) -> None:
     """Run a pipeline preset: render, then pair if the preset has a pair table."""
-    from .presets import run_preset
+    from datagen.presets import run_preset
     with _user_errors():
         summary = run_preset(preset, out, panoramas=panoramas, seed=seed, workers=workers,
                              overwrite=overwrite, progress=sys.stderr.isatty())
@@ -120,7 +120,7 @@ def pair(
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
 ) -> None:
     """Pair the views of DIR within and across panoramas into pair shards and pairs.parquet."""
-    from .pair import pair_dataset
+    from datagen.pairs.stage import pair_dataset
     with _user_errors():
         summary = pair_dataset(data_dir, max_translation=max_translation, min_translation=min_translation,
                                pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
@@ -148,8 +148,8 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a catalog already in --out."),
 ) -> None:
     """Render panoramas of a procedural textured world along a path; write a catalog with positions."""
-    from .executor import default_workers
-    from .synth import synth_dataset
+    from datagen.executor import default_workers
+    from datagen.sources.synth import synth_dataset
     with _user_errors():
         try:
             org = tuple(float(v) for v in origin.split(","))
@@ -173,7 +173,7 @@ def export_extremerotation_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an export already in --dest."),
 ) -> None:
     """The layout of RuojinCai/ExtremeRotation_code (its dataloader reads it unchanged)."""
-    from .export import export_extremerotation
+    from datagen.shards.export import export_extremerotation
     with _user_errors():
         summary = export_extremerotation(data_dir, dest, overwrite=overwrite)
     typer.echo(str(summary))
@@ -186,7 +186,7 @@ def stats(
     no_png: bool = typer.Option(False, "--no-png", help="Print the counts only."),
 ) -> None:
     """Pair counts per split, kind and overlap class; histograms of the labels as a PNG."""
-    from .stats import dataset_stats
+    from datagen.pairs.stats import dataset_stats
     with _user_errors():
         summary = dataset_stats(data_dir, png=png, write_png=not no_png)
     typer.echo(str(summary))
@@ -201,7 +201,7 @@ def preview(
     pair_id: Optional[list[str]] = typer.Option(None, "--pair-id", help="Show these pairs instead (repeatable)."),
 ) -> None:
     """Both crops of a few pairs beside their panorama(s), with the crop footprints outlined."""
-    from .preview import preview_pairs
+    from datagen.pairs.preview import preview_pairs
     with _user_errors():
         path = preview_pairs(data_dir, out, n=n, seed=seed, pair_ids=pair_id)
     typer.echo(f"wrote {path}")
@@ -230,7 +230,7 @@ def train_cmd(
     """Train the dense-correlation-volume rotation model (multi-GPU: torchrun --nproc-per-node N)."""
     import os
 
-    from .train import train
+    from datagen.train import train
     with _user_errors():
         s = train(data, out, epochs=epochs, steps=steps, batch_size=batch_size, lr=lr, image_size=image_size,
                   workers=workers, seed=seed, resume=resume, overwrite=overwrite,
@@ -253,7 +253,7 @@ def eval_cmd(
     """Geodesic error per overlap class (mean, median, share <= 10 deg), top-2 and per-angle errors."""
     from rich.console import Console
 
-    from .evaluate import evaluate, render_table
+    from datagen.evaluate import evaluate, render_table
     with _user_errors():
         t = evaluate(run, data, split=split, batch_size=batch_size, workers=workers, device=device,
                      json_path=json_out)
@@ -276,8 +276,8 @@ def baseline_sift_cmd(
     """SIFT + ratio test + RANSAC (rotation-only for same-panorama pairs, essential matrix otherwise)."""
     from rich.console import Console
 
-    from .baseline import sift_baseline
-    from .evaluate import GROUPS, render_table
+    from datagen.baseline import sift_baseline
+    from datagen.evaluate import GROUPS, render_table
     with _user_errors():
         t = sift_baseline(data, split=split, limit=limit, ratio=ratio, min_inliers=min_inliers, json_path=json_out)
     Console().print(render_table(t, title=f"SIFT on {data} ({split}; successful pairs only)"))
@@ -296,7 +296,7 @@ def demo_train_cmd(
 ) -> None:
     """A CPU-sized training on data from the embedded default (real + procedural scenes): errors of
     constant, untrained and trained model on held-out scenes."""
-    from .train import demo_lines, demo_train
+    from datagen.train import demo_lines, demo_train
     with _user_errors():
         r = demo_train(out, overwrite=overwrite, seed=seed, steps=steps, image_size=image_size,
                        batch_size=batch_size, progress=sys.stderr.isatty())
@@ -314,7 +314,7 @@ def verify_cmd(
     deep: bool = typer.Option(False, "--deep", help="also decode every image"),
 ) -> None:
     """Check every shard against the manifests and recorded checksums; exit 1 when anything is wrong."""
-    from .verify import verify_dataset
+    from datagen.shards.verify import verify_dataset
     with _user_errors():
         report = verify_dataset(data_dir, deep=deep)
     typer.echo(str(report))
@@ -330,7 +330,7 @@ def demo(
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
 ) -> None:
     """The pipeline on embedded data (no download): the sample panoramas and a procedural street world."""
-    from .demo import run_demo
+    from datagen.demo import run_demo
     with _user_errors():
         summary = run_demo(out, workers=workers, overwrite=overwrite, progress=sys.stderr.isatty())
     typer.echo(str(summary))

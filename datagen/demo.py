@@ -29,10 +29,10 @@ class DemoSummary:
 
 def run_demo(out: str | Path = "demo-out", *, workers: int | None = None, overwrite: bool = False,
              progress: bool = True) -> DemoSummary:
-    from .presets import run_preset
-    from .stats import dataset_stats
-    from .executor import default_workers
-    from .synth import synth_dataset
+    from datagen.presets import run_preset
+    from datagen.pairs.stats import dataset_stats
+    from datagen.executor import default_workers
+    from datagen.sources.synth import synth_dataset
 
     out = Path(out)
     samples = run_preset("indoor", out / "samples", workers=workers, overwrite=overwrite, progress=progress)

@@ -28,9 +28,9 @@ from typing import Iterable, Mapping
 import numpy as np
 import torch
 
-from . import DatagenError, storage
-from . import geometry as geo
-from .model import HEADS
+from datagen import DatagenError, storage
+from datagen import geometry as geo
+from datagen.model import HEADS
 
 GROUPS = ("large", "small", "none", "all")
 WITHIN_DEG = 10.0
@@ -178,7 +178,7 @@ def evaluate_model(model: torch.nn.Module, data, *, loader=None, split: str = "t
                    image_size: int = 128, workers: int = 2, device: str | None = None,
                    baselines: bool = False) -> dict:
     """The table of an in-memory model on DATA's split (optionally with the constant predictor's)."""
-    from .train import make_loader, pick_device
+    from datagen.train import make_loader, pick_device
     dev = pick_device(device)
     if loader is None:
         loader = make_loader(data, batch_size=batch_size, image_size=image_size, workers=workers, seed=0,
@@ -195,7 +195,7 @@ def evaluate(run, data, *, split: str = "test", batch_size: int = 50, workers: i
              device: str | None = None, json_path=None, loader=None) -> dict:
     """`datagen eval RUN DATA`: the trained model of RUN on DATA's test split; writes RUN/eval.json
     (or json_path) and returns the table."""
-    from .train import CHECKPOINT, build_model, load_checkpoint
+    from datagen.train import CHECKPOINT, build_model, load_checkpoint
     state = load_checkpoint(Path(run) / CHECKPOINT)
     model = build_model(state["config"])
     model.load_state_dict(state["model"])

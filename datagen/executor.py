@@ -10,7 +10,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
 
-from . import DatagenError
+from datagen import DatagenError
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -1,7 +1,7 @@
 """Pipeline presets: small TOML files that `datagen run PRESET` executes (render, then pair).
 
 A preset has a `[render]` table and optionally a `[pair]` table; their keys are the keyword names of
-`datagen.render.render_dataset` and `datagen.pair.pair_dataset`. An optional top-level
+`datagen.views.render.render_dataset` and `datagen.pairs.pair_dataset`. An optional top-level
 `description` string says what the preset is for. Anything else is an error naming the file and key.
 """
 from __future__ import annotations
@@ -11,14 +11,14 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import DatagenError
+from datagen import DatagenError
+from datagen.pairs.stage import pair_dataset
+from datagen.shards import manifest
+from datagen.views.render import render_dataset
 
 # Presets ship beside the package in a source checkout (`pipelines/`).
 PRESET_DIR = Path(__file__).resolve().parents[1] / "pipelines"
 _NOT_IN_PRESETS = {"out", "data_dir", "progress", "overwrite"}  # per-run choices, given on the command line
-_PAIR_KEYS_FALLBACK = ("max_translation", "min_translation", "pairs_per_pano", "cross_pairs_per_pano",
-                       "overlap_mix", "test_pairs", "test_scenes", "shard_size", "seed", "workers",
-                       "executor", "ray_address")
 
 
 @dataclass
@@ -39,23 +39,12 @@ class RunSummary:
 
 
 def _render_keys() -> set[str]:
-    from .render import render_dataset
     return set(inspect.signature(render_dataset).parameters) - _NOT_IN_PRESETS
 
 
-def _pair_fn():
-    try:
-        from .pair import pair_dataset
-    except ImportError:
-        return None
-    return pair_dataset
-
-
 def _pair_keys() -> set[str]:
-    fn = _pair_fn()
-    params = inspect.signature(fn).parameters if fn else {}
-    named = {k for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
-    return (named or set(_PAIR_KEYS_FALLBACK)) - _NOT_IN_PRESETS
+    params = inspect.signature(pair_dataset).parameters
+    return {k for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY} - _NOT_IN_PRESETS
 
 
 def preset_names() -> list[str]:
@@ -125,15 +114,9 @@ def run_preset(preset: str | Path | Preset, out: str | Path, *, panoramas: str |
     if workers is not None:
         render_kw["workers"] = workers
     pano = render_kw.pop("panoramas", None)
-    pair_fn = None
-    if p.pair is not None:
-        pair_fn = _pair_fn()
-        if pair_fn is None:
-            raise DatagenError(f"{p.path}: has a [pair] table but this datagen has no pair stage")
-    from .render import render_dataset
     rsum = render_dataset(pano, out, overwrite=overwrite, progress=progress, **render_kw)
     psum = None
-    if pair_fn is not None:
+    if p.pair is not None:
         pair_kw = dict(p.pair)
         if seed is not None:
             pair_kw["seed"] = seed
@@ -145,7 +128,7 @@ def run_preset(preset: str | Path | Preset, out: str | Path, *, panoramas: str |
             # a catalog without positions has no cross-panorama pairs: the translation limits do not apply
             for k in _CROSS_KEYS:
                 pair_kw.pop(k, None)
-        psum = pair_fn(out, overwrite=overwrite, progress=progress, **pair_kw)
+        psum = pair_dataset(out, overwrite=overwrite, progress=progress, **pair_kw)
     return RunSummary(rsum, psum)
 
 
@@ -153,6 +136,5 @@ _CROSS_KEYS = ("max_translation", "min_translation", "cross_pairs_per_pano")
 
 
 def _has_positions(out: str | Path) -> bool:
-    from . import manifest
     doc = manifest.read_dataset(out, required="render")
     return bool(doc["render"].get("catalog", {}).get("positions"))

@@ -17,7 +17,7 @@ import tempfile
 from pathlib import Path
 from typing import IO, Iterator
 
-from . import DatagenError
+from datagen import DatagenError
 
 # Stores where a "folder" is only a key prefix: makedirs must not create buckets there.
 _OBJECT_STORES = {"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "oss", "r2"}

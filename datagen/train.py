@@ -1,6 +1,6 @@
 """Training the reference rotation model on pair shards.
 
-`train(data, out, ...)` streams batches from `datagen.loader.PairLoader` (or any iterable of the
+`train(data, out, ...)` streams batches from `datagen.loader.pairloader.PairLoader` (or any iterable of the
 same batch dicts), optimises the sum of the three heads' cross-entropies with Adam
 (betas 0.5, 0.9), lr 5e-4 held for the first half of the steps then decayed linearly to 5e-6, and
 writes into the run folder:
@@ -26,8 +26,8 @@ from typing import Any, Iterable
 import torch
 from torch import nn
 
-from . import DatagenError, storage
-from .model import HEADS, RotationModel, count_parameters, rotation_loss
+from datagen import DatagenError, storage
+from datagen.model import HEADS, RotationModel, count_parameters, rotation_loss
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -78,7 +78,7 @@ def _to(batch: dict, device: torch.device) -> dict:
 def make_loader(data, *, batch_size: int, image_size: int, workers: int, seed: int,
                 shuffle_buffer: int, rank: int | None, world_size: int | None, split: str = "train",
                 shuffle: bool = True, ragged: str = "drop"):
-    from .loader import PairLoader  # written alongside; imported late so the model works without it
+    from datagen.loader.pairloader import PairLoader  # written alongside; imported late so the model works without it
     return PairLoader(data, split=split, batch_size=batch_size, image_size=image_size, shuffle=shuffle,
                       shuffle_buffer=shuffle_buffer, seed=seed, num_workers=workers, rank=rank,
                       world_size=world_size, ragged=ragged)
@@ -324,8 +324,8 @@ def demo_catalog(folder, *, synth_scenes: int, synth_width: int, synth_seed: int
     panorama in each of `synth_scenes` street and `synth_scenes` room scenes. No positions: the demo
     pairs views of one panorama only."""
     import csv
-    from .catalog import load_catalog
-    from .synth import synth_dataset
+    from datagen.sources.catalog import load_catalog
+    from datagen.sources.synth import synth_dataset
     folder = Path(folder)
     rows = [(p.pano_id, p.path, p.scene_id, p.heading_deg) for p in load_catalog(None).panoramas]
     for kind in ("street", "room"):
@@ -356,7 +356,7 @@ def split_tables(model: nn.Module, data, *, image_size: int, workers: int, basel
     panorama's pairs) and "synth" (the synthetic scenes' pairs); with the constant predictor's."""
     import numpy as np
     import pyarrow.parquet as pq
-    from .evaluate import constant_table, predict, table_from_logits, true_angles_for
+    from datagen.evaluate import constant_table, predict, table_from_logits, true_angles_for
     loader = make_loader(data, batch_size=25, image_size=image_size, workers=workers, seed=0, shuffle_buffer=1,
                          rank=0, world_size=1, split="test", shuffle=False, ragged="pad")
     p = predict(model, loader, "cpu")
@@ -384,8 +384,8 @@ def demo_train(out, *, overwrite: bool = False, seed: int = 0, progress: bool = 
     Writes OUT/panoramas (synthetic panoramas, catalog.csv), OUT/data (views, pairs), OUT/run
     (checkpoint, metrics), OUT/demo.json (the tables per test group). Options (defaults in DEMO).
     """
-    from .pair import pair_dataset
-    from .render import render_dataset
+    from datagen.pairs.stage import pair_dataset
+    from datagen.views.render import render_dataset
 
     unknown = set(opts) - set(DEMO)
     if unknown:

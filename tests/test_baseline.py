@@ -10,8 +10,8 @@ import pytest
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.baseline import _angles_of, estimate_rotation, kabsch, ransac_rotation, sift_baseline
-from datagen.perspective import PanoramaSampler
-from datagen.shards import write_shard
+from datagen.views.perspective import PanoramaSampler
+from datagen.shards.tar import write_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "panoramas"
@@ -87,8 +87,8 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
 
 
 def test_essential_matrix_branch_recovers_rotation_with_translation():
-    # Two cameras 1 m apart in the procedural street (datagen.synth): a rotation plus a translation.
-    from datagen import synth
+    # Two cameras 1 m apart in the procedural street (datagen.sources.synth): a rotation plus a translation.
+    from datagen.sources import synth
     scene = synth.make_scene("street", 0)
     c1 = np.array([0.5, 0.0, 1.6])
     c2 = c1 + np.array([0.6, 0.8, 0.0])

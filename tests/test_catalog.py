@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen import DatagenError
-from datagen.catalog import embedded_dir, load_catalog, pano_key
+from datagen.sources.catalog import embedded_dir, load_catalog, pano_key
 
 ROOT = Path(__file__).resolve().parents[1]
 

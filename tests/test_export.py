@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.cli import app
-from datagen.pairshards import pair_dataset
+from datagen.pairs.stage import pair_dataset
 
 from test_pair import make_views_dir, street
 
@@ -53,13 +53,13 @@ def test_export_matches_reference_loader(paired, tmp_path):
     assert any(r["pano1"] != r["pano2"] for r in pairs)
     # refuses to overwrite silently, works with --overwrite
     with pytest.raises(DatagenError, match="already holds an export"):
-        from datagen.export import export_extremerotation
+        from datagen.shards.export import export_extremerotation
         export_extremerotation(paired, dest)
     export_extremerotation(paired, dest, overwrite=True)
 
 
 def test_export_errors(tmp_path):
-    from datagen.export import export_extremerotation
+    from datagen.shards.export import export_extremerotation
     with pytest.raises(DatagenError, match=r"pairs\.parquet: does not exist"):
         export_extremerotation(tmp_path, tmp_path / "out")
     res = CliRunner().invoke(app, ["export", "extremerotation", str(tmp_path), "--dest", str(tmp_path / "o")])

@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from datagen import DatagenError
-from datagen import loader as L
-from datagen.loader import PairLoader
-from datagen.manifest import write_table
-from datagen.shards import write_shard
+from datagen.loader import pairloader as L
+from datagen.loader.pairloader import PairLoader
+from datagen.shards.manifest import write_table
+from datagen.shards.tar import write_shard
 
 SIZES = (7, 13, 4, 9, 11)  # ragged on purpose: 44 samples
 N = sum(SIZES)
@@ -306,7 +306,7 @@ def test_workers_survive_opencv_threads_in_parent(data):
         "x = np.zeros((1024, 2048, 3), np.uint8)\n"
         "m = (np.random.rand(2, 512, 512) * 1000).astype(np.float32)\n"
         "for _ in range(3): cv2.remap(x, m[0], m[1], cv2.INTER_LINEAR)  # starts the pool\n"
-        "from datagen.loader import PairLoader\n"
+        "from datagen.loader.pairloader import PairLoader\n"
         f"ld = PairLoader({str(data)!r}, batch_size=4, image_size=32, num_workers=2, world_size=1)\n"
         "print(sum(len(b['pair_id']) for b in ld))\n"
     )

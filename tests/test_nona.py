@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from datagen import geometry as geo
-from datagen.panorama import read_panorama
-from datagen.perspective import PanoramaSampler
+from datagen.sources.panorama import read_panorama
+from datagen.views.perspective import PanoramaSampler
 
 ROOT = Path(__file__).resolve().parents[1]
 NONA = shutil.which("nona")

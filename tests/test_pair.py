@@ -14,11 +14,12 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datagen import DatagenError, FORMAT_VERSION, manifest
-from datagen.catalog import load_catalog
-from datagen.pair import parse_overlap_mix, select_pairs
-from datagen.pairshards import pair_dataset, read_views
-from datagen.shards import read_shard, write_shard
+from datagen import DatagenError, FORMAT_VERSION
+from datagen.shards import manifest
+from datagen.sources.catalog import load_catalog
+from datagen.pairs.select import parse_overlap_mix, select_pairs
+from datagen.pairs.stage import pair_dataset, read_views
+from datagen.shards.tar import read_shard, write_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 PANOS = ROOT.parent / "shared" / "panoramas"
@@ -48,7 +49,7 @@ def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, se
     for p in cat.panoramas:
         sampler = None
         if render:
-            from datagen.perspective import PanoramaSampler
+            from datagen.views.perspective import PanoramaSampler
             sampler = PanoramaSampler(cv2.imread(p.path), size, size, 90.0)
         for k in range(views_per_pano):
             yaw, pitch = rng.uniform(-180, 180), rng.uniform(-pitch_max, pitch_max)
@@ -236,7 +237,7 @@ def test_overlap_mix_shares(mix):
              "world_yaw_deg": rng.uniform(-180, 180, P * V), "pitch_deg": rng.uniform(-30, 30, P * V),
              "roll_deg": np.zeros(P * V), "yaw_deg": np.zeros(P * V)}
     sel = select_pairs(views, overlap_mix=mix, pairs_per_pano=60, test_pairs=0)
-    from datagen.pair import pair_labels
+    from datagen.pairs.select import pair_labels
     lab = pair_labels(views, sel.view1, sel.view2)
     counts = np.array([(lab["overlap"] == c).sum() for c in ("large", "small", "none")])
     w = np.array(list(parse_overlap_mix(mix).values()))
@@ -397,8 +398,8 @@ def test_bad_inputs(tmp_path):
 
 
 def test_streamed_tar_equals_shards_module(tmp_path):
-    from datagen.pairshards import write_tar
-    from datagen.shards import tar_bytes
+    from datagen.pairs.stage import write_tar
+    from datagen.shards.tar import tar_bytes
     rng = np.random.default_rng(0)
     samples = [(f"train-{i:08d}", {"img1.jpg": rng.bytes(int(rng.integers(1, 3000))),
                                    "img2.jpg": rng.bytes(512), "json": b"{}"}) for i in range(7)]

@@ -13,8 +13,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from datagen import geometry as geo
-from datagen.pairshards import pair_dataset
-from datagen.shards import read_shard
+from datagen.pairs.stage import pair_dataset
+from datagen.shards.tar import read_shard
 
 from test_pair import PANOS, make_views_dir
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from datagen import DatagenError
-from datagen.panorama import MAX_WIDTH, needed_width, read_panorama
+from datagen.sources.panorama import MAX_WIDTH, needed_width, read_panorama
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -10,9 +10,9 @@ import pytest
 
 from datagen import DatagenError
 from datagen import geometry as geo
-from datagen import perspective
-from datagen.panorama import read_panorama
-from datagen.perspective import PanoramaSampler, e2p
+from datagen.views import perspective
+from datagen.sources.panorama import read_panorama
+from datagen.views.perspective import PanoramaSampler, e2p
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, FOV = 256, 90.0

@@ -64,7 +64,6 @@ def test_run_render_only_preset_with_overrides(tmp_path):
 
 
 def test_run_renders_then_pairs(tmp_path):
-    pytest.importorskip("datagen.pair")
     p = tmp_path / "both.toml"
     p.write_text("[render]\nviews_per_pano = 6\nsize = 32\nworkers = 1\n"
                  "[pair]\nmax_translation = 3.0\npairs_per_pano = 5\ntest_pairs = 2\nshard_size = 10\n")

@@ -13,13 +13,13 @@ import pytest
 from typer.testing import CliRunner
 
 from datagen import DatagenError, FORMAT_VERSION
-from datagen import manifest
+from datagen.shards import manifest
 from datagen.cli import app
 from datagen.geometry import wrap_deg, world_to_camera
-from datagen.panorama import read_panorama
-from datagen.perspective import PanoramaSampler
-from datagen.render import JSON_FIELDS, VIEW_SCHEMA, draw_views, render_dataset
-from datagen.shards import read_shard, sha256_file
+from datagen.sources.panorama import read_panorama
+from datagen.views.perspective import PanoramaSampler
+from datagen.views.render import JSON_FIELDS, VIEW_SCHEMA, draw_views, render_dataset
+from datagen.shards.tar import read_shard, sha256_file
 from datagen.storage import read_range
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -306,7 +306,7 @@ def test_overwrite_replaces_a_dataset_from_another_version(tmp_path, panos):
 
 
 def test_overwrite_removes_pairs_built_on_the_old_views(tmp_path, panos):
-    from datagen.pair import pair_dataset
+    from datagen.pairs.stage import pair_dataset
     out = tmp_path / "out"
     render_dataset(panos, out, workers=1, **SMALL)
     pair_dataset(out, test_pairs=4, shard_size=8, workers=1, progress=False)

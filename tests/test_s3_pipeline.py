@@ -9,10 +9,10 @@ import sys
 import pytest
 
 from datagen import storage
-from datagen.loader import PairLoader
-from datagen.pair import pair_dataset
-from datagen.render import render_dataset
-from datagen.verify import verify_dataset
+from datagen.loader.pairloader import PairLoader
+from datagen.pairs.stage import pair_dataset
+from datagen.views.render import render_dataset
+from datagen.shards.verify import verify_dataset
 from scale_support import PANORAMAS, bucket, ray_session, s3_endpoint  # noqa: F401  (fixtures)
 
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]

@@ -6,9 +6,9 @@ import hashlib
 from pathlib import Path
 
 
-from datagen.pair import pair_dataset
-from datagen.render import render_dataset
-from datagen.verify import verify_dataset
+from datagen.pairs.stage import pair_dataset
+from datagen.views.render import render_dataset
+from datagen.shards.verify import verify_dataset
 from scale_support import panos, ray_session  # noqa: F401  (fixtures)
 
 

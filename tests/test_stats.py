@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 
 from datagen import DatagenError
 from datagen.cli import app
-from datagen.pairshards import pair_dataset
-from datagen.preview import footprint, preview_pairs
-from datagen.stats import dataset_stats
+from datagen.pairs.stage import pair_dataset
+from datagen.pairs.preview import footprint, preview_pairs
+from datagen.pairs.stats import dataset_stats
 
 from test_pair import make_views_dir, street
 

@@ -9,7 +9,7 @@ import tempfile
 import pytest
 
 from datagen import DatagenError, storage
-from datagen.shards import read_shard, write_shard
+from datagen.shards.tar import read_shard, write_shard
 from scale_support import bucket, s3_endpoint  # noqa: F401  (fixtures)
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from datagen import DatagenError
 from datagen import geometry as g
-from datagen import synth
+from datagen.sources import synth
 
 CROP = 128
 
@@ -29,7 +29,7 @@ def jpeg_roundtrip(img):
 
 
 def crop_by_geometry(pano, yaw, pitch, heading):
-    """Reference crop straight from geometry.py (independent of datagen.perspective)."""
+    """Reference crop straight from geometry.py (independent of datagen.views.perspective)."""
     h, w = pano.shape[:2]
     d = g.camera_rays(CROP, CROP, 90.0) @ g.camera_to_panorama(yaw, pitch, 0.0, heading).T
     u, v = g.lonlat_to_pixel(*g.direction_to_lonlat(d), w, h)
@@ -57,8 +57,8 @@ def _wrong_poses(heading, yaw, pitch):
 def test_pinhole_render_matches_crop_of_panorama(world, cutter):
     scene, pos, heading, pano = world
     if cutter == "PanoramaSampler":
-        perspective = pytest.importorskip("datagen.perspective")
-        sampler = perspective.PanoramaSampler(pano, CROP, CROP, 90.0)
+        from datagen.views import PanoramaSampler
+        sampler = PanoramaSampler(pano, CROP, CROP, 90.0)
         cut = lambda yaw, pitch: sampler.render(yaw, pitch, 0.0, heading_deg=heading)  # noqa: E731
     else:
         cut = lambda yaw, pitch: crop_by_geometry(pano, yaw, pitch, heading)  # noqa: E731
@@ -219,9 +219,9 @@ def _scene_enu(rows_by_pano, meta, pano_id):
 @pytest.mark.slow
 @pytest.mark.parametrize("geodetic", [False, True])
 def test_translated_pair_labels_end_to_end(tmp_path, geodetic):
-    render = pytest.importorskip("datagen.render")
-    pair = pytest.importorskip("datagen.pair")
-    from datagen.shards import read_shard
+    from datagen import pairs as pair
+    from datagen.views import render
+    from datagen.shards.tar import read_shard
 
     world = tmp_path / "world"
     synth.synth_dataset(world, n_panos=4, spacing_m=3.0, width=512, seed=11, n_scenes=1, geodetic=geodetic)

@@ -114,8 +114,8 @@ def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
     from typer.testing import CliRunner
 
     from datagen.cli import app
-    from datagen.pair import pair_dataset
-    from datagen.render import render_dataset
+    from datagen.pairs.stage import pair_dataset
+    from datagen.views.render import render_dataset
 
     data = tmp_path / "data"
     render_dataset(None, data, views_per_pano=8, size=64, workers=1, progress=False)
@@ -130,7 +130,7 @@ def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
     # resume with only the new step count: batch size, image size and workers come from the run
     r = cli.invoke(app, ["train", str(data), "--out", str(run), "--steps", "3", "--resume"])
     assert r.exit_code == 0, r.output
-    from datagen.loader import PairLoader
+    from datagen.loader.pairloader import PairLoader
     nb = len(PairLoader(data, batch_size=4, image_size=64, num_workers=0))
     ck = load_checkpoint(run / "checkpoint.pt")
     # the resumed run went on from the loader's saved place (a fresh loader would stand at batch 1)
@@ -151,8 +151,8 @@ def test_demo_data_holds_out_the_fixed_scenes_and_tables_split_real_from_synth(t
     # the demo's split rule and per-group tables on a tiny version of its data (no training)
     import pyarrow.parquet as pq
 
-    from datagen.pair import pair_dataset
-    from datagen.render import render_dataset
+    from datagen.pairs.stage import pair_dataset
+    from datagen.views.render import render_dataset
     from datagen.train import build_model, demo_catalog, demo_test_scenes, split_tables
 
     catalog = demo_catalog(tmp_path / "panos", synth_scenes=2, synth_width=64, synth_seed=5)

@@ -10,15 +10,15 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen import DatagenError
-from datagen.shards import read_shard, write_shard
-from datagen.verify import verify_dataset
+from datagen.shards.tar import read_shard, write_shard
+from datagen.shards.verify import verify_dataset
 from scale_support import PANORAMAS
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    from datagen.pair import pair_dataset
-    from datagen.render import render_dataset
+    from datagen.pairs.stage import pair_dataset
+    from datagen.views.render import render_dataset
     d = tmp_path_factory.mktemp("verify") / "ds"
     panos = sorted(PANORAMAS.glob("*.jpg"))[:2]
     src = d.parent / "panos"

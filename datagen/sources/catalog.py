@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import DatagenError, storage
-from .geometry import geodetic_to_enu
+from datagen import DatagenError, storage
+from datagen.geometry import geodetic_to_enu
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")
 REQUIRED_COLUMNS = ("pano_id", "path")
@@ -78,7 +78,7 @@ def pano_key(pano_id: str) -> str:
 
 def embedded_dir() -> Path:
     """The sample panoramas shipped inside the package (work from an installed copy, no download)."""
-    return Path(__file__).resolve().parent / "data" / "panoramas"
+    return Path(__file__).resolve().parents[1] / "data" / "panoramas"
 
 
 def load_catalog(source: str | Path | None) -> Catalog:

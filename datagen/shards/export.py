@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import DatagenError
-from . import manifest
-from .pairshards import PAIRS_PARQUET, read_ranges, read_views
-from .storage import atomic_write, makedirs
+from datagen import DatagenError
+from datagen.shards import manifest
+from datagen.pairs.stage import PAIRS_PARQUET, read_ranges, read_views
+from datagen.storage import atomic_write, makedirs
 
 FORMATS = ("extremerotation",)
 

@@ -10,12 +10,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import DatagenError
-from . import geometry as geo
-from . import manifest
-from .pairshards import PAIRS_PARQUET, read_ranges, read_views
-from .pair import _rng
-from .storage import atomic_write
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.shards import manifest
+from datagen.pairs.stage import PAIRS_PARQUET, read_ranges, read_views
+from datagen.pairs.select import _rng
+from datagen.storage import atomic_write
 
 COLOURS = ((0, 200, 255), (255, 80, 200))  # BGR: view 1 amber, view 2 magenta
 ROW_H = 256
@@ -69,7 +69,7 @@ def panorama_paths(data_dir: Path) -> dict[str, str]:
     src = (render.get("catalog") or {}).get("path")
     if not src:
         raise DatagenError(f"{manifest.dataset_path(data_dir)}: no catalog recorded (run `datagen render`)")
-    from .catalog import load_catalog
+    from datagen.sources.catalog import load_catalog
     kind = (render.get("catalog") or {}).get("kind")
     cat = load_catalog(None if kind == "embedded" else src)
     return {p.pano_id: p.path for p in cat.panoramas}

@@ -17,9 +17,9 @@ from typing import Any, Mapping
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import FORMAT_VERSION, DatagenError, __version__
-from .storage import atomic_write, exists, is_url, read_bytes
-from .storage import path as _storage_path
+from datagen import FORMAT_VERSION, DatagenError, __version__
+from datagen.storage import atomic_write, exists, is_url, read_bytes
+from datagen.storage import path as _storage_path
 
 VERSION_KEY = b"datagen_format_version"
 KIND_KEY = b"datagen_kind"

@@ -13,9 +13,9 @@ import math
 import cv2
 import numpy as np
 
-from . import DatagenError
-from . import geometry as geo
-from .panorama import MAX_WIDTH, needed_width
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.sources.panorama import MAX_WIDTH, needed_width
 
 # cv2's atan2 errs by up to ~1.7e-4 rad: sub-0.1-pixel while a level has at most this many
 # pixels per radian (4096 px per turn); finer levels use numpy's exact arctan2

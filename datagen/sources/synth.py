@@ -22,10 +22,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import DatagenError, __version__
-from . import geometry as g
-from . import storage
-from .executor import map_units
+from datagen import DatagenError, __version__
+from datagen import geometry as g
+from datagen import storage
+from datagen.executor import map_units
 
 SCENE_KINDS = ("street", "room")
 CAMERA_HEIGHT_M = 1.7

@@ -21,14 +21,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from . import FORMAT_VERSION, DatagenError, __version__
-from . import manifest
-from .catalog import Catalog, Panorama, load_catalog
-from .executor import default_workers, map_units
-from .geometry import wrap_deg, world_to_camera
-from .shards import sha256_file, shard_name, write_shard
-from . import storage
-from .storage import listdir, makedirs, remove, remove_temporaries
+from datagen import FORMAT_VERSION, DatagenError, __version__
+from datagen.shards import manifest
+from datagen.sources.catalog import Catalog, Panorama, load_catalog
+from datagen.executor import default_workers, map_units
+from datagen.geometry import wrap_deg, world_to_camera
+from datagen.shards.tar import sha256_file, shard_name, write_shard
+from datagen import storage
+from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
 VIEWS_DIR, PARTS_DIR = "views", "parts"
 VIEWS_TABLE, PANORAMAS_TABLE = "views.parquet", "panoramas.parquet"
@@ -131,8 +131,8 @@ def _unit_fingerprint(params: dict, panos: list[Panorama]) -> str:
 
 def _render_panorama(p: Panorama, params: dict):
     """Decode once, cut every view; returns the samples and the manifest rows (without offsets)."""
-    from .panorama import needed_width, read_panorama
-    from .perspective import PanoramaSampler
+    from datagen.sources.panorama import needed_width, read_panorama
+    from datagen.views.perspective import PanoramaSampler
     import cv2
 
     size, fov, n = params["size"], params["fov"], params["views_per_pano"]
@@ -329,7 +329,7 @@ def _clear(out: Path) -> None:
                 remove(out / sub / name)
     for name in (VIEWS_TABLE, PANORAMAS_TABLE, manifest.DATASET_JSON):
         remove(out / name)
-    from .pairshards import PAIRS_DIR, PAIRS_PARQUET
+    from datagen.pairs.stage import PAIRS_DIR, PAIRS_PARQUET
     for name in listdir(out / PAIRS_DIR):
         if name.endswith(".tar") or ".tmp-" in name:
             remove(out / PAIRS_DIR / name)

@@ -41,9 +41,9 @@ import numpy as np
 import torch
 import webdataset as wds
 
-from . import DatagenError
-from .manifest import check_table_version
-from .panorama import jpeg_size
+from datagen import DatagenError
+from datagen.shards.manifest import check_table_version
+from datagen.sources.panorama import jpeg_size
 
 log = logging.getLogger(__name__)
 

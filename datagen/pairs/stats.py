@@ -11,11 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import DatagenError
-from . import geometry as geo
-from . import manifest
-from .pairshards import PAIRS_PARQUET
-from .storage import atomic_write
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.shards import manifest
+from datagen.pairs.stage import PAIRS_PARQUET
+from datagen.storage import atomic_write
 
 SPLIT_COLOURS = {"train": (200, 120, 40), "test": (40, 140, 240)}  # BGR
 

@@ -11,8 +11,8 @@ import os
 import tarfile
 from dataclasses import dataclass, field
 
-from . import DatagenError
-from .storage import atomic_write, open_read
+from datagen import DatagenError
+from datagen.storage import atomic_write, open_read
 
 
 @dataclass

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import FORMAT_VERSION, DatagenError
-from . import storage
-from .manifest import DATASET_JSON, check_table_version
+from datagen import FORMAT_VERSION, DatagenError
+from datagen import storage
+from datagen.shards.manifest import DATASET_JSON, check_table_version
 
 SOI, EOI = b"\xff\xd8", b"\xff\xd9"
 

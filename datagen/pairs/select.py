@@ -19,8 +19,8 @@ from typing import Mapping
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import DatagenError
-from . import geometry as geo
+from datagen import DatagenError
+from datagen import geometry as geo
 
 SPLITS = ("train", "test")
 DEFAULT_TEST_SCENE_FRACTION = 0.1
@@ -442,16 +442,3 @@ def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.nd
         "overlap": np.asarray(geo.overlap_class(angle)).reshape(-1).astype(str),
         "translation": t, "translation_m": dist,
     }
-
-
-def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
-                 cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
-                 shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
-                 progress=True):
-    """`datagen pair`: the library entry point (selection here, writing in datagen.pairshards)."""
-    from .pairshards import pair_dataset as run
-    return run(data_dir, max_translation=max_translation, min_translation=min_translation,
-               pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
-               overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes,
-               shard_size=shard_size, seed=seed, workers=workers, overwrite=overwrite, executor=executor,
-               ray_address=ray_address, progress=progress)

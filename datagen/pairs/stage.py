@@ -18,14 +18,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from . import DatagenError
-from . import executor as ex
-from . import geometry as geo
-from . import manifest
-from .pair import LABEL_COLUMNS, SPLITS, _rng, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs
-from .shards import sha256_file, shard_name
-from . import storage
-from .storage import atomic_write, listdir, remove, remove_temporaries
+from datagen import DatagenError
+from datagen import executor as ex
+from datagen import geometry as geo
+from datagen.shards import manifest
+from datagen.pairs.select import LABEL_COLUMNS, SPLITS, _rng, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs
+from datagen.shards.tar import sha256_file, shard_name
+from datagen import storage
+from datagen.storage import atomic_write, listdir, remove, remove_temporaries
 
 VIEWS_PARQUET = "views.parquet"
 PAIRS_PARQUET = "pairs.parquet"
@@ -162,7 +162,7 @@ _HEADER, _HEADER_SUM = _header_template()
 
 
 def ustar_header(name: str, size: int) -> bytes:
-    """The header tarfile writes for datagen.shards' members (USTAR, mode 644, no owner, mtime 0).
+    """The header tarfile writes for datagen.shards.tar' members (USTAR, mode 644, no owner, mtime 0).
 
     Building it directly is ~10x cheaper than tarfile.addfile; tests check it byte for byte.
     """
@@ -178,7 +178,7 @@ def ustar_header(name: str, size: int) -> bytes:
 
 
 def write_tar(path, samples: list[tuple[str, dict[str, bytes]]]) -> dict:
-    """The bytes datagen.shards.write_shard writes for `samples`, streamed (no tar module, no join)."""
+    """The bytes datagen.shards.tar.write_shard writes for `samples`, streamed (no tar module, no join)."""
     pieces = []
     total = 0
     for key, parts in samples:

@@ -1,0 +1,1 @@
+"""Sources: panorama catalogs, panorama decoding and the procedural world."""
