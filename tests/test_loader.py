@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from datagen import DatagenError
+from datagen import seeding
 from datagen.loader import pairloader as L
 from datagen.loader.pairloader import PairLoader
 from datagen.shards.manifest import write_table
@@ -258,7 +259,7 @@ def test_plan_covers_every_position_once():
     assert wrapped == [(3, 0, 4), (2, 0, 6)]
     per_worker = [L.worker_range(5, 1, w, 2, 4) for w in range(2)]
     assert per_worker == [(20, 32, 3), (32, 40, 2)]
-    order_out = L.buffer_order(50, 8, L._rng(0))
+    order_out = L.buffer_order(50, 8, seeding.py_random(0))
     assert sorted(order_out) == list(range(50)) and order_out != list(range(50))
     assert all(o <= k + 8 for k, o in enumerate(order_out))  # a buffer of 8 cannot reach further
     assert list(L.shuffled(iter(range(50)), order_out, 10)) == order_out[10:]

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 import webdataset as wds
 
-from datagen import DatagenError
+from datagen import DatagenError, seeding
 from datagen.shards.manifest import check_table_version
 from datagen.sources.panorama import jpeg_size
 
@@ -265,14 +265,10 @@ def scan_shard(url: str) -> tuple[int, str | None]:
 
 # --- the epoch plan (pure functions) ---
 
-def _rng(*parts: int) -> random.Random:
-    return random.Random(int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0]))
-
-
 def shard_order(n: int, seed: int, epoch: int, shuffle: bool) -> list[int]:
     order = list(range(n))
     if shuffle:
-        _rng(seed, epoch, 0).shuffle(order)
+        seeding.py_random(seed, epoch, 0).shuffle(order)
     return order
 
 
@@ -722,7 +718,7 @@ class PairDataset(torch.utils.data.IterableDataset):
         order = shard_order(len(s.urls), s.seed, s.epoch, s.shuffle)
         pieces = [(s.urls[i], a, b) for i, a, b in segments(s.counts, order, first, stop)]
         n = stop - first
-        out_order = (buffer_order(n, s.shuffle_buffer, _rng(s.seed, s.epoch, 1, s.rank, worker, n_workers))
+        out_order = (buffer_order(n, s.shuffle_buffer, seeding.py_random(s.seed, s.epoch, 1, s.rank, worker, n_workers))
                      if s.shuffle else list(range(n)))
         skip = len(range(worker, s.skip_batches, n_workers)) * s.batch_size
         counters = Counters()

@@ -14,7 +14,7 @@ from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.shards import manifest
 from datagen.pairs.stage import PAIRS_PARQUET, read_ranges, read_views
-from datagen.pairs.select import _rng
+from datagen.pairs.select import stream
 from datagen.storage import atomic_write
 
 COLOURS = ((0, 200, 255), (255, 80, 200))  # BGR: view 1 amber, view 2 magenta
@@ -87,7 +87,7 @@ def _label(img: np.ndarray, text: str, y: int = 16) -> None:
 def choose_pairs(pairs: dict, n: int, seed: int) -> list[int]:
     """n pairs, cross-panorama ones first in line when there are any, deterministic from seed."""
     k = len(pairs["pair_id"])
-    perm = _rng(seed, "preview").permutation(k)
+    perm = stream(seed, "preview").permutation(k)
     cross = [i for i in perm if pairs["pano1"][i] != pairs["pano2"][i]]
     same = [i for i in perm if pairs["pano1"][i] == pairs["pano2"][i]]
     out = []

@@ -12,14 +12,13 @@ pair straddles them.
 from __future__ import annotations
 
 import math
-import zlib
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from datagen import DatagenError
+from datagen import DatagenError, seeding
 from datagen import geometry as geo
 
 SPLITS = ("train", "test")
@@ -34,9 +33,9 @@ LABEL_COLUMNS = (
 )
 
 
-def _rng(seed: int, tag: str) -> np.random.Generator:
+def stream(seed: int, tag: str) -> np.random.Generator:
     """An independent stream per purpose, so changing one step never shifts another's draws."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(tag.encode())]))
+    return seeding.generator(seed, seeding.tag_key(tag))
 
 
 # --- options ---
@@ -295,7 +294,7 @@ def _choose_test_scenes(scenes: np.ndarray, test_scenes, test_pairs: int, seed: 
         return []
     frac = DEFAULT_TEST_SCENE_FRACTION if spec is None else spec
     n = min(len(uniq) - 1, max(1, int(round(frac * len(uniq)))))
-    perm = _rng(seed, "test-scenes").permutation(len(uniq))
+    perm = stream(seed, "test-scenes").permutation(len(uniq))
     return sorted(uniq[perm[:n]].tolist())
 
 
@@ -349,9 +348,9 @@ def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_t
 
     R = view_rotations(views)[order]
 
-    rng_same = _rng(seed, "same")
-    rng_cross = _rng(seed, "cross")
-    rng_mix = _rng(seed, "mix")
+    rng_same = stream(seed, "same")
+    rng_cross = stream(seed, "cross")
+    rng_mix = stream(seed, "mix")
     per_pano = 5 * size if pairs_per_pano is None else np.full(P, int(pairs_per_pano), np.int64)
     factor = 1 if weights is None else CANDIDATE_FACTOR
     a, b = _within_pano(start, size, per_pano * factor, n, rng_same)
@@ -381,7 +380,7 @@ def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_t
         notes.append(f"held-out scenes give only {len(test_idx)} test pairs (asked for {test_pairs})")
     keep = split == 0
     if len(test_idx):
-        pick = _rng(seed, "test-subset").permutation(len(test_idx))[: int(test_pairs)]
+        pick = stream(seed, "test-subset").permutation(len(test_idx))[: int(test_pairs)]
         keep[test_idx[np.sort(pick)]] = True
     a, b, split = a[keep], b[keep], split[keep]
     return Selection(order[a], order[b], split.astype(np.int8), test_list, notes)

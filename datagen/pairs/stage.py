@@ -22,7 +22,7 @@ from datagen import DatagenError
 from datagen import executor as ex
 from datagen import geometry as geo
 from datagen.shards import manifest
-from datagen.pairs.select import LABEL_COLUMNS, SPLITS, _rng, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs
+from datagen.pairs.select import LABEL_COLUMNS, SPLITS, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs, stream
 from datagen.shards.tar import sha256_file, shard_name
 from datagen import storage
 from datagen.storage import atomic_write, listdir, remove, remove_temporaries
@@ -300,7 +300,7 @@ def build_pairs(views, sel, *, shard_size: int, seed: int) -> dict[str, np.ndarr
     parts = []
     for code, split in enumerate(SPLITS):
         idx = np.flatnonzero(sel.split == code)
-        idx = idx[_rng(seed, f"shuffle-{split}").permutation(len(idx))]
+        idx = idx[stream(seed, f"shuffle-{split}").permutation(len(idx))]
         parts.append((split, idx))
     order = np.concatenate([p[1] for p in parts]).astype(np.int64)
     rows = pair_labels(views, sel.view1[order], sel.view2[order])

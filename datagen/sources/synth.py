@@ -24,7 +24,7 @@ import numpy as np
 
 from datagen import DatagenError, __version__
 from datagen import geometry as g
-from datagen import storage
+from datagen import seeding, storage
 from datagen.executor import map_units
 
 SCENE_KINDS = ("street", "room")
@@ -150,10 +150,6 @@ def _band(x, lo, hi, f) -> np.ndarray:
     return np.clip((np.minimum(x + f / 2, hi) - np.maximum(x - f / 2, lo)) / f, 0.0, 1.0)
 
 
-def _rng(seed, *keys) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *keys]))
-
-
 # --- the scene ---
 
 def make_scene(kind: str = "street", seed: int = 0, *, length_m: float = 60.0,
@@ -167,7 +163,7 @@ def make_scene(kind: str = "street", seed: int = 0, *, length_m: float = 60.0,
 
 
 def _make_street(seed, length, center) -> Scene:
-    rng = _rng(seed, 1)
+    rng = seeding.generator(seed, 1)
     cx, cz = center[0], center[1]  # world x = east, world z = north
     road = float(rng.uniform(3.2, 4.2))
     pave = float(rng.uniform(2.5, 3.5))
@@ -239,7 +235,7 @@ def _make_street(seed, length, center) -> Scene:
 
 
 def _make_room(seed, length, center) -> Scene:
-    rng = _rng(seed, 2)
+    rng = seeding.generator(seed, 2)
     cx, cz = center[0], center[1]
     half_w = float(rng.uniform(4.5, 6.0))
     height = float(rng.uniform(3.2, 4.2))
@@ -701,7 +697,7 @@ def render_pinhole(scene: Scene, position_enu, R_c2w, width: int, height: int, f
 
 def synth_path(kind: str, n: int, spacing_m: float, seed: int):
     """Scene-local ENU positions (n, 3) and compass headings (n,) along a meandering path north."""
-    rng = _rng(seed, 3)
+    rng = seeding.generator(seed, 3)
     s = np.arange(n) * spacing_m + rng.uniform(-0.3, 0.3, n) * spacing_m
     s -= s.mean()
     lateral = 0.5 if kind == "street" else 0.8  # keeps clear of parked cars and pillars
@@ -763,7 +759,7 @@ def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: fl
     per = [n_panos // n_scenes + (1 if k < n_panos % n_scenes else 0) for k in range(n_scenes)]
     rows, scenes, units = [], [], []
     for k, m in enumerate(per):
-        scene_seed = int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, k]).generate_state(1)[0])
+        scene_seed = int(seeding.sequence(seed, k).generate_state(1)[0])
         center = (k * SCENE_SPACING_EAST_M, 0.0, 0.0)
         length = max(m - 1, 1) * spacing_m * 1.3 + 4.0
         scene = make_scene(kind, scene_seed, length_m=length, center_enu=center)

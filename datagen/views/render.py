@@ -27,7 +27,7 @@ from datagen.sources.catalog import Catalog, Panorama, load_catalog
 from datagen.executor import default_workers, map_units
 from datagen.geometry import wrap_deg, world_to_camera
 from datagen.shards.tar import sha256_file, shard_name, write_shard
-from datagen import storage
+from datagen import seeding, storage
 from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
 VIEWS_DIR, PARTS_DIR = "views", "parts"
@@ -59,15 +59,9 @@ PANORAMA_SCHEMA = pa.schema([
 
 # --- views: angles and ids ---
 
-def pano_seed(seed: int, pano_id: str) -> np.random.SeedSequence:
-    """SeedSequence for one panorama: (seed, sha256 of its id), independent of everything else."""
-    h = int.from_bytes(hashlib.sha256(pano_id.encode("utf-8")).digest()[:16], "little")
-    return np.random.SeedSequence([int(seed), h])
-
-
 def draw_views(seed: int, pano_id: str, n: int, pitch_min: float, pitch_max: float):
     """(yaw, pitch) in degrees: yaw uniform in [-180, 180), pitch uniform in [pitch_min, pitch_max]."""
-    rng = np.random.default_rng(pano_seed(seed, pano_id))
+    rng = seeding.generator(seed, seeding.name_key(pano_id))  # one stream per panorama
     yaw = rng.uniform(-180.0, 180.0, n)
     pitch = rng.uniform(pitch_min, pitch_max, n) if pitch_max > pitch_min else np.full(n, float(pitch_min))
     return yaw, pitch
