@@ -25,6 +25,7 @@ from datagen.shards import manifest
 from datagen.pairs.select import LABEL_COLUMNS, SPLITS, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs, stream
 from datagen.shards.tar import sha256_file, shard_name
 from datagen import storage
+from datagen.progress import Bar
 from datagen.storage import atomic_write, listdir, remove, remove_temporaries
 
 VIEWS_PARQUET = "views.parquet"
@@ -395,19 +396,9 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         units.append((str(data_dir), rel, shard_columns(rows, views, by_shard[rel])))
 
     n_workers = ex.default_workers() if workers is None else max(1, int(workers))
-    bar = None
-    if progress and units:
-        from rich.progress import Progress
-        bar = Progress(transient=True)
-        task = bar.add_task("pair shards", total=len(units))
-        bar.start()
-    try:
-        for r in _map(write_pair_shard, units, n_workers, executor, ray_address,
-                      (lambda r: bar.advance(task)) if bar else None):
+    with Bar("pair shards", len(units), enabled=progress and bool(units), transient=True) as bar:
+        for r in _map(write_pair_shard, units, n_workers, executor, ray_address, lambda r: bar.advance()):
             done[r["path"]] = r
-    finally:
-        if bar:
-            bar.stop()
 
     table = pairs_table(rows)
     manifest.write_table(data_dir / PAIRS_PARQUET, table, kind=PAIRS_KIND)

@@ -28,6 +28,7 @@ from datagen.executor import default_workers, map_units
 from datagen.geometry import wrap_deg, world_to_camera
 from datagen.shards.tar import sha256_file, shard_name, write_shard
 from datagen import seeding, storage
+from datagen.progress import Bar
 from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
 VIEWS_DIR, PARTS_DIR = "views", "parts"
@@ -381,11 +382,9 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
         u.single_thread = workers > 1 and len(todo) > 1
 
     total = len(panos) * params["views_per_pano"]
-    bar = _progress(progress)
-    with bar:
-        task = bar.add_task("render", total=total)
-        bar.update(task, advance=sum(r.count + len(r.skipped) * params["views_per_pano"] for r in results.values()))
-        on_done = lambda r: bar.update(task, advance=r.count + len(r.skipped) * params["views_per_pano"])  # noqa: E731
+    done = sum(r.count + len(r.skipped) * params["views_per_pano"] for r in results.values())
+    with Bar("render", total, enabled=progress, unit="views", completed=done) as bar:
+        on_done = lambda r: bar.advance(r.count + len(r.skipped) * params["views_per_pano"])  # noqa: E731
         for r in map_units(render_unit, todo, workers, on_done=on_done, **map_kw):
             results[r.index] = r
 
@@ -430,27 +429,3 @@ def _merge(out: Path, catalog: Catalog, units: list[Unit], results: list[UnitRes
                          "shard": None if bad else r.shard, "skipped": reasons.get(p.pano_id, "")})
     manifest.write_table(out / PANORAMAS_TABLE, pa.Table.from_pylist(rows, schema=PANORAMA_SCHEMA),
                          kind="panoramas")
-
-
-def _progress(enabled: bool):
-    """A rich progress bar on stderr, or a silent stand-in."""
-    if not enabled:
-        return _NoProgress()
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("views"), TimeRemainingColumn(), console=Console(stderr=True))
-
-
-class _NoProgress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-    def add_task(self, *a, **k):
-        return 0
-
-    def update(self, *a, **k):
-        pass
