@@ -31,7 +31,8 @@ if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 from datagen.pairs.select import pair_labels, select_pairs  # noqa: E402
-from datagen.pairs.stage import build_pairs, read_views, shard_columns, write_pair_shard  # noqa: E402
+from datagen.shards.manifest import read_views  # noqa: E402
+from datagen.pairs.stage import build_pairs, shard_columns, write_pair_shard  # noqa: E402
 
 GOAL_SECONDS, GOAL_RATIO = 10.0, 2.0
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import tarfile
 
 import cv2
 import numpy as np
@@ -22,6 +21,8 @@ import numpy as np
 from datagen import DatagenError, storage
 from datagen import geometry as geo
 from datagen.evaluate import GROUPS, metrics_table
+from datagen.shards.layout import PAIR_MEMBERS
+from datagen.shards.tar import read_shard
 
 RATIO = 0.75
 MIN_INLIERS = 10
@@ -136,17 +137,8 @@ def read_pairs(data, split: str = "test"):
         raise DatagenError(f"{path}: no {split} pairs")
     for rel in shards:
         sp = storage.join(data, rel)
-        parts: dict[str, dict[str, bytes]] = {}
-        try:
-            with tarfile.open(fileobj=io.BytesIO(storage.read_bytes(sp)), mode="r:") as tar:
-                for ti in tar:
-                    if ti.isfile():
-                        key, _, ext = ti.name.partition(".")
-                        parts.setdefault(key, {})[ext] = tar.extractfile(ti).read()
-        except (tarfile.TarError, OSError) as e:
-            raise DatagenError(f"{sp}: unreadable shard: {e}") from e
-        for key, p in parts.items():
-            if {"json", "img1.jpg", "img2.jpg"} <= set(p):
+        for key, p in read_shard(sp):
+            if set(PAIR_MEMBERS) <= set(p):
                 yield json.loads(p["json"]), p["img1.jpg"], p["img2.jpg"]
 
 

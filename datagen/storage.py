@@ -164,6 +164,38 @@ def read_range(path: str | os.PathLike, offset: int, size: int) -> bytes:
     return data
 
 
+def read_ranges(path: str | os.PathLike, ranges: list[tuple[int, int]], gap: int = 1 << 16,
+                max_block: int = 1 << 24) -> dict[tuple[int, int], memoryview]:
+    """{(offset, size): bytes} for byte ranges of one file; nearby ranges are read as one block
+    (few syscalls, no seeks back; remotely one ranged GET per block)."""
+    out: dict[tuple[int, int], memoryview] = {}
+    todo = sorted(set(ranges))
+    fd = None
+    if not is_url(path):
+        try:
+            fd = os.open(_local(path), os.O_RDONLY)
+        except OSError as e:
+            raise DatagenError(f"{path}: cannot read: {_why(e)}") from e
+    try:
+        i = 0
+        while i < len(todo):
+            j, lo, hi = i, todo[i][0], todo[i][0] + todo[i][1]
+            while j + 1 < len(todo) and todo[j + 1][0] - hi <= gap and todo[j + 1][0] + todo[j + 1][1] - lo <= max_block:
+                j += 1
+                hi = max(hi, todo[j][0] + todo[j][1])
+            block = os.pread(fd, hi - lo, lo) if fd is not None else read_range(path, lo, hi - lo)
+            if len(block) != hi - lo:
+                raise DatagenError(f"{path}: truncated: wanted bytes {lo}..{hi}, got {len(block)}")
+            mv = memoryview(block)
+            for off, size in todo[i:j + 1]:
+                out[(off, size)] = mv[off - lo: off - lo + size]
+            i = j + 1
+    finally:
+        if fd is not None:
+            os.close(fd)
+    return out
+
+
 def join(base: str | os.PathLike, *parts: str) -> str:
     """Join path parts; a URL keeps its scheme and uses '/'."""
     if is_url(base):

@@ -17,6 +17,7 @@ import torch
 from datagen import DatagenError
 from datagen import seeding
 from datagen.loader import pairloader as L
+from datagen.shards.tar import tar_samples
 from datagen.loader.pairloader import PairLoader
 from datagen.shards.manifest import write_table
 from datagen.shards.tar import write_shard
@@ -286,10 +287,10 @@ def test_tar_reader_reads_other_writers(tmp_path, fmt):
                     ti.size = len(data)
                     tar.addfile(ti, io.BytesIO(data))
     with open(path, "rb") as f:
-        got = list(L.tar_samples(f))
+        got = list(tar_samples(f))
     assert got == samples
     with open(path, "rb") as f:
-        assert [k for k, _ in L.tar_samples(f, 1, 2)] == [samples[1][0]]
+        assert [k for k, _ in tar_samples(f, 1, 2)] == [samples[1][0]]
     assert L.scan_shard(str(path)) == (3, None)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) * 3 // 5])  # cut inside a sample

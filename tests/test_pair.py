@@ -18,7 +18,8 @@ from datagen import DatagenError, FORMAT_VERSION
 from datagen.shards import manifest
 from datagen.sources.catalog import load_catalog
 from datagen.pairs.select import parse_overlap_mix, select_pairs
-from datagen.pairs.stage import pair_dataset, read_views
+from datagen.pairs.stage import pair_dataset
+from datagen.shards.manifest import read_views
 from datagen.shards.tar import read_shard, write_shard
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -395,17 +396,3 @@ def test_bad_inputs(tmp_path):
             pair_dataset(fresh(f"opt{len(list(tmp_path.iterdir()))}"), **kw, **bad)
     # the readers agree with what the fixture wrote
     assert set(read_views(base)["view_id"]) == {f"p{i:02d}-{k:03d}" for i in range(4) for k in range(4)}
-
-
-def test_streamed_tar_equals_shards_module(tmp_path):
-    from datagen.pairs.stage import write_tar
-    from datagen.shards.tar import tar_bytes
-    rng = np.random.default_rng(0)
-    samples = [(f"train-{i:08d}", {"img1.jpg": rng.bytes(int(rng.integers(1, 3000))),
-                                   "img2.jpg": rng.bytes(512), "json": b"{}"}) for i in range(7)]
-    info = write_tar(tmp_path / "a.tar", samples)
-    want, _ = tar_bytes(samples)
-    got = (tmp_path / "a.tar").read_bytes()
-    assert got == want and info["size"] == len(want)
-    assert info["sha256"] == hashlib.sha256(want).hexdigest()
-    assert [k for k, _ in read_shard(tmp_path / "a.tar")] == [k for k, _ in samples]

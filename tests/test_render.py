@@ -18,7 +18,8 @@ from datagen.cli import app
 from datagen.geometry import wrap_deg, world_to_camera
 from datagen.sources.panorama import read_panorama
 from datagen.views.perspective import PanoramaSampler
-from datagen.views.render import JSON_FIELDS, VIEW_SCHEMA, draw_views, render_dataset
+from datagen.shards.layout import VIEW_JSON_FIELDS, VIEW_SCHEMA
+from datagen.views.render import draw_views, render_dataset
 from datagen.shards.tar import read_shard, sha256_file
 from datagen.storage import read_range
 
@@ -72,8 +73,8 @@ def test_manifest_points_at_the_jpeg_bytes_and_json_matches(tmp_path, panos):
         assert data == members[v["view_id"]]["jpg"]
         assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (64, 64, 3)
         meta = json.loads(members[v["view_id"]]["json"])
-        assert list(meta) == JSON_FIELDS
-        for f in JSON_FIELDS:
+        assert list(meta) == VIEW_JSON_FIELDS
+        for f in VIEW_JSON_FIELDS:
             if isinstance(v[f], float) and np.isnan(v[f]):
                 assert meta[f] is None
             else:

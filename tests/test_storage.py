@@ -147,6 +147,10 @@ class _FullDisk(io.RawIOBase):
 def test_disk_full_leaves_nothing(tmp_path, monkeypatch):
     real_fdopen = os.fdopen
     monkeypatch.setattr(storage.os, "fdopen", lambda fd, mode: _FullDisk(real_fdopen(fd, mode), 100))
+
+    def writev(fd, buffers):  # the shard writer's gathered write fills the disk too
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(storage.os, "writev", writev)
     target = tmp_path / "views" / "views-000000.tar"
     with pytest.raises(DatagenError, match=r"views-000000\.tar: cannot write: No space left on device"):
         write_shard(target, [("k", {"jpg": b"\xff" * 5000})])

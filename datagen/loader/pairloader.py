@@ -42,12 +42,14 @@ import torch
 import webdataset as wds
 
 from datagen import DatagenError, seeding
+from datagen.shards.layout import PAIR_MEMBERS
 from datagen.shards.manifest import check_table_version
+from datagen.shards.tar import TarError, split_name, tar_members, tar_samples
 from datagen.sources.panorama import jpeg_size
 
 log = logging.getLogger(__name__)
 
-REQUIRED = ("img1.jpg", "img2.jpg", "json")
+REQUIRED = PAIR_MEMBERS
 OVERLAP = {"large": 0, "small": 1, "none": 2}
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -121,115 +123,6 @@ def expand_urls(source: str | Sequence[str]) -> list[str]:
     return [u for item in items for u in braceexpand.braceexpand(os.fspath(item))]
 
 
-# --- tar members ---
-# A small ustar reader: tarfile parses headers in Python at ~90 us each, a sizeable share of a
-# pair's decode time; this one reads what webdataset shards hold (ustar, GNU long names, pax paths).
-
-BLOCK = 512
-_ZERO_BLOCK = bytes(BLOCK)
-
-
-class TarError(Exception):
-    pass
-
-
-def _read(f, n: int) -> bytes:
-    data = f.read(n)
-    if len(data) != n:
-        raise TarError(f"unexpected end of data (wanted {n} bytes, got {len(data)})")
-    return data
-
-
-def _skip(f, n: int, seekable: bool) -> None:
-    if seekable:
-        f.seek(n, os.SEEK_CUR)  # past the end is caught by the next header read
-        return
-    while n > 0:
-        n -= len(_read(f, min(n, 1 << 20)))
-
-
-def _octal(field: bytes) -> int:
-    if field[:1] and field[0] & 0x80:  # base-256 (GNU, large sizes)
-        return int.from_bytes(field[1:], "big")
-    field = field.split(b"\0", 1)[0].strip()
-    return int(field, 8) if field else 0
-
-
-def tar_members(f) -> Iterator[tuple[str, int, bool]]:
-    """(name, size, is_file, read) per member; read() returns the data, else it is skipped."""
-    seekable = _seekable(f)
-    long_name = None
-    while True:
-        block = f.read(BLOCK)
-        if len(block) != BLOCK:  # every writer ends a tar with zero blocks: without them it was cut
-            raise TarError("cut short (no end-of-archive marker)" if not block else "truncated header")
-        if block == _ZERO_BLOCK:
-            return
-        if _octal(block[148:156]) != int(np.frombuffer(block, np.uint8).sum()) - sum(block[148:156]) + 256:
-            raise TarError("bad header checksum")
-        size, kind = _octal(block[124:136]), block[156:157]
-        name = block[:100].split(b"\0", 1)[0]
-        prefix = block[345:500].split(b"\0", 1)[0] if block[257:262] == b"ustar" else b""
-        name = (prefix + b"/" + name if prefix else name).decode("utf-8", "replace")
-        padded = -(-size // BLOCK) * BLOCK
-        if kind in (b"L", b"x"):
-            meta = _read(f, padded)[:size]
-            if kind == b"L":
-                long_name = meta.split(b"\0", 1)[0].decode("utf-8", "replace")
-            else:
-                for rec in meta.decode("utf-8", "replace").splitlines():
-                    _, _, kv = rec.partition(" ")
-                    if kv.startswith("path="):
-                        long_name = kv[5:]
-            continue
-        if long_name is not None:
-            name, long_name = long_name, None
-        done = []
-
-        def read(size=size, padded=padded):
-            done.append(True)
-            data = _read(f, size)
-            _skip(f, padded - size, seekable)
-            return data
-
-        yield name, size, kind in (b"0", b"\0", b"7"), read
-        if not done:
-            _skip(f, padded, seekable)
-
-
-def split_name(name: str) -> tuple[str | None, str | None]:
-    """(key, extension) as webdataset's base_plus_ext splits a member name ("dir/k.img1.jpg" ->
-    "dir/k", "img1.jpg"), without its regex; (None, None) when the base name has no extension."""
-    base = name.rfind("/") + 1
-    dot = name.find(".", base)
-    return (name[:dot], name[dot + 1:]) if dot > base else (None, None)
-
-
-def tar_samples(stream, start: int = 0, stop: int | None = None) -> Iterator[tuple[str, dict]]:
-    """(key, {ext: bytes}) for samples start..stop-1 of a tar; earlier samples' data is skipped
-    (seeked over where the stream seeks)."""
-    key, parts, index = None, None, -1
-    for name, size, is_file, read in tar_members(stream):
-        k, ext = split_name(name) if is_file else (None, None)
-        if k is None:
-            continue
-        if k != key:
-            if parts is not None:
-                yield key, parts
-            key, index = k, index + 1
-            if stop is not None and index >= stop:
-                return
-            parts = {} if index >= start else None
-        if parts is not None:
-            parts[ext.lower()] = read()
-    if parts is not None:
-        yield key, parts
-
-
-def _seekable(f) -> bool:
-    return bool(getattr(f, "seekable", lambda: False)())
-
-
 def complete(parts: Mapping[str, bytes]) -> bool:
     return all(p in parts for p in REQUIRED)
 
@@ -243,8 +136,8 @@ def scan_shard(url: str) -> tuple[int, str | None]:
     n, key, exts = 0, None, set()
     try:
         with open_url(url) as f:
-            for name, _, is_file, _ in tar_members(f):
-                k, ext = split_name(name) if is_file else (None, None)
+            for m in tar_members(f):
+                k, ext = split_name(m.name) if m.is_file else (None, None)
                 if k is None:
                     continue
                 if k != key:

@@ -21,7 +21,6 @@ from scipy.spatial import cKDTree
 from datagen import DatagenError, seeding
 from datagen import geometry as geo
 
-SPLITS = ("train", "test")
 DEFAULT_TEST_SCENE_FRACTION = 0.1
 PAIRS_PER_VIEW = 10  # default: each view takes part in ~10 pairs of each kind
 CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural

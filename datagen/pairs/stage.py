@@ -6,11 +6,9 @@ Outputs under DIR: `pairs/{train,test}-NNNNNN.tar` (samples `<pair_id>.img1.jpg`
 """
 from __future__ import annotations
 
-import hashlib
 import inspect
 import json
 import os
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -22,19 +20,14 @@ from datagen import DatagenError
 from datagen import executor as ex
 from datagen import geometry as geo
 from datagen.shards import manifest
-from datagen.pairs.select import LABEL_COLUMNS, SPLITS, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs, stream
-from datagen.shards.tar import sha256_file, shard_name
+from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEWS_PARQUET
+from datagen.shards.manifest import read_views
+from datagen.pairs.select import LABEL_COLUMNS, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs, stream
+from datagen.shards.tar import sha256_file, shard_name, write_shard
 from datagen import storage
 from datagen.progress import Bar
 from datagen.storage import atomic_write, listdir, remove, remove_temporaries
 
-VIEWS_PARQUET = "views.parquet"
-PAIRS_PARQUET = "pairs.parquet"
-PAIRS_DIR = "pairs"
-VIEWS_KIND = "views"
-PAIRS_KIND = "pairs"
-VIEW_COLUMNS = ("view_id", "pano_id", "yaw_deg", "pitch_deg", "roll_deg", "shard", "offset", "size",
-                "heading_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
 
 
 @dataclass
@@ -67,36 +60,6 @@ class PairSummary:
 
 # --- inputs ---
 
-def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
-    """DIR/views.parquet as column arrays, version-checked and validated."""
-    path = storage.path(data_dir) / VIEWS_PARQUET
-    if not path.exists():
-        raise DatagenError(f"{path}: does not exist (run `datagen render` first)")
-    manifest.read_dataset(data_dir)  # version check of dataset.json when present
-    table = manifest.read_table(path, kind=VIEWS_KIND, required=list(VIEW_COLUMNS))
-    views = {}
-    for name in table.column_names:
-        if name == "rotation":
-            continue
-        col = table.column(name)
-        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            views[name] = pc.fill_null(col, "").to_numpy(zero_copy_only=False).astype(str)
-        else:
-            views[name] = col.to_numpy(zero_copy_only=False)
-    heading = np.asarray(views["heading_deg"], float)
-    bad = ~np.isfinite(heading) | (np.abs(heading) > 360.0)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise DatagenError(f"{path}: heading_deg {heading[i]} of panorama {str(views['pano_id'][i])!r} "
-                           "is outside [-360, 360]")
-    for name in ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg"):
-        v = np.asarray(views[name], float)
-        if not np.isfinite(v).all():
-            i = int(np.flatnonzero(~np.isfinite(v))[0])
-            raise DatagenError(f"{path}: {name} of view {str(views['view_id'][i])!r} is not a number")
-    return views
-
-
 def check_positions(views: dict[str, np.ndarray], where: str) -> None:
     """Cross-panorama pairing needs a finite position for every panorama."""
     pos = np.stack([np.asarray(views[c], float) for c in ("east_m", "north_m", "up_m")], axis=1)
@@ -111,123 +74,6 @@ def check_positions(views: dict[str, np.ndarray], where: str) -> None:
                            "--max-translation needs a position for every panorama")
 
 
-# --- reading view bytes ---
-
-def read_ranges(path: str, ranges: list[tuple[int, int]], gap: int = 1 << 16) -> dict[tuple[int, int], memoryview]:
-    """Byte ranges of one file, reading nearby ranges as one block (few syscalls, no seeks back)."""
-    out: dict[tuple[int, int], memoryview] = {}
-    todo = sorted(set(ranges))
-    if storage.is_url(path):  # object storage (s3://...): one ranged GET per merged block
-        fd = None
-    else:
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except OSError as e:
-            raise DatagenError(f"{path}: cannot read view shard: {e.strerror or e}") from e
-    try:
-        i = 0
-        while i < len(todo):
-            j, lo, hi = i, todo[i][0], todo[i][0] + todo[i][1]
-            while j + 1 < len(todo) and todo[j + 1][0] - hi <= gap and todo[j + 1][0] + todo[j + 1][1] - lo <= 1 << 24:
-                j += 1
-                hi = max(hi, todo[j][0] + todo[j][1])
-            block = os.pread(fd, hi - lo, lo) if fd is not None else storage.read_range(path, lo, hi - lo)
-            if len(block) != hi - lo:
-                raise DatagenError(f"{path}: truncated view shard (wanted bytes {lo}..{hi}, got {len(block)})")
-            mv = memoryview(block)
-            for off, size in todo[i:j + 1]:
-                out[(off, size)] = mv[off - lo: off - lo + size]
-            i = j + 1
-    finally:
-        if fd is not None:
-            os.close(fd)
-    return out
-
-
-_BLOCK, _RECORD = 512, 20 * 512
-
-
-def _header_template() -> tuple[bytearray, int]:
-    h = bytearray(_BLOCK)
-    h[100:108] = b"0000644\0"
-    h[108:116] = b"0000000\0"
-    h[116:124] = b"0000000\0"
-    h[136:148] = b"00000000000\0"
-    h[148:156] = b"        "
-    h[156:157] = b"0"
-    h[257:265] = b"ustar\x0000"
-    return h, sum(h)
-
-
-_HEADER, _HEADER_SUM = _header_template()
-
-
-def ustar_header(name: str, size: int) -> bytes:
-    """The header tarfile writes for datagen.shards.tar' members (USTAR, mode 644, no owner, mtime 0).
-
-    Building it directly is ~10x cheaper than tarfile.addfile; tests check it byte for byte.
-    """
-    n = name.encode("utf-8")
-    if len(n) > 100 or size >= 8 ** 11:
-        raise ValueError(f"member {name!r} needs tarfile's long-name or large-file handling")
-    h = bytearray(_HEADER)
-    h[0:len(n)] = n
-    sz = b"%011o\0" % size
-    h[124:136] = sz
-    h[148:156] = b"%06o\0 " % (_HEADER_SUM + sum(n) + sum(sz))
-    return bytes(h)
-
-
-def write_tar(path, samples: list[tuple[str, dict[str, bytes]]]) -> dict:
-    """The bytes datagen.shards.tar.write_shard writes for `samples`, streamed (no tar module, no join)."""
-    pieces = []
-    total = 0
-    for key, parts in samples:
-        if "." in key or "/" in key:
-            raise ValueError(f"sample key {key!r} must not contain '.' or '/'")
-        for ext, data in parts.items():
-            size = len(data)
-            pieces.append(ustar_header(f"{key}.{ext}", size))
-            pieces.append(data)
-            pad = -size % _BLOCK
-            if pad:
-                pieces.append(_ZEROS[:pad])
-            total += _BLOCK + size + pad
-    end = 2 * _BLOCK
-    end += -(total + end) % _RECORD
-    pieces.append(bytes(end))
-    total += end
-    h = hashlib.sha256()
-
-    def digest():  # hashlib drops the GIL on large buffers: hashing overlaps the writes and fsync
-        for p in pieces:
-            h.update(p)
-
-    hasher = threading.Thread(target=digest, daemon=True)
-    hasher.start()
-    if storage.is_url(path):  # object storage: atomic_write buffers and sends one PUT
-        with atomic_write(path) as f:
-            for p in pieces:
-                f.write(p)
-        hasher.join()
-        return {"count": len(samples), "size": total, "sha256": h.hexdigest()}
-    with atomic_write(path) as f:
-        f.flush()
-        fd = f.fileno()
-        for i in range(0, len(pieces), 1024):  # gathered writes: no join, few syscalls (IOV_MAX 1024)
-            batch = pieces[i:i + 1024]
-            want = sum(len(p) for p in batch)
-            done = os.writev(fd, batch)
-            if done < want:  # short write: finish the rest plainly
-                f.write(b"".join(bytes(p) for p in batch)[done:])
-                f.flush()
-    hasher.join()
-    return {"count": len(samples), "size": total, "sha256": h.hexdigest()}
-
-
-_ZEROS = memoryview(bytes(_BLOCK))
-
-
 def write_pair_shard(unit: tuple) -> dict:
     """One work unit: (data_dir, shard relpath, shard_columns(...)); JSON built here, in the worker."""
     data_dir, rel, cols = unit
@@ -235,14 +81,14 @@ def write_pair_shard(unit: tuple) -> dict:
     for j in ("1", "2"):
         for src, off, size in zip(cols[f"_src{j}"].tolist(), cols[f"_off{j}"].tolist(), cols[f"_size{j}"].tolist()):
             wanted.setdefault(src, []).append((off, size))
-    got = {src: read_ranges(storage.join(data_dir, src), r) for src, r in sorted(wanted.items())}
+    got = {src: storage.read_ranges(storage.join(data_dir, src), r) for src, r in sorted(wanted.items())}
     src = {j: (cols[f"_src{j}"].tolist(), cols[f"_off{j}"].tolist(), cols[f"_size{j}"].tolist()) for j in "12"}
     out = []
     for k, (pair_id, js) in enumerate(zip(cols["pair_id"].tolist(), sample_jsons(cols))):
         img = [got[src[j][0][k]][(src[j][1][k], src[j][2][k])] for j in "12"]
         out.append((pair_id, {"img1.jpg": img[0], "img2.jpg": img[1], "json": js}))
-    info = write_tar(storage.join(data_dir, rel), out)
-    return {"path": rel, **info}
+    info = write_shard(storage.join(data_dir, rel), out)
+    return {"path": rel, "count": info.count, "size": info.size, "sha256": info.sha256}
 
 
 def _map(fn, units, workers, executor, ray_address, on_done):

@@ -14,7 +14,7 @@ import numpy as np
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.shards import manifest
-from datagen.pairs.stage import PAIRS_PARQUET
+from datagen.shards.layout import PAIRS_PARQUET
 from datagen.storage import atomic_write
 
 SPLIT_COLOURS = {"train": (200, 120, 40), "test": (40, 140, 240)}  # BGR

@@ -17,7 +17,9 @@ import numpy as np
 
 from datagen import DatagenError
 from datagen.shards import manifest
-from datagen.pairs.stage import PAIRS_PARQUET, read_ranges, read_views
+from datagen.shards.layout import PAIRS_PARQUET
+from datagen.shards.manifest import read_views
+from datagen.storage import read_ranges
 from datagen.storage import atomic_write, makedirs
 
 FORMATS = ("extremerotation",)

@@ -14,16 +14,18 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError, __version__
 from datagen.storage import atomic_write, exists, is_url, read_bytes
 from datagen.storage import path as _storage_path
+from datagen.shards.layout import DATASET_JSON, VIEW_COLUMNS, VIEWS_KIND, VIEWS_PARQUET
 
 VERSION_KEY = b"datagen_format_version"
 KIND_KEY = b"datagen_kind"
-DATASET_JSON = "dataset.json"
 
 
 # --- Parquet ---
@@ -165,3 +167,35 @@ def param_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[st
         if old_c.get(k) != new_c.get(k):
             diffs.append(f"{k}: {old_c.get(k)!r} -> {new_c.get(k)!r}")
     return diffs
+
+
+# --- the views manifest, as the pair stage and the tools read it ---
+
+def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
+    """DIR/views.parquet as column arrays, version-checked and validated."""
+    path = _storage_path(data_dir) / VIEWS_PARQUET
+    if not path.exists():
+        raise DatagenError(f"{path}: does not exist (run `datagen render` first)")
+    read_dataset(data_dir)  # version check of dataset.json when present
+    table = read_table(path, kind=VIEWS_KIND, required=list(VIEW_COLUMNS))
+    views = {}
+    for name in table.column_names:
+        if name == "rotation":
+            continue
+        col = table.column(name)
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            views[name] = pc.fill_null(col, "").to_numpy(zero_copy_only=False).astype(str)
+        else:
+            views[name] = col.to_numpy(zero_copy_only=False)
+    heading = np.asarray(views["heading_deg"], float)
+    bad = ~np.isfinite(heading) | (np.abs(heading) > 360.0)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise DatagenError(f"{path}: heading_deg {heading[i]} of panorama {str(views['pano_id'][i])!r} "
+                           "is outside [-360, 360]")
+    for name in ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg"):
+        v = np.asarray(views[name], float)
+        if not np.isfinite(v).all():
+            i = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise DatagenError(f"{path}: {name} of view {str(views['view_id'][i])!r} is not a number")
+    return views

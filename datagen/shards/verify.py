@@ -12,7 +12,6 @@ import hashlib
 import io
 import json
 import os
-import tarfile
 from dataclasses import dataclass, field
 
 import pyarrow as pa
@@ -20,7 +19,9 @@ import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError
 from datagen import storage
-from datagen.shards.manifest import DATASET_JSON, check_table_version
+from datagen.shards.layout import DATASET_JSON, PAIRS_PARQUET, VIEWS_PARQUET
+from datagen.shards.manifest import check_table_version
+from datagen.shards.tar import TarError, tar_members
 
 SOI, EOI = b"\xff\xd8", b"\xff\xd9"
 
@@ -69,14 +70,13 @@ def _members(data: bytes) -> tuple[dict[str, tuple[int, int]], list[str], str | 
     members: dict[str, tuple[int, int]] = {}
     order: list[str] = []
     try:
-        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tar:
-            for ti in tar:
-                if ti.isfile():
-                    members[ti.name] = (ti.offset_data, ti.size)
-                    order.append(ti.name)
-                    if ti.offset_data + ti.size > len(data):
-                        return members, order, f"member {ti.name} runs past the end of the file"
-    except tarfile.TarError as e:
+        for m in tar_members(io.BytesIO(data)):
+            if m.is_file:
+                members[m.name] = (m.offset, m.size)
+                order.append(m.name)
+                if m.offset + m.size > len(data):
+                    return members, order, f"member {m.name} runs past the end of the file"
+    except TarError as e:
         return members, order, str(e) or type(e).__name__
     return members, order, None
 
@@ -192,11 +192,11 @@ def _shards(report: Report, root: str, folder: str, t: dict, records: dict, deep
 
 
 def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
-    path = storage.join(root, "views.parquet")
+    path = storage.join(root, VIEWS_PARQUET)
     records = _records(doc, "render", report)
     if not storage.exists(path):
         if records:
-            report.bad("views.parquet", "missing (dataset.json records view shards)")
+            report.bad(VIEWS_PARQUET, "missing (dataset.json records view shards)")
         return set()
     t = _table(path, "views").to_pydict()
     ids = t["view_id"]
@@ -220,7 +220,7 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
                 report.bad(rel, f"{vid}.json missing")
             else:
                 _check_json(report, rel, f"{vid}.json", data[meta[0]:meta[0] + meta[1]], "view_id", vid)
-        _extra_members(report, rel, order, listed, "views.parquet")
+        _extra_members(report, rel, order, listed, VIEWS_PARQUET)
     return set(ids)
 
 
@@ -230,27 +230,27 @@ PAIR_MEMBERS = ("img1.jpg", "img2.jpg", "json")
 
 
 def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: set[str]) -> None:
-    path = storage.join(root, "pairs.parquet")
+    path = storage.join(root, PAIRS_PARQUET)
     records = _records(doc, "pair", report)
     if not storage.exists(path):
         if records:
-            report.bad("pairs.parquet", "missing (dataset.json records pair shards)")
+            report.bad(PAIRS_PARQUET, "missing (dataset.json records pair shards)")
         return
     raw = storage.read_bytes(path)
     want = (doc.get("pair") or {}).get("pairs_parquet_sha256")
     if want and hashlib.sha256(raw).hexdigest() != want:
-        report.bad("pairs.parquet", "corrupt: sha256 differs from the one recorded in dataset.json")
+        report.bad(PAIRS_PARQUET, "corrupt: sha256 differs from the one recorded in dataset.json")
     try:
         table = pq.read_table(io.BytesIO(raw))
     except pa.ArrowException as e:
-        report.bad("pairs.parquet", f"unreadable Parquet: {e}")
+        report.bad(PAIRS_PARQUET, f"unreadable Parquet: {e}")
         return
     check_table_version(path, table, kind="pairs")
     t = table.to_pydict()
     if view_ids:
         unknown = sorted({v for c in ("view1", "view2") for v in t[c]} - view_ids)
         if unknown:
-            report.bad("pairs.parquet", f"{len(unknown)} pair view(s) not in views.parquet, e.g. {unknown[0]}")
+            report.bad(PAIRS_PARQUET, f"{len(unknown)} pair view(s) not in views.parquet, e.g. {unknown[0]}")
     for rel, rows, (data, members, order) in _shards(report, root, "pairs", t, records, deep):
         rows = sorted(rows, key=lambda k: t["index"][k])
         keys = list(dict.fromkeys(n.partition(".")[0] for n in order))
@@ -275,7 +275,7 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: se
                     _check_jpeg(report, rel, n, blob, deep, None)
                 else:
                     _check_json(report, rel, n, blob, "pair_id", pid)
-        _extra_members(report, rel, order, listed, "pairs.parquet")
+        _extra_members(report, rel, order, listed, PAIRS_PARQUET)
 
 
 def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
@@ -295,10 +295,10 @@ def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
         if doc and doc.get("format_version") != FORMAT_VERSION:
             raise DatagenError(f"{ds}: written by format version {doc.get('format_version')}, "
                                f"this datagen reads version {FORMAT_VERSION}")
-    elif storage.exists(storage.join(root, "views.parquet")):
+    elif storage.exists(storage.join(root, VIEWS_PARQUET)):
         report.bad(DATASET_JSON, "missing: no shard checksums to verify against")
-    has_views = storage.exists(storage.join(root, "views.parquet")) or "render" in doc
-    has_pairs = storage.exists(storage.join(root, "pairs.parquet")) or "pair" in doc
+    has_views = storage.exists(storage.join(root, VIEWS_PARQUET)) or "render" in doc
+    has_pairs = storage.exists(storage.join(root, PAIRS_PARQUET)) or "pair" in doc
     if not (has_views or has_pairs):
         raise DatagenError(f"{root}: no datagen dataset here (no views.parquet, pairs.parquet or dataset.json)")
     view_ids = _verify_views(report, root, doc, deep)

@@ -23,7 +23,11 @@ import pyarrow as pa
 
 from datagen import FORMAT_VERSION, DatagenError, __version__
 from datagen.shards import manifest
+from datagen.shards.layout import (DATASET_JSON, PAIRS_DIR, PAIRS_PARQUET, PANORAMA_SCHEMA, PANORAMAS_PARQUET, PARTS_DIR,
+                                   VIEW_JSON_FIELDS, VIEW_SCHEMA, VIEWS_DIR, VIEWS_PARQUET)
 from datagen.sources.catalog import Catalog, Panorama, load_catalog
+from datagen.sources.panorama import needed_width, read_panorama
+from datagen.views.perspective import PanoramaSampler
 from datagen.executor import default_workers, map_units
 from datagen.geometry import wrap_deg, world_to_camera
 from datagen.shards.tar import sha256_file, shard_name, write_shard
@@ -31,31 +35,10 @@ from datagen import seeding, storage
 from datagen.progress import Bar
 from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
-VIEWS_DIR, PARTS_DIR = "views", "parts"
-VIEWS_TABLE, PANORAMAS_TABLE = "views.parquet", "panoramas.parquet"
 UNIT_KEY = "datagen_unit"
 # Parameters that define the bytes written (workers, executor and progress never do).
 DATA_PARAMS = ("views_per_pano", "size", "fov", "pitch_min", "pitch_max", "seed", "quality", "panos_per_shard")
 
-VIEW_SCHEMA = pa.schema([
-    ("view_id", pa.string()), ("pano_id", pa.string()), ("scene_id", pa.string()),
-    ("yaw_deg", pa.float64()), ("pitch_deg", pa.float64()), ("roll_deg", pa.float64()),
-    ("fov_deg", pa.float64()), ("width", pa.int32()), ("height", pa.int32()),
-    ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64()),
-    ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
-    ("world_yaw_deg", pa.float64()), ("east_m", pa.float64()), ("north_m", pa.float64()),
-    ("up_m", pa.float64()), ("rotation", pa.list_(pa.float64())),
-])
-# The per-view JSON member holds every column except where the JPEG sits (not known inside the tar).
-JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in ("shard", "offset", "size")]
-
-PANORAMA_SCHEMA = pa.schema([
-    ("pano_id", pa.string()), ("pano_key", pa.string()), ("scene_id", pa.string()),
-    ("path", pa.string()), ("rel_path", pa.string()),
-    ("east_m", pa.float64()), ("north_m", pa.float64()), ("up_m", pa.float64()),
-    ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
-    ("views", pa.int32()), ("shard", pa.string()), ("skipped", pa.string()),
-])
 
 
 # --- views: angles and ids ---
@@ -126,8 +109,6 @@ def _unit_fingerprint(params: dict, panos: list[Panorama]) -> str:
 
 def _render_panorama(p: Panorama, params: dict):
     """Decode once, cut every view; returns the samples and the manifest rows (without offsets)."""
-    from datagen.sources.panorama import needed_width, read_panorama
-    from datagen.views.perspective import PanoramaSampler
     import cv2
 
     size, fov, n = params["size"], params["fov"], params["views_per_pano"]
@@ -159,7 +140,7 @@ def _render_panorama(p: Panorama, params: dict):
 
 def _view_json(row: dict) -> bytes:
     """The view's JSON member (NaN positions as null); plain json.dumps is the hot path here."""
-    d = {f: row[f] for f in JSON_FIELDS}
+    d = {f: row[f] for f in VIEW_JSON_FIELDS}
     for f in ("east_m", "north_m", "up_m"):
         if math.isnan(d[f]):
             d[f] = None
@@ -322,9 +303,8 @@ def _clear(out: Path) -> None:
         for name in listdir(out / sub):
             if name.startswith(prefix) and (name.endswith(suffix) or ".tmp-" in name):
                 remove(out / sub / name)
-    for name in (VIEWS_TABLE, PANORAMAS_TABLE, manifest.DATASET_JSON):
+    for name in (VIEWS_PARQUET, PANORAMAS_PARQUET, DATASET_JSON):
         remove(out / name)
-    from datagen.pairs.stage import PAIRS_DIR, PAIRS_PARQUET
     for name in listdir(out / PAIRS_DIR):
         if name.endswith(".tar") or ".tmp-" in name:
             remove(out / PAIRS_DIR / name)
@@ -401,7 +381,7 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
         "catalog": catalog.describe(),
         "views": sum(r.count for r in ordered),
         "panoramas": sum(r.panoramas for r in ordered),
-        "outputs": {"views": VIEWS_TABLE, "panoramas": PANORAMAS_TABLE, "shards": VIEWS_DIR, "parts": PARTS_DIR},
+        "outputs": {"views": VIEWS_PARQUET, "panoramas": PANORAMAS_PARQUET, "shards": VIEWS_DIR, "parts": PARTS_DIR},
         "shards": [{"path": r.shard, "count": r.count, "size": r.size, "sha256": r.sha256} for r in shards],
         "skipped": skipped,
     }
@@ -416,7 +396,7 @@ def _merge(out: Path, catalog: Catalog, units: list[Unit], results: list[UnitRes
     tables = [manifest.read_table(_part_path(str(out), u.index), kind="views").replace_schema_metadata(None)
               for u in units]
     views = pa.concat_tables(tables) if tables else VIEW_SCHEMA.empty_table()
-    manifest.write_table(out / VIEWS_TABLE, views, kind="views")
+    manifest.write_table(out / VIEWS_PARQUET, views, kind="views")
     rows = []
     for u, r in zip(units, results):
         reasons = {s["pano_id"]: s["reason"] for s in r.skipped}
@@ -427,5 +407,5 @@ def _merge(out: Path, catalog: Catalog, units: list[Unit], results: list[UnitRes
                          "heading_deg": p.heading_deg, "pano_pitch_deg": p.pano_pitch_deg,
                          "pano_roll_deg": p.pano_roll_deg, "views": 0 if bad else u.params["views_per_pano"],
                          "shard": None if bad else r.shard, "skipped": reasons.get(p.pano_id, "")})
-    manifest.write_table(out / PANORAMAS_TABLE, pa.Table.from_pylist(rows, schema=PANORAMA_SCHEMA),
+    manifest.write_table(out / PANORAMAS_PARQUET, pa.Table.from_pylist(rows, schema=PANORAMA_SCHEMA),
                          kind="panoramas")

@@ -1,0 +1,45 @@
+"""The dataset layout: folder and file names, manifest kinds and schemas.
+
+    DIR/dataset.json            parameters, seeds, counts, shard sha256s of every stage that ran
+    DIR/panoramas.parquet       one row per input panorama (PANORAMA_SCHEMA)
+    DIR/views/views-NNNNNN.tar  view shards: <view_id>.jpg + <view_id>.json
+    DIR/parts/views-NNNNNN.parquet   the view rows of one render unit (merged into views.parquet)
+    DIR/views.parquet           one row per view (VIEW_SCHEMA), with each JPEG's offset/size in its shard
+    DIR/pairs/{train,test}-NNNNNN.tar   pair shards: <pair_id>.img1.jpg, .img2.jpg, .json
+    DIR/pairs.parquet           one row per pair (labels, split, shard)
+
+manifests/*.md describe the columns; FORMAT_VERSION (datagen/__init__.py) is stamped in every table.
+"""
+from __future__ import annotations
+
+import pyarrow as pa
+
+DATASET_JSON = "dataset.json"
+VIEWS_DIR, PARTS_DIR, PAIRS_DIR = "views", "parts", "pairs"
+VIEWS_PARQUET, PAIRS_PARQUET, PANORAMAS_PARQUET = "views.parquet", "pairs.parquet", "panoramas.parquet"
+VIEWS_KIND, PAIRS_KIND, PANORAMAS_KIND = "views", "pairs", "panoramas"
+
+VIEW_SCHEMA = pa.schema([
+    ("view_id", pa.string()), ("pano_id", pa.string()), ("scene_id", pa.string()),
+    ("yaw_deg", pa.float64()), ("pitch_deg", pa.float64()), ("roll_deg", pa.float64()),
+    ("fov_deg", pa.float64()), ("width", pa.int32()), ("height", pa.int32()),
+    ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64()),
+    ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
+    ("world_yaw_deg", pa.float64()), ("east_m", pa.float64()), ("north_m", pa.float64()),
+    ("up_m", pa.float64()), ("rotation", pa.list_(pa.float64())),
+])
+# The per-view JSON member holds every column except where the JPEG sits (not known inside the tar).
+VIEW_JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in ("shard", "offset", "size")]
+# What the pair stage reads of views.parquet.
+VIEW_COLUMNS = ("view_id", "pano_id", "yaw_deg", "pitch_deg", "roll_deg", "shard", "offset", "size",
+                "heading_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
+
+PANORAMA_SCHEMA = pa.schema([
+    ("pano_id", pa.string()), ("pano_key", pa.string()), ("scene_id", pa.string()),
+    ("path", pa.string()), ("rel_path", pa.string()),
+    ("east_m", pa.float64()), ("north_m", pa.float64()), ("up_m", pa.float64()),
+    ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
+    ("views", pa.int32()), ("shard", pa.string()), ("skipped", pa.string()),
+])
+SPLITS = ("train", "test")
+PAIR_MEMBERS = ("img1.jpg", "img2.jpg", "json")
