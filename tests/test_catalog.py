@@ -275,7 +275,7 @@ def test_row_order_does_not_move_the_enu_origin(tmp_path):
     base = load_catalog(write_csv(tmp_path / "c.csv", header, rows))
     ref = {p.pano_id: (p.east_m, p.north_m, p.up_m) for p in base.panoramas}
     naive_sums = {sum(lat)}
-    for t in range(6):
+    for t in range(10):
         order = rng.permutation(n)
         naive_sums.add(sum(lat[order]))
         cat = load_catalog(write_csv(tmp_path / f"s{t}.csv", header, [rows[k] for k in order]))
