@@ -143,3 +143,33 @@ def test_cli_exit_codes(ds, tmp_path):
 def test_not_a_dataset(tmp_path):
     with pytest.raises(DatagenError, match="no datagen dataset"):
         verify_dataset(tmp_path)
+
+
+@pytest.mark.parametrize("stage,change", [("render", None), ("render", "writing"), ("pair", "writing"),
+                                          ("pair", None)])
+def test_unfinished_stage_is_a_problem(ds, stage, change):
+    """A stage without a finished section in dataset.json: its outputs are vouched for by nothing."""
+    doc = _doc(ds)
+    if change is None:
+        del doc[stage]
+    else:
+        doc[stage]["status"] = change
+    (ds / "dataset.json").write_text(json.dumps(doc))
+    r = verify_dataset(ds)
+    assert f"dataset.json: the {stage} stage did not finish" in "\n".join(r.problems), r.problems
+    assert not r.ok
+    cmd = [sys.executable, "-c", "from datagen.cli import app; app()", "verify", str(ds)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and f"the {stage} stage did not finish" in res.stdout, res.stdout + res.stderr
+
+
+def test_render_only_dataset_needs_no_pair_section(built, tmp_path):
+    d = tmp_path / "ds"
+    shutil.copytree(built, d)
+    shutil.rmtree(d / "pairs")
+    (d / "pairs.parquet").unlink()
+    doc = _doc(d)
+    del doc["pair"]
+    (d / "dataset.json").write_text(json.dumps(doc))
+    r = verify_dataset(d)
+    assert r.ok, str(r)

@@ -146,6 +146,21 @@ def read_dataset(data_dir: str | os.PathLike, *, required: str | None = None) ->
     return doc
 
 
+def unfinished_stage(doc: Mapping[str, Any], stage: str) -> str | None:
+    """Why `stage` ("render", "pair") of a dataset.json document did not finish; None if it did.
+
+    A stage that writes its section only when done (render) is finished when the section is
+    there; one that marks its plan first (pair: status "writing") is finished at "complete".
+    """
+    section = doc.get(stage)
+    if not isinstance(section, dict):
+        return f"the {stage} stage did not finish (no '{stage}' section); rerun `datagen {stage}`"
+    status = section.get("status", "complete")
+    if status != "complete":
+        return f"the {stage} stage did not finish (status {status!r}); rerun `datagen {stage}`"
+    return None
+
+
 def update_dataset(data_dir: str | os.PathLike, section: str, content: Mapping[str, Any],
                    *, drop: tuple[str, ...] = ()) -> dict:
     """Set one stage's section of dataset.json (other sections kept, `drop` ones removed)."""

@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 from datagen import FORMAT_VERSION, DatagenError
 from datagen import storage
 from datagen.shards.layout import DATASET_JSON, PAIRS_PARQUET, VIEWS_PARQUET
+from datagen.shards import manifest
 from datagen.shards.manifest import check_table_version
 from datagen.shards.tar import TarError, tar_members
 
@@ -126,12 +127,10 @@ def _folder_listing(report: Report, root: str, sub: str) -> set[str]:
     return {f"{sub}/{n}" for n in names if n.endswith(".tar") and not storage.is_temporary(n)}
 
 
-def _records(doc: dict, section: str, report: Report) -> dict[str, dict]:
+def _records(doc: dict, section: str) -> dict[str, dict]:
     sec = doc.get(section)
     if not isinstance(sec, dict):
         return {}
-    if sec.get("status") not in (None, "complete"):
-        report.bad(DATASET_JSON, f"the {section} stage did not finish (status {sec.get('status')!r}); rerun it")
     return {s["path"]: s for s in sec.get("shards", []) if isinstance(s, dict) and s.get("path")}
 
 
@@ -193,7 +192,7 @@ def _shards(report: Report, root: str, folder: str, t: dict, records: dict, deep
 
 def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
     path = storage.join(root, VIEWS_PARQUET)
-    records = _records(doc, "render", report)
+    records = _records(doc, "render")
     if not storage.exists(path):
         if records:
             report.bad(VIEWS_PARQUET, "missing (dataset.json records view shards)")
@@ -231,7 +230,7 @@ PAIR_MEMBERS = ("img1.jpg", "img2.jpg", "json")
 
 def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: set[str]) -> None:
     path = storage.join(root, PAIRS_PARQUET)
-    records = _records(doc, "pair", report)
+    records = _records(doc, "pair")
     if not storage.exists(path):
         if records:
             report.bad(PAIRS_PARQUET, "missing (dataset.json records pair shards)")
@@ -301,6 +300,10 @@ def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
     has_pairs = storage.exists(storage.join(root, PAIRS_PARQUET)) or "pair" in doc
     if not (has_views or has_pairs):
         raise DatagenError(f"{root}: no datagen dataset here (no views.parquet, pairs.parquet or dataset.json)")
+    for stage, present in (("render", has_views), ("pair", has_pairs)):
+        why = manifest.unfinished_stage(doc, stage) if present and doc else None
+        if why:  # its outputs may be a mix of runs, or stop short: nothing here can vouch for them
+            report.bad(DATASET_JSON, why)
     view_ids = _verify_views(report, root, doc, deep)
     _verify_pairs(report, root, doc, deep, view_ids)
     return report
