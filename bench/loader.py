@@ -39,7 +39,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datagen.loader.pairloader import PairLoader, blob_params, decode_image, normalise, planes  # noqa: E402
-from datagen.pairs.select import LABEL_COLUMNS  # noqa: E402
+from datagen.pairs.labels import LABEL_COLUMNS  # noqa: E402
 from datagen.shards.manifest import write_table  # noqa: E402
 from datagen.shards.tar import write_shard  # noqa: E402
 

@@ -3,7 +3,7 @@
 (1) Pairing 100,000 synthetic panorama positions along random-walk streets (3-5 m spacing),
     10 views each, --max-translation 10, default pair counts, positions only (no images):
     select_pairs on an in-memory table (goal: under 10 s), then pair_labels (reported too).
-(2) Pair-shard writing (datagen.pairs.stage.write_pair_shard: read view JPEGs by offset, build the
+(2) Pair-shard writing (datagen.pairs.table.write_pair_shard: read view JPEGs by offset, build the
     tar, write atomically with fsync) vs a plain copy of the same JPEG bytes (read the same byte
     ranges, write them to one file per shard, fsync). Same bytes, same files. Goal: within 2x.
 
@@ -30,9 +30,10 @@ cv2.setNumThreads(1)
 if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
-from datagen.pairs.select import pair_labels, select_pairs  # noqa: E402
+from datagen.pairs.labels import pair_labels  # noqa: E402
+from datagen.pairs.select import select_pairs  # noqa: E402
 from datagen.shards.manifest import read_views  # noqa: E402
-from datagen.pairs.stage import build_pairs, shard_columns, write_pair_shard  # noqa: E402
+from datagen.pairs.table import build_pairs, shard_columns, write_pair_shard  # noqa: E402
 
 GOAL_SECONDS, GOAL_RATIO = 10.0, 2.0
 

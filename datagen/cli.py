@@ -103,12 +103,14 @@ def pair(
     min_translation: Optional[float] = typer.Option(None, "--min-translation", help="Metres; cross pairs at "
                                                     "least this far apart."),
     pairs_per_pano: Optional[int] = typer.Option(None, "--pairs-per-pano", help="Same-panorama pairs per "
-                                                 "panorama (default: 5 x its views, ~10 pairs per view)."),
+                                                 "panorama (default: 5 x its views, ~10 pairs per view; at "
+                                                 "most its k(k-1)/2 distinct pairs, noted when fewer)."),
     cross_pairs_per_pano: Optional[int] = typer.Option(None, "--cross-pairs-per-pano", help="Cross pairs "
                                                        "each panorama takes part in, spread over its "
                                                        "neighbours (default: 10 x its views)."),
     overlap_mix: str = typer.Option("natural", "--overlap-mix", help="natural, balanced, or weights "
-                                    "large=W,small=W,none=W (none=0 drops non-overlapping pairs)."),
+                                    "large=W,small=W,none=W (none=0 drops non-overlapping pairs); a "
+                                    "weighted class with no candidate pair is an error."),
     test_pairs: int = typer.Option(1000, "--test-pairs", help="Test pairs, drawn from held-out scenes only."),
     test_scenes: Optional[str] = typer.Option(None, "--test-scenes", help="Held-out scenes: a fraction in "
                                               "(0, 1) or a comma list of scene ids (default 0.1)."),

@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from datagen import DatagenError, FORMAT_VERSION
 from datagen.shards import manifest
 from datagen.sources.catalog import load_catalog
+from datagen.pairs.labels import pair_labels
 from datagen.pairs.select import parse_overlap_mix, select_pairs
 from datagen.pairs.stage import pair_dataset
 from datagen.shards.manifest import read_views
@@ -40,7 +41,7 @@ def write_catalog(path: Path, rows: list[dict]) -> Path:
 
 
 def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, seed=0, size=32,
-                   render=False, pitch_max=30.0, per_shard=25, shuffle_rows=False) -> Path:
+                   render=False, pitch_max=30.0, yaw_max=180.0, per_shard=25, shuffle_rows=False) -> Path:
     """Views with random yaw/pitch; JPEGs are real crops when `render`, else small unique images."""
     out.mkdir(parents=True, exist_ok=True)
     cat_path = write_catalog(out / "catalog.csv", catalog_rows)
@@ -53,7 +54,7 @@ def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, se
             from datagen.views.perspective import PanoramaSampler
             sampler = PanoramaSampler(cv2.imread(p.path), size, size, 90.0)
         for k in range(views_per_pano):
-            yaw, pitch = rng.uniform(-180, 180), rng.uniform(-pitch_max, pitch_max)
+            yaw, pitch = rng.uniform(-yaw_max, yaw_max), rng.uniform(-pitch_max, pitch_max)
             if sampler is not None:
                 img = sampler.render(yaw, pitch, heading_deg=p.heading_deg)
             else:
@@ -67,16 +68,20 @@ def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, se
                              pano_pitch_deg=0.0, pano_roll_deg=0.0, world_yaw_deg=wy, east_m=p.east_m,
                              north_m=p.north_m, up_m=p.up_m, rotation=R.reshape(-1).tolist()))
             samples.append((vid, {"jpg": jpg, "json": json.dumps({"view_id": vid}).encode()}))
+    shards = []
     for s in range(0, len(samples), per_shard):
         rel = f"views/views-{s // per_shard:06d}.tar"
         info = write_shard(out / rel, samples[s:s + per_shard])
         for r in rows[s:s + per_shard]:
             m = info.members[r["view_id"]]["jpg"]
             r.update(shard=rel, offset=m.offset, size=m.size)
+        data = (out / rel).read_bytes()  # recorded as render does: the bytes on disk
+        shards.append({"path": rel, "count": info.count, "size": len(data),
+                       "sha256": hashlib.sha256(data).hexdigest()})
     if shuffle_rows:
         rows = [rows[i] for i in rng.permutation(len(rows))]
     manifest.write_table(out / "views.parquet", pa.Table.from_pylist(rows), kind="views")
-    manifest.update_dataset(out, "render", {"catalog": cat.describe(), "seed": seed})
+    manifest.update_dataset(out, "render", {"catalog": cat.describe(), "seed": seed, "shards": shards})
     return out
 
 
@@ -238,7 +243,6 @@ def test_overlap_mix_shares(mix):
              "world_yaw_deg": rng.uniform(-180, 180, P * V), "pitch_deg": rng.uniform(-30, 30, P * V),
              "roll_deg": np.zeros(P * V), "yaw_deg": np.zeros(P * V)}
     sel = select_pairs(views, overlap_mix=mix, pairs_per_pano=60, test_pairs=0)
-    from datagen.pairs.select import pair_labels
     lab = pair_labels(views, sel.view1, sel.view2)
     counts = np.array([(lab["overlap"] == c).sum() for c in ("large", "small", "none")])
     w = np.array(list(parse_overlap_mix(mix).values()))
@@ -396,3 +400,142 @@ def test_bad_inputs(tmp_path):
             pair_dataset(fresh(f"opt{len(list(tmp_path.iterdir()))}"), **kw, **bad)
     # the readers agree with what the fixture wrote
     assert set(read_views(base)["view_id"]) == {f"p{i:02d}-{k:03d}" for i in range(4) for k in range(4)}
+
+
+# --- no silent wrong data (issue 9, items 6, 7, 11, 12) ---
+
+def pair_cli(*args):
+    from typer.testing import CliRunner
+    from datagen.cli import app
+    return CliRunner().invoke(app, ["pair", *map(str, args)])
+
+
+def _no_pair_output(d: Path) -> bool:
+    doc = json.loads((d / "dataset.json").read_text())
+    return "pair" not in doc and not (d / "pairs.parquet").exists() and not list((d / "pairs").glob("*"))
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "delete"])
+def test_changed_view_shard_is_refused(tmp_path, street_dir, damage):
+    """A view shard altered after render (same size or not) stops `pair` before anything is written."""
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(street_dir, d)
+    rel = "views/views-000002.tar"
+    view = next(r for r in pq.read_table(d / "views.parquet").to_pylist() if r["shard"] == rel)
+    data = bytearray((d / rel).read_bytes())
+    if damage == "flip":  # one bit inside a JPEG: markers, size and offsets all still agree
+        data[view["offset"] + view["size"] // 2] ^= 0x01
+        (d / rel).write_bytes(bytes(data))
+        why = "changed since render: sha256 differs; rerun datagen render"
+    elif damage == "truncate":
+        (d / rel).write_bytes(bytes(data[:-512]))
+        why = f"changed since render: {len(data) - 512} bytes, dataset.json records {len(data)}"
+    else:
+        (d / rel).unlink()
+        why = "missing since render"
+    res = pair_cli(d, "--workers", 2, "--pairs-per-pano", 8, "--test-pairs", 10, "--shard-size", 20)
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and str(d / rel) in lines[0] and why in lines[0], res.output
+    assert _no_pair_output(d)
+
+
+def test_view_shard_changed_before_a_resume(tmp_path, street_dir):
+    """Resuming still checks the view shards the remaining pair shards copy from."""
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(street_dir, d)
+    kw = dict(pairs_per_pano=8, test_pairs=10, shard_size=30, workers=1, progress=False)
+    pair_dataset(d, **kw)
+    shard = sorted((d / "pairs").iterdir())[0]
+    shard.unlink()  # as if interrupted before it
+    row = next(r for r in load_pairs(d) if r["shard"] == f"pairs/{shard.name}")
+    rel = next(v["shard"] for v in pq.read_table(d / "views.parquet").to_pylist() if v["view_id"] == row["view1"])
+    data = bytearray((d / rel).read_bytes())
+    data[len(data) // 3] ^= 0xFF
+    (d / rel).write_bytes(bytes(data))
+    with pytest.raises(DatagenError, match=rf"{rel}: changed since render: sha256 differs"):
+        pair_dataset(d, **kw)
+    assert not shard.exists()
+    # nothing left to write: nothing to copy, so the (damaged) view shards are not read
+    d2 = tmp_path / "d2"
+    shutil.copytree(street_dir, d2)
+    pair_dataset(d2, **kw)
+    (d2 / rel).write_bytes(bytes(data))
+    assert pair_dataset(d2, **kw).shards_written == 0
+
+
+def test_view_shard_without_a_record_is_refused(tmp_path, street_dir):
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(street_dir, d)
+    doc = json.loads((d / "dataset.json").read_text())
+    doc["render"]["shards"] = [s for s in doc["render"]["shards"] if s["path"] != "views/views-000001.tar"]
+    (d / "dataset.json").write_text(json.dumps(doc))
+    res = pair_cli(d, "--workers", 1)
+    assert res.exit_code == 2 and "views-000001.tar: no size/sha256 recorded" in res.output, res.output
+
+
+@pytest.mark.parametrize("section", [None, {"status": "writing"}])
+def test_unfinished_render_is_refused(tmp_path, street_dir, section):
+    """views.parquet without a finished render section (a render killed after its merge) is refused."""
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(street_dir, d)
+    doc = json.loads((d / "dataset.json").read_text())
+    if section is None:
+        del doc["render"]
+    else:
+        doc["render"].update(section)
+    (d / "dataset.json").write_text(json.dumps(doc))
+    res = pair_cli(d, "--workers", 1)
+    assert res.exit_code == 2, res.output
+    assert "dataset.json: the render stage did not finish" in res.output and "rerun `datagen render`" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert _no_pair_output(d)
+    (d / "dataset.json").unlink()
+    res = pair_cli(d, "--workers", 1)
+    assert res.exit_code == 2 and "the render stage did not finish" in res.output, res.output
+
+
+def test_overlap_mix_class_without_candidates_is_an_error(tmp_path):
+    """Views within +-30 deg yaw, +-10 deg pitch: no pair is more than 90 deg apart, so no 'none' class."""
+    d = make_views_dir(tmp_path, street(n=3, scenes=1), views_per_pano=12, yaw_max=30.0, pitch_max=10.0)
+    res = pair_cli(d, "--overlap-mix", "balanced", "--workers", 1)
+    assert res.exit_code == 2, res.output
+    assert "--overlap-mix balanced: no same-panorama candidate pair is in the 'none' class" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and _no_pair_output(d)
+    res = pair_cli(d, "--overlap-mix", "large=1,small=1,none=0", "--workers", 1)
+    assert res.exit_code == 0, res.output
+    recs = load_pairs(d)
+    got = {c: sum(r["overlap"] == c for r in recs) for c in ("large", "small", "none")}
+    assert got["large"] == got["small"] > 0 and got["none"] == 0
+    # the same for the cross-panorama kind
+    d2 = make_views_dir(tmp_path / "x", street(n=3, scenes=1, heading=0.0), views_per_pano=12, yaw_max=30.0,
+                        pitch_max=10.0)
+    with pytest.raises(DatagenError, match="no cross-panorama candidate pair is in the 'none' class"):
+        select_pairs(read_views(d2), overlap_mix="large=1,small=1,none=1", pairs_per_pano=0, max_translation=10)
+
+
+def test_more_pairs_per_pano_than_there_are_is_noted(tmp_path):
+    k, P = 5, 3  # 5 views: k(k-1)/2 = 10 distinct pairs per panorama
+    d = make_views_dir(tmp_path, street(n=P, scenes=1), views_per_pano=k)
+    res = pair_cli(d, "--pairs-per-pano", 100000, "--workers", 1)
+    assert res.exit_code == 0, res.output
+    recs = load_pairs(d)
+    assert len(recs) == P * k * (k - 1) // 2
+    assert len({frozenset((r["view1"], r["view2"])) for r in recs}) == len(recs)
+    note = (f"--pairs-per-pano 100000: {P} of {P} panorama(s) have fewer distinct view pairs (k views: "
+            f"k(k-1)/2 = 10): {P * 10} same-panorama pairs possible of {P * 100000} asked, {P * 10} drawn")
+    assert f"note: {note}" in res.output
+    assert note in manifest.read_dataset(d)["pair"]["notes"]
+    # asking for no more than there are: no such note
+    res = pair_cli(d, "--pairs-per-pano", 10, "--workers", 1, "--overwrite")
+    assert res.exit_code == 0 and "--pairs-per-pano" not in res.output, res.output
+    # cross pairs: the share of each panorama pair is capped at its k*k view pairs
+    sel = select_pairs(read_views(d), pairs_per_pano=0, max_translation=10, cross_pairs_per_pano=10 ** 6,
+                       test_pairs=0)
+    cross = [n for n in sel.notes if n.startswith("--cross-pairs-per-pano")]
+    assert len(cross) == 1 and f"possible of" in cross[0] and f"{len(sel)} drawn" in cross[0]
+    assert 0 < len(sel) <= 3 * k * k  # street(3): 3 panorama pairs within 10 m

@@ -83,3 +83,12 @@ def test_preview_sheet(paired, tmp_path):
     assert cv2.imread(str(tmp_path / "one.png")).shape[0] == 256
     with pytest.raises(DatagenError, match="no pair"):
         preview_pairs(paired, tmp_path / "x.png", pair_ids=["nope"])
+
+
+def test_stats_counts_equal_the_pair_stage_record(paired):
+    """`stats` and `pair` count with one function; both agree with a count from the rows."""
+    from datagen.shards import manifest
+    recs = pq.read_table(paired / "pairs.parquet").to_pylist()
+    s = dataset_stats(paired, write_png=False)
+    assert s.counts == manifest.read_dataset(paired)["pair"]["counts"]
+    assert sum(n for kinds in s.counts.values() for ov in kinds.values() for n in ov.values()) == len(recs)

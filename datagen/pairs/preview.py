@@ -12,12 +12,11 @@ import numpy as np
 
 from datagen import DatagenError
 from datagen import geometry as geo
-from datagen.shards import manifest
-from datagen.shards.layout import PAIRS_PARQUET
-from datagen.shards.manifest import read_views
-from datagen.storage import read_ranges
 from datagen.pairs.select import stream
-from datagen.storage import atomic_write
+from datagen.shards import manifest
+from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, PANORAMAS_KIND, PANORAMAS_PARQUET
+from datagen.shards.manifest import read_views
+from datagen.storage import atomic_write, read_ranges
 
 COLOURS = ((0, 200, 255), (255, 80, 200))  # BGR: view 1 amber, view 2 magenta
 ROW_H = 256
@@ -63,9 +62,9 @@ def draw_footprint(img: np.ndarray, u: np.ndarray, v: np.ndarray, colour, thickn
 
 def panorama_paths(data_dir: Path) -> dict[str, str]:
     """pano_id -> image path, from DIR/panoramas.parquet or the catalog recorded in dataset.json."""
-    table = data_dir / "panoramas.parquet"
+    table = data_dir / PANORAMAS_PARQUET
     if table.exists():
-        t = manifest.read_table(table, kind="panoramas", required=["pano_id", "path"]).to_pydict()
+        t = manifest.read_table(table, kind=PANORAMAS_KIND, required=["pano_id", "path"]).to_pydict()
         return dict(zip(t["pano_id"], t["path"]))
     render = manifest.read_dataset(data_dir).get("render") or {}
     src = (render.get("catalog") or {}).get("path")
@@ -108,7 +107,7 @@ def preview_pairs(data_dir, out, *, n: int = 4, seed: int = 0, pair_ids: list[st
     path = data_dir / PAIRS_PARQUET
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
-    pairs = manifest.read_table(path, kind="pairs").to_pydict()
+    pairs = manifest.read_table(path, kind=PAIRS_KIND).to_pydict()
     if not pairs["pair_id"]:
         raise DatagenError(f"{path}: holds no pairs")
     if pair_ids:

@@ -1,4 +1,4 @@
-"""Choosing view pairs and computing their labels: pure functions on column arrays.
+"""Choosing view pairs: which views go together, and in which split. Pure functions on arrays.
 
 A views table here is a mapping of column name -> numpy array (one row per view), with the
 views.parquet columns. Selection sorts rows by (pano_id, view_id) first, so the result never
@@ -7,7 +7,8 @@ depends on the order rows arrive in, and returns indices into the table as given
 Pairs come in two kinds: within one panorama (pure rotation) and across two panoramas whose
 positions lie within [min_translation, max_translation] metres (rotation plus translation).
 Scenes are split before pairing, so no panorama and no scene is in both splits and no cross
-pair straddles them.
+pair straddles them. The overlap mix classifies candidates with the labels' own functions
+(datagen.pairs.labels), so a pair is mixed as the class it is labelled with.
 """
 from __future__ import annotations
 
@@ -20,16 +21,10 @@ from scipy.spatial import cKDTree
 
 from datagen import DatagenError, seeding
 from datagen import geometry as geo
+from datagen.pairs.labels import encode, overlap_codes, pair_angles, scene_ids, view_rotations
 
 DEFAULT_TEST_SCENE_FRACTION = 0.1
-PAIRS_PER_VIEW = 10  # default: each view takes part in ~10 pairs of each kind
 CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural
-LABEL_COLUMNS = (
-    "pair_id", "view1", "view2", "pano1", "pano2", "scene1", "scene2", "split",
-    "yaw1_deg", "yaw2_deg", "world_yaw1_deg", "world_yaw2_deg", "pitch1_deg", "pitch2_deg",
-    "rel_yaw_deg", "rel_yaw_bin", "pitch1_bin", "pitch2_bin", "rotation", "angle_deg", "overlap",
-    "translation", "translation_m",
-)
 
 
 def stream(seed: int, tag: str) -> np.random.Generator:
@@ -92,24 +87,6 @@ def parse_test_scenes(test_scenes) -> float | list[str] | None:
     return f
 
 
-# --- the views table ---
-
-def scene_ids(views: Mapping[str, np.ndarray]) -> np.ndarray:
-    """scene_id, or the pano_id where the catalog gave none."""
-    pano = np.asarray(views["pano_id"]).astype(str)
-    if "scene_id" not in views:
-        return pano
-    raw = np.asarray(views["scene_id"])
-    if raw.dtype.kind == "U":
-        missing = raw == ""
-    else:
-        missing = np.array([s is None or (isinstance(s, float) and math.isnan(s)) or str(s) == "" for s in raw],
-                           dtype=bool)
-    out = raw.astype(str)
-    out[missing] = pano[missing]
-    return out
-
-
 @dataclass
 class Selection:
     """Chosen pairs: row indices into the views table as given, and their split (0 train, 1 test)."""
@@ -121,17 +98,6 @@ class Selection:
 
     def __len__(self) -> int:
         return len(self.view1)
-
-
-def encode(strings) -> tuple[np.ndarray, np.ndarray]:
-    """(sorted unique values, code of each element): np.unique(return_inverse) via one argsort."""
-    x = np.asarray(strings)
-    order = np.argsort(x, kind="stable")
-    xs = x[order]
-    new = np.r_[True, xs[1:] != xs[:-1]] if len(xs) else np.zeros(0, bool)
-    codes = np.empty(len(x), np.int64)
-    codes[order] = np.cumsum(new) - 1
-    return xs[new], codes
 
 
 def _rank_in_group(groups: np.ndarray) -> np.ndarray:
@@ -217,12 +183,23 @@ def _within_pano(start: np.ndarray, size: np.ndarray, target: np.ndarray, n_view
     return a[order], b[order]
 
 
-def _cross_pano(pos: np.ndarray, group_split: np.ndarray, start, size, per_pano, max_t, min_t, n_views, rng):
+@dataclass
+class CrossPlan:
+    """What the cross-panorama draw could do: neighbour count and its shortfall against the ask."""
+    edges: int        # panorama pairs within range (same split)
+    short_edges: int  # those with fewer distinct view pairs than their share
+    asked: float      # view pairs asked for over all edges (before rounding), per candidate factor 1
+    possible: float   # the same, capped at each edge's distinct view pairs
+
+
+def _cross_pano(pos: np.ndarray, group_split: np.ndarray, start, size, per_pano, max_t, min_t, n_views, rng,
+                factor: int = 1):
     """Pairs of views from two panoramas within [min_t, max_t] metres of each other, same split.
 
     Each neighbouring panorama pair (p, q) gets per_pano/2 * (1/deg p + 1/deg q) view pairs
     (stochastically rounded), so a panorama takes part in ~per_pano cross pairs however many
-    neighbours it has; view 1 comes from p or q at random.
+    neighbours it has; view 1 comes from p or q at random. `per_pano` already holds the candidate
+    `factor`; the CrossPlan reports the ask without it.
     """
     tree = cKDTree(pos)
     e = tree.query_pairs(r=float(max_t), output_type="ndarray").astype(np.int64)
@@ -239,7 +216,10 @@ def _cross_pano(pos: np.ndarray, group_split: np.ndarray, start, size, per_pano,
     p, q = e[:, 0], e[:, 1]
     want = 0.5 * (per_pano[p] / np.maximum(deg[p], 1) + per_pano[q] / np.maximum(deg[q], 1))
     need = np.floor(want + rng.random(len(e))).astype(np.int64)
-    need = np.minimum(need, size[p] * size[q])
+    cap = size[p] * size[q]
+    need = np.minimum(need, cap)
+    base = want / factor
+    plan = CrossPlan(int(len(e)), int(np.sum(base > cap)), float(base.sum()), float(np.minimum(base, cap).sum()))
 
     def draw(g, rng):
         a = start[p[g]] + np.floor(rng.random(len(g)) * size[p[g]]).astype(np.int64)
@@ -248,26 +228,41 @@ def _cross_pano(pos: np.ndarray, group_split: np.ndarray, start, size, per_pano,
         return np.where(swap, b, a), np.where(swap, a, b)
 
     _, a, b = _draw_until(need, draw, n_views, rng, rounds=6)
-    return a, b, int(len(e))
+    return a, b, plan
 
 
-def _pair_angles(R: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # trace(R_b R_a^T) = sum of the elementwise product
-    tr = np.einsum("nij,nij->n", R[b], R[a])
-    return np.rad2deg(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+def mix_text(overlap_mix) -> str:
+    """The overlap mix as the user gave it, for messages."""
+    if isinstance(overlap_mix, str):
+        return overlap_mix
+    return ",".join(f"{k}={v:g}" for k, v in dict(overlap_mix).items())
 
 
-def _apply_mix(a, b, R, weights, total, rng):
-    """Keep pairs so that the overlap classes come out in the shares `weights` (uniform within class)."""
-    ang = _pair_angles(R, a, b)
-    cls = np.where(ang < geo.LARGE_MAX_DEG, 0, np.where(ang <= geo.SMALL_MAX_DEG, 1, 2))
+def _apply_mix(a, b, R, weights, total, rng, *, kind: str, mix: str, notes: list[str]):
+    """Keep pairs so that the overlap classes come out in the shares `weights` (uniform within class).
+
+    A weighted class with no candidate at all is an error (the mix cannot hold, and scaling every
+    class down to its zero would keep nothing); a class with too few scales all classes down, noted.
+    """
+    cls = overlap_codes(pair_angles(R, a, b))
     w = np.array([weights[c] for c in geo.OVERLAP_CLASSES])
     avail = np.bincount(cls, minlength=3)
+    empty = [k for k in range(3) if w[k] > 0 and avail[k] == 0]
+    if total > 0 and empty:
+        drawn = ", ".join(f"{c} {n}" for c, n in zip(geo.OVERLAP_CLASSES, avail.tolist()))
+        c = geo.OVERLAP_CLASSES[empty[0]]
+        raise DatagenError(f"--overlap-mix {mix}: no {kind} candidate pair is in the {c!r} class "
+                           f"(candidates: {drawn}); give {c} weight 0 (e.g. {c}=0) or render other views")
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = min(1.0, float(np.min(np.where(w > 0, avail / (total * w), np.inf))))
     quota = np.floor(total * w * scale + 1e-9).astype(np.int64)
     if weights and np.allclose(w[w > 0], w[w > 0][0]):
         quota[w > 0] = quota[w > 0].min()  # equal weights: exactly equal shares
+    if scale < 1.0:
+        k = int(np.argmin(np.where(w > 0, avail / np.maximum(w, 1e-300), np.inf)))
+        notes.append(f"--overlap-mix {mix}: {int(quota.sum())} {kind} pairs of {total} asked: only "
+                     f"{int(avail[k])} {kind} candidates are {geo.OVERLAP_CLASSES[k]!r}, so every class "
+                     "is scaled down to keep the shares")
     keys = rng.random(len(a))
     keep = np.zeros(len(a), bool)
     for c in range(3):
@@ -351,22 +346,36 @@ def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_t
     rng_cross = stream(seed, "cross")
     rng_mix = stream(seed, "mix")
     per_pano = 5 * size if pairs_per_pano is None else np.full(P, int(pairs_per_pano), np.int64)
+    combos = size * (size - 1) // 2  # distinct pairs of two views of one panorama
     factor = 1 if weights is None else CANDIDATE_FACTOR
+    mix = mix_text(overlap_mix)
     a, b = _within_pano(start, size, per_pano * factor, n, rng_same)
     if weights is not None:
-        want = int(np.minimum(per_pano, size * (size - 1) // 2).sum())
-        a, b = _apply_mix(a, b, R, weights, want, rng_mix)
+        want = int(np.minimum(per_pano, combos).sum())
+        a, b = _apply_mix(a, b, R, weights, want, rng_mix, kind="same-panorama", mix=mix, notes=notes)
+    short = per_pano > combos
+    if pairs_per_pano is not None and short.any():  # asked for more than there are: say so
+        lo, hi = int(combos[short].min()), int(combos[short].max())
+        notes.append(f"--pairs-per-pano {int(pairs_per_pano)}: {int(short.sum())} of {P} panorama(s) have "
+                     f"fewer distinct view pairs (k views: k(k-1)/2 = {lo}{f'..{hi}' if hi > lo else ''}): "
+                     f"{int(np.minimum(per_pano, combos).sum())} same-panorama pairs possible of "
+                     f"{int(per_pano.sum())} asked, {len(a)} drawn")
     kinds = [(a, b)]
 
     if max_translation is not None:
         pos = np.stack([col("east_m"), col("north_m"), col("up_m")], axis=1)[start]
         per_pano_x = 10 * size if cross_pairs_per_pano is None else np.full(P, int(cross_pairs_per_pano), np.int64)
-        ca, cb, n_edges = _cross_pano(pos, pano_split, start, size, per_pano_x * factor,
-                                      float(max_translation), min_translation, n, rng_cross)
+        ca, cb, plan = _cross_pano(pos, pano_split, start, size, per_pano_x * factor,
+                                   float(max_translation), min_translation, n, rng_cross, factor)
         if weights is not None and len(ca):
             want = int(len(ca) // factor)
-            ca, cb = _apply_mix(ca, cb, R, weights, want, rng_mix)
-        if n_edges == 0:
+            ca, cb = _apply_mix(ca, cb, R, weights, want, rng_mix, kind="cross-panorama", mix=mix, notes=notes)
+        if cross_pairs_per_pano is not None and plan.short_edges:
+            notes.append(f"--cross-pairs-per-pano {int(cross_pairs_per_pano)}: {plan.short_edges} of "
+                         f"{plan.edges} neighbouring panorama pair(s) have fewer distinct view pairs than "
+                         f"their share: about {plan.possible:.0f} cross pairs possible of {plan.asked:.0f} "
+                         f"asked, {len(ca)} drawn")
+        if plan.edges == 0:
             notes.append(f"no two panoramas lie within {max_translation} m of each other: no cross pairs")
         kinds.append((ca, cb))
     a = np.concatenate([k[0] for k in kinds])
@@ -383,60 +392,3 @@ def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_t
         keep[test_idx[np.sort(pick)]] = True
     a, b, split = a[keep], b[keep], split[keep]
     return Selection(order[a], order[b], split.astype(np.int8), test_list, notes)
-
-
-# --- labels ---
-
-def view_rotations(views: Mapping[str, np.ndarray]) -> np.ndarray:
-    """World-to-camera rotation of every view (n, 3, 3), from its world yaw, pitch and roll."""
-    roll = np.asarray(views["roll_deg"], np.float64) if "roll_deg" in views else 0.0
-    return geo.world_to_camera(np.asarray(views["world_yaw_deg"], np.float64),
-                               np.asarray(views["pitch_deg"], np.float64), roll)
-
-
-def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
-                rotations: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Label columns (without pair_id/split/shard/index) for pairs of rows (view1[k], view2[k])."""
-    def col(name, rows):
-        return np.asarray(views[name], dtype=np.float64)[rows]
-
-    Rv = view_rotations(views) if rotations is None else rotations  # per view, then indexed per pair
-    wy1, wy2 = col("world_yaw_deg", view1), col("world_yaw_deg", view2)
-    p1, p2 = col("pitch_deg", view1), col("pitch_deg", view2)
-    rel_yaw = geo.wrap_deg(wy2 - wy1)
-    pano_id = np.asarray(views["pano_id"]).astype(str)
-    _, pano_code = encode(pano_id)
-    scenes = scene_ids(views)
-    same = pano_code[view1] == pano_code[view2]
-    if all(c in views for c in ("east_m", "north_m", "up_m")):
-        enu = np.stack([np.asarray(views[c], np.float64) for c in ("east_m", "north_m", "up_m")], axis=1)
-    else:
-        enu = np.zeros((len(pano_id), 3))
-    m = len(view1)
-    rot = np.empty((m, 3, 3))
-    t = np.empty((m, 3))
-    dist = np.empty(m)
-    step = 1 << 18  # chunks keep the (m, 3, 3) temporaries in cache
-    for s0 in range(0, m, step):
-        i1, i2 = view1[s0:s0 + step], view2[s0:s0 + step]
-        R1 = Rv[i1]
-        rot[s0:s0 + step] = geo.relative_rotation(R1, Rv[i2])
-        d = enu[i2] - enu[i1]
-        d[same[s0:s0 + step]] = 0.0  # within one panorama: no translation (and NaN positions are fine)
-        t[s0:s0 + step] = np.matmul(R1, geo.enu_to_world(d)[..., None])[..., 0]
-        dist[s0:s0 + step] = np.linalg.norm(d, axis=1)
-    angle = geo.geodesic_deg(rot)
-    view_id = np.asarray(views["view_id"]).astype(str)
-    return {
-        "view1": view_id[view1], "view2": view_id[view2],
-        "pano1": pano_id[view1], "pano2": pano_id[view2],
-        "scene1": scenes[view1], "scene2": scenes[view2],
-        "yaw1_deg": col("yaw_deg", view1), "yaw2_deg": col("yaw_deg", view2),
-        "world_yaw1_deg": wy1, "world_yaw2_deg": wy2,
-        "pitch1_deg": p1, "pitch2_deg": p2,
-        "rel_yaw_deg": rel_yaw, "rel_yaw_bin": geo.angle_to_bin(rel_yaw),
-        "pitch1_bin": geo.angle_to_bin(p1), "pitch2_bin": geo.angle_to_bin(p2),
-        "rotation": rot.reshape(-1, 9), "angle_deg": angle,
-        "overlap": np.asarray(geo.overlap_class(angle)).reshape(-1).astype(str),
-        "translation": t, "translation_m": dist,
-    }

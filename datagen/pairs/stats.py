@@ -13,8 +13,9 @@ import numpy as np
 
 from datagen import DatagenError
 from datagen import geometry as geo
+from datagen.pairs.table import count_pairs
 from datagen.shards import manifest
-from datagen.shards.layout import PAIRS_PARQUET
+from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, SPLITS
 from datagen.storage import atomic_write
 
 SPLIT_COLOURS = {"train": (200, 120, 40), "test": (40, 140, 240)}  # BGR
@@ -43,24 +44,15 @@ class Stats:
         return "\n".join(lines)
 
 
-def read_pairs(data_dir) -> dict:
+def read_pair_table(data_dir) -> dict:
+    """The pairs.parquet columns the counts and histograms need, as numpy arrays."""
     path = Path(data_dir) / PAIRS_PARQUET
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
     cols = ["split", "pano1", "pano2", "overlap", "rel_yaw_deg", "pitch1_deg", "pitch2_deg", "angle_deg",
             "translation_m"]
-    t = manifest.read_table(path, kind="pairs", required=cols, columns=cols)
+    t = manifest.read_table(path, kind=PAIRS_KIND, required=cols, columns=cols)
     return {c: t.column(c).to_numpy(zero_copy_only=False) for c in cols}
-
-
-def count_pairs(p: dict) -> dict:
-    same = p["pano1"] == p["pano2"]
-    out = {}
-    for s in ("train", "test"):
-        m = p["split"] == s
-        out[s] = {k: {c: int(np.sum(m & (same == (k == "same")) & (p["overlap"] == c))) for c in geo.OVERLAP_CLASSES}
-                  for k in ("same", "cross")}
-    return out
 
 
 def histogram_panel(values: dict[str, np.ndarray], lo: float, hi: float, bins: int, title: str,
@@ -107,7 +99,7 @@ def histogram_panel(values: dict[str, np.ndarray], lo: float, hi: float, bins: i
 
 
 def stats_image(p: dict) -> np.ndarray:
-    by = {s: p["split"] == s for s in ("train", "test")}
+    by = {s: p["split"] == s for s in SPLITS}
     t_hi = max(1.0, float(np.ceil(np.max(p["translation_m"], initial=0.0))))
     panels = [
         histogram_panel({s: p["rel_yaw_deg"][m] for s, m in by.items()}, -180, 180, 72, "relative yaw (deg)"),
@@ -123,7 +115,7 @@ def stats_image(p: dict) -> np.ndarray:
 
 def dataset_stats(data_dir, *, png: str | Path | None = None, write_png: bool = True) -> Stats:
     """Counts per split/kind/overlap; writes the histogram PNG (default DIR/stats.png)."""
-    p = read_pairs(data_dir)
+    p = read_pair_table(data_dir)
     stats = Stats(str(data_dir), count_pairs(p))
     if write_png:
         target = Path(png) if png else Path(data_dir) / "stats.png"
