@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError
 from datagen import storage
-from datagen.shards.layout import DATASET_JSON, PAIRS_PARQUET, VIEWS_PARQUET
+from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_PARQUET, VIEWS_PARQUET
 from datagen.shards import manifest
 from datagen.shards.manifest import check_table_version
 from datagen.shards.tar import TarError, tar_members
@@ -225,7 +225,6 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
 
 # --- pairs ---
 
-PAIR_MEMBERS = ("img1.jpg", "img2.jpg", "json")
 
 
 def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: set[str]) -> None:
