@@ -225,8 +225,6 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
 
 # --- pairs ---
 
-
-
 def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: set[str]) -> None:
     path = storage.join(root, PAIRS_PARQUET)
     records = _records(doc, "pair")
