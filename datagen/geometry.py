@@ -29,6 +29,8 @@ import math
 
 import numpy as np
 
+from datagen import DatagenError
+
 NUM_BINS = 360
 OVERLAP_CLASSES = ("large", "small", "none")
 LARGE_MAX_DEG = 45.0
@@ -226,7 +228,24 @@ def enu_to_world(enu: np.ndarray) -> np.ndarray:
     return np.stack([enu[..., 0], -enu[..., 2], enu[..., 1]], axis=-1)
 
 
-def geodetic_to_ecef(lat_deg, lon_deg, alt_m) -> np.ndarray:
+def check_geodetic(lat_deg, lon_deg, where: str) -> None:
+    """Refuse any latitude outside [-90, 90] or longitude outside [-180, 180] (NaN and inf included).
+
+    Works on scalars and arrays; the one-line DatagenError names `where` and the first bad value.
+    (A latitude of 95 would otherwise wrap over the pole and mirror east and north.)
+    """
+    for name, values, limit in (("latitude", lat_deg, 90.0), ("longitude", lon_deg, 180.0)):
+        v = np.asarray(values, float).ravel()
+        bad = ~(np.abs(v) <= limit)
+        if bad.any():
+            x = float(v[np.argmax(bad)])
+            shown = f"{x:g}" if float(f"{x:g}") == x else repr(x)  # all digits where %g would round
+            raise DatagenError(f"{where}: {name} {shown} is outside [-{limit:g}, {limit:g}]")
+
+
+def geodetic_to_ecef(lat_deg, lon_deg, alt_m, *, where: str = "lat/lon") -> np.ndarray:
+    """WGS84 latitude, longitude (degrees, checked with `check_geodetic`) and altitude to ECEF metres."""
+    check_geodetic(lat_deg, lon_deg, where)
     lat, lon = np.deg2rad(np.asarray(lat_deg, float)), np.deg2rad(np.asarray(lon_deg, float))
     alt = np.asarray(alt_m, float)
     n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
@@ -237,7 +256,8 @@ def geodetic_to_ecef(lat_deg, lon_deg, alt_m) -> np.ndarray:
 
 def geodetic_to_enu(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float, alt0_m: float) -> np.ndarray:
     """WGS84 to a local east-north-up frame at (lat0, lon0, alt0); exact (through ECEF)."""
-    d = geodetic_to_ecef(lat_deg, lon_deg, alt_m) - geodetic_to_ecef(lat0_deg, lon0_deg, alt0_m)
+    d = (geodetic_to_ecef(lat_deg, lon_deg, alt_m)
+         - geodetic_to_ecef(lat0_deg, lon0_deg, alt0_m, where="ENU origin"))
     lat0, lon0 = np.deg2rad(lat0_deg), np.deg2rad(lon0_deg)
     sl, cl, sp, cp = np.sin(lon0), np.cos(lon0), np.sin(lat0), np.cos(lat0)
     east = -sl * d[..., 0] + cl * d[..., 1]
@@ -252,7 +272,7 @@ def enu_to_geodetic(enu: np.ndarray, lat0_deg: float, lon0_deg: float, alt0_m: f
     lat0, lon0 = np.deg2rad(lat0_deg), np.deg2rad(lon0_deg)
     sl, cl, sp, cp = np.sin(lon0), np.cos(lon0), np.sin(lat0), np.cos(lat0)
     e, n, u = enu[..., 0], enu[..., 1], enu[..., 2]
-    p0 = geodetic_to_ecef(lat0_deg, lon0_deg, alt0_m)
+    p0 = geodetic_to_ecef(lat0_deg, lon0_deg, alt0_m, where="ENU origin")
     x = p0[0] - sl * e - sp * cl * n + cp * cl * u
     y = p0[1] + cl * e - sp * sl * n + cp * sl * u
     z = p0[2] + cp * n + sp * u

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from datagen import DatagenError
 from datagen import geometry as g
 
 RNG = np.random.default_rng(1234)
@@ -109,6 +110,32 @@ def test_enu_and_geodetic():
     np.testing.assert_allclose(d_enu, d_ecef, atol=1e-6)
     north = g.geodetic_to_enu(lat0 + 0.001, lon0, 0.0, lat0, lon0, 0.0)
     assert north[0] == pytest.approx(0.0, abs=1e-6) and 111.0 < north[1] < 111.4 and abs(north[2]) < 0.01
+
+
+def test_check_geodetic_refuses_out_of_range_and_non_finite_lat_lon():
+    # the closed ranges are accepted, scalars and arrays alike
+    g.check_geodetic(90.0, -180.0, "x")
+    g.check_geodetic(np.array([[-90.0, 0.0], [45.5, 90.0]]), np.array([[180.0, -180.0], [0.0, 7.0]]), "x")
+    just_over = np.nextafter(90.0, 100.0)
+    for lat, lon, needle in [(just_over, 0.0, "here: latitude 90.00000000000001 is outside [-90, 90]"),
+                             (-95.0, 0.0, "here: latitude -95 is outside [-90, 90]"),
+                             (0.0, np.nextafter(-180.0, -200.0), "here: longitude -180.00000000000003 is outside"),
+                             (0.0, 360.0, "here: longitude 360 is outside [-180, 180]"),
+                             (np.nan, 0.0, "here: latitude nan"), (0.0, -np.inf, "here: longitude -inf"),
+                             ([10.0, 95.0, -100.0], [0.0, 0.0, 0.0], "here: latitude 95 is outside"),  # the first
+                             ([10.0, 20.0], [[0.0, 1.0], [2.0, 181.0]], "here: longitude 181 is outside")]:
+        with pytest.raises(DatagenError) as e:
+            g.check_geodetic(lat, lon, "here")
+        assert str(e.value).startswith(needle) and "\n" not in str(e.value), (str(e.value), needle)
+    # every lat/lon entering the conversions is checked: points and origins
+    with pytest.raises(DatagenError, match="latitude 95 is outside"):
+        g.geodetic_to_ecef(95.0, 0.0, 0.0)
+    with pytest.raises(DatagenError, match=r"lat/lon: latitude 91 is outside"):
+        g.geodetic_to_enu(np.array([47.0, 91.0]), np.array([8.0, 8.0]), np.zeros(2), 47.0, 8.0, 0.0)
+    with pytest.raises(DatagenError, match=r"ENU origin: longitude 181 is outside"):
+        g.geodetic_to_enu(47.0, 8.0, 0.0, 47.0, 181.0, 0.0)
+    with pytest.raises(DatagenError, match=r"ENU origin: latitude 95 is outside"):
+        g.enu_to_geodetic(np.zeros((2, 3)), 95.0, 0.0, 0.0)
 
 
 def test_intrinsics_and_rays():
