@@ -15,6 +15,7 @@ import pytest
 from datagen import DatagenError
 from datagen import geometry as g
 from datagen.sources import synth
+from datagen.sources.synth import raycast, shade, stage
 
 CROP = 128
 
@@ -87,7 +88,7 @@ def test_culling_is_exact(monkeypatch):
     scene = synth.make_scene("street", 1, length_m=20)
     pos = np.array([0.1, -3.0, 1.7])
     fast = synth.render_equirect(scene, pos, 20.0, 128, 64)
-    monkeypatch.setattr(synth, "_candidates", lambda bundles, n, c, r: np.arange(n))
+    monkeypatch.setattr(raycast, "bundle_candidates", lambda bundles, n, c, r: np.arange(n))
     np.testing.assert_array_equal(fast, synth.render_equirect(scene, pos, 20.0, 128, 64))
 
 
@@ -128,11 +129,11 @@ def test_shadows_exist(monkeypatch):
     scene = synth.make_scene("street", 4, length_m=20)
     pano = synth.render_equirect(scene, (0.0, 0.0, 1.7), 0.0, 256, 128)
     # shadow rays matter: with every shadow ray unblocked, parts of the ground get brighter
-    trace = synth._trace_boxes
+    trace = shade.trace_boxes
 
     def no_shadows(scene, idx, o, d, t, obj, axis, any_hit=False):
         return np.zeros(len(d), bool) if any_hit else trace(scene, idx, o, d, t, obj, axis)
-    monkeypatch.setattr(synth, "_trace_boxes", no_shadows)
+    monkeypatch.setattr(shade, "trace_boxes", no_shadows)
     unshadowed = synth.render_equirect(scene, (0.0, 0.0, 1.7), 0.0, 256, 128)
     lower = slice(70, 128)
     diff = unshadowed[lower].astype(int) - pano[lower]
