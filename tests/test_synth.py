@@ -92,6 +92,28 @@ def test_culling_is_exact(monkeypatch):
     np.testing.assert_array_equal(fast, synth.render_equirect(scene, pos, 20.0, 128, 64))
 
 
+def test_lamp_culling_is_exact(monkeypatch):
+    # a long hall has lamps beyond the cull radius on both sides of the camera; dropping them changes no
+    # pixel, also in narrow views down the hall into the fog (where a radius of 95 m already shows)
+    import dataclasses
+    scene = synth.make_scene("room", 3, length_m=300)
+    pos = np.array([0.4, 100.0, 1.6])
+    far = np.linalg.norm(scene.lights - g.enu_to_world(pos), axis=1) >= shade.LAMP_CULL_M
+    assert far.sum() > 10 and (~far).sum() > 10
+
+    def views(scene):
+        down_hall = [synth.render_pinhole(scene, pos, g.camera_to_world(180.0, p), 96, 96, 20.0) for p in (0.0, 8.0)]
+        return [synth.render_equirect(scene, pos, 30.0, 128, 64), *down_hall]
+    culled = views(scene)
+    with monkeypatch.context() as m:
+        m.setattr(shade, "LAMP_CULL_M", np.inf)
+        for a, b in zip(culled, views(scene)):
+            np.testing.assert_array_equal(a, b)
+    # and the lamps do light the hall (so the comparison above had lamps to lose)
+    unlit = views(dataclasses.replace(scene, lights=np.zeros((0, 3))))
+    assert all(np.mean(np.abs(a.astype(int) - b)) > 15 for a, b in zip(culled, unlit))  # measured 41-70
+
+
 def test_sift_recovers_rotation_between_two_views():
     # the textures carry enough detail for SIFT: matches between two views from one point fit R_rel
     scene = synth.make_scene("street", 6, length_m=20)

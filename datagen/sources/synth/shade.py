@@ -15,6 +15,7 @@ from datagen.sources.synth.textures import face_uv, facade_material, ground_albe
 FOG_M = 100.0  # haze reaches the sky's colour at this distance ...
 CULL_M = FOG_M  # ... so boxes wholly beyond it need not be traced (culling cannot show)
 LAMP_M = 6.5  # reach of a ceiling lamp (room)
+LAMP_CULL_M = FOG_M + LAMP_M + 1.0  # a lamp farther from the camera lights only points lost in fog
 
 
 def sky_gradient(d):
@@ -76,7 +77,8 @@ def shade(scene, o, d, pix_angle, box_idx):
         ambient = np.full(len(hit), 0.35)
         near = near_boxes(scene, o, CULL_M)
         shadow_term = np.zeros(len(hit))
-        for lp in scene.lights:
+        lamps = scene.lights[np.linalg.norm(scene.lights - o, axis=1) < LAMP_CULL_M]  # (a long hall has many)
+        for lp in lamps:
             rel = lp - po
             dist = np.linalg.norm(rel, axis=1)
             sel = np.nonzero(dist < LAMP_M)[0]
@@ -123,7 +125,7 @@ def shade(scene, o, d, pix_angle, box_idx):
             alb[k[roof]] = (0.45 + 0.4 * fbm(p[k[roof], 0], p[k[roof], 2], f[k[roof]], 5, 1.0, 4))[:, None] * 0.9
     c = alb * (ambient + direct)[:, None] + emit
     if scene.room_min is not None:  # lamps: bright discs on the ceiling
-        for lp in scene.lights:
+        for lp in lamps:
             q = p - lp
             disc = (np.hypot(q[:, 0], q[:, 2]) < 0.3) & (normal[:, 1] > 0.5)  # above the lamp
             c[disc] = 1.0
