@@ -135,15 +135,21 @@ def pair(
 def synth(
     out: Path = typer.Option(..., "--out", help="Folder for panoramas/*.jpg, catalog.csv and synth.json."),
     scene: str = typer.Option("street", "--scene", help="street or room."),
-    n_panos: int = typer.Option(12, "--n-panos", help="Panoramas in all, split evenly over the scenes."),
-    n_scenes: int = typer.Option(2, "--n-scenes", help="Separate scenes (200 m apart; pairs split by scene)."),
-    spacing: float = typer.Option(3.0, "--spacing", help="Metres between panoramas along the path (jittered)."),
-    width: int = typer.Option(1024, "--width", help="Panorama width (height = width / 2)."),
-    seed: int = typer.Option(0, "--seed", help="Fixes the scenes, the path and the headings."),
+    n_panos: int = typer.Option(12, "--n-panos", help="Panoramas in all, 1 to 10000, split evenly over "
+                                "the scenes."),
+    n_scenes: int = typer.Option(2, "--n-scenes", help="Separate scenes (200 m apart; pairs split by "
+                                 "scene), at most n-panos; at most 10 with --geodetic."),
+    spacing: float = typer.Option(3.0, "--spacing", help="Metres between panoramas along the path "
+                                  "(jittered), 0.1 to 100; at most 10 km of path per scene."),
+    width: int = typer.Option(1024, "--width", help="Panorama width, even, 16 to 4096 (height = width / 2)."),
+    seed: int = typer.Option(0, "--seed", help="Fixes the scenes, the path and the headings "
+                             "(0 to 2**63 - 1)."),
     geodetic: bool = typer.Option(False, "--geodetic", help="Write lat, lon, alt_m instead of x_m, y_m, z_m."),
     origin: str = typer.Option(",".join(str(v) for v in (47.3769, 8.5417, 408.0)), "--origin",
-                               help="LAT,LON,ALT of ENU (0, 0, 0) with --geodetic."),
-    supersample: int = typer.Option(1, "--supersample", help="Rays per pixel side (2 = 2x2, 4x the time)."),
+                               help="LAT,LON,ALT of ENU (0, 0, 0) with --geodetic: lat in "
+                               "[-90, 90], lon in [-180, 180], alt in [-11000, 100000] m."),
+    supersample: int = typer.Option(1, "--supersample", help="Rays per pixel side, 1 to 8 (2 = 2x2, 4x "
+                                    "the time); width x supersample at most 4096."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a catalog already in --out."),
 ) -> None:

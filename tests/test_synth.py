@@ -171,9 +171,9 @@ def test_bad_input_is_a_clear_error(tmp_path):
         synth.render_equirect(room, (50.0, 0.0, 1.6), 0.0, 64, 32)
     with pytest.raises(DatagenError, match="unknown scene"):
         synth.make_scene("moon")
-    with pytest.raises(DatagenError, match="n_scenes"):
+    with pytest.raises(DatagenError, match="n-scenes 3 is above n-panos 2"):
         synth.synth_dataset(tmp_path / "x", n_panos=2, n_scenes=3, width=64)
-    with pytest.raises(DatagenError, match="width"):
+    with pytest.raises(DatagenError, match="width 63 must be even"):
         synth.synth_dataset(tmp_path / "x", n_panos=2, width=63)
     assert not (tmp_path / "x").exists()
 
@@ -314,6 +314,89 @@ def test_cli_synth(tmp_path):
     assert r.exit_code == 2 and "already exists" in r.output
     r = run(app, ["synth", "--out", str(tmp_path / "v"), "--geodetic", "--origin", "47,8"])
     assert r.exit_code == 2 and "--origin" in r.output
+
+
+@pytest.fixture
+def no_rendering(monkeypatch):
+    """Rendering fails loudly: bad options must be refused before any panorama is rendered."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("rendered despite bad options")
+    monkeypatch.setattr(stage, "map_units", refuse)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--width", "100000"], "width 100000 is outside [16, 4096]"),
+    (["--width", "8"], "width 8 is outside [16, 4096]"),
+    (["--width", "1023"], "width 1023 must be even"),
+    (["--supersample", "100"], "supersample 100 is outside [1, 8]"),
+    (["--supersample", "0"], "supersample 0 is outside [1, 8]"),
+    (["--width", "1024", "--supersample", "8"], "width x supersample 1024 x 8 is above 4096"),
+    (["--n-panos", "0"], "n-panos 0 is outside [1, 10000]"),
+    (["--n-panos", "10001"], "n-panos 10001 is outside [1, 10000]"),
+    (["--n-scenes", "0"], "n-scenes 0 is outside [1, 10000]"),
+    (["--n-panos", "2", "--n-scenes", "3"], "n-scenes 3 is above n-panos 2"),
+    (["--spacing", "0"], "spacing 0 m is outside [0.1, 100] m"),
+    (["--spacing", "100.5"], "spacing 100.5 m is outside [0.1, 100] m"),
+    (["--spacing", "nan"], "spacing nan m is outside [0.1, 100] m"),
+    (["--n-panos", "102", "--n-scenes", "1", "--spacing", "100"], "path of 10100 m per scene"),
+    (["--geodetic", "--n-panos", "11", "--n-scenes", "11"], "n-scenes 11 is outside [1, 10] with geodetic"),
+    (["--geodetic", "--origin", "95,0,0"], "origin: latitude 95 is outside [-90, 90]"),
+    (["--geodetic", "--origin", "-90.001,0,0"], "origin: latitude -90.001 is outside [-90, 90]"),
+    (["--geodetic", "--origin", "47,180.5,0"], "origin: longitude 180.5 is outside [-180, 180]"),
+    (["--geodetic", "--origin", "47,-200,0"], "origin: longitude -200 is outside [-180, 180]"),
+    (["--geodetic", "--origin", "nan,8,0"], "origin: latitude nan is outside [-90, 90]"),
+    (["--geodetic", "--origin", "47,inf,0"], "origin: longitude inf is outside [-180, 180]"),
+    (["--geodetic", "--origin", "47,8,1e9"], "origin altitude 1e+09 m is outside [-11000, 100000] m"),
+    (["--origin", "95,0,0"], "origin: latitude 95"),  # a bad origin is refused even without --geodetic
+    (["--seed", "-1"], "seed -1 is outside [0, 9223372036854775807]"),
+    (["--seed", "9223372036854775808"], "seed 9223372036854775808 is outside"),
+    (["--workers", "0"], "workers 0 is outside [1, inf]"),
+])
+def test_cli_synth_bad_option_is_one_line_exit_2(tmp_path, no_rendering, args, needle):
+    from typer.testing import CliRunner
+
+    from datagen.cli import app
+    out = tmp_path / "w"
+    r = CliRunner().invoke(app, ["synth", "--out", str(out), "--n-panos", "2", "--n-scenes", "1", "--width", "64",
+                                 "--workers", "1", *args])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith("error: ") and r.output.count("\n") == 1, r.output
+    assert needle in r.output, r.output
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kw", [
+    dict(width=4096), dict(width=16), dict(width=512, supersample=8), dict(width=4096, supersample=1),
+    dict(spacing_m=0.1), dict(n_panos=101, n_scenes=1, spacing_m=100.0), dict(n_panos=10, n_scenes=10, geodetic=True),
+    dict(geodetic=True, origin=(90.0, 180.0, 100000.0)), dict(geodetic=True, origin=(-90.0, -180.0, -11000.0)),
+    dict(seed=2 ** 63 - 1),
+])
+def test_largest_allowed_options_are_accepted(tmp_path, monkeypatch, kw):
+    # the bounds are inclusive; rendering is replaced by a stub so that 4096-wide panoramas cost nothing
+    units = []
+    monkeypatch.setattr(stage, "map_units", lambda fn, todo, workers: units.extend(todo) or [b"jpg"] * len(todo))
+    s = synth.synth_dataset(tmp_path / "w", **{"n_panos": 2, "n_scenes": 1, "width": 64, **kw})
+    rows = _read_catalog(s.catalog)
+    assert len(rows) == len(units) == s.n_panos
+    assert all(u[3] == s.width and u[4] == kw.get("supersample", 1) for u in units)
+    if kw.get("geodetic"):
+        lat = np.array([float(r["lat"]) for r in rows])
+        assert np.all(np.abs(lat) <= 90.0)
+
+
+def test_bounds_in_the_cli_help_are_the_enforced_ones():
+    import typer
+
+    from datagen.cli import app
+    params = typer.main.get_command(app).commands["synth"].params
+    text = " ".join(p.help for p in params if p.help)
+    lo, hi = stage.SPACING_RANGE_M
+    alt_lo, alt_hi = stage.ALT_RANGE_M
+    for bound in (f"1 to {stage.MAX_PANOS}", f"{lo:g} to {hi:g}", f"16 to {stage.MAX_WIDTH}",
+                  f"1 to {stage.MAX_SUPERSAMPLE}", f"width x supersample at most {stage.MAX_RAYS_PER_ROW}",
+                  f"at most {stage.MAX_GEODETIC_SCENES} with --geodetic", f"{stage.MAX_PATH_M / 1000:g} km of path",
+                  "lat in [-90, 90], lon in [-180, 180]", f"alt in [{alt_lo:g}, {alt_hi:g}] m"):
+        assert bound in text, bound
 
 
 def test_enu_to_geodetic_inverts_geodetic_to_enu():

@@ -22,8 +22,8 @@ Modules, each importing only those above it:
 """
 from datagen.sources.synth.camera import render_equirect, render_pinhole
 from datagen.sources.synth.scene import SCENE_KINDS, Scene, make_scene
-from datagen.sources.synth.stage import (DEFAULT_ORIGIN, SynthSummary, load_scenes, scene_for,
+from datagen.sources.synth.stage import (DEFAULT_ORIGIN, SynthSummary, check_options, load_scenes, scene_for,
                                          synth_dataset, synth_path)
 
-__all__ = ["DEFAULT_ORIGIN", "SCENE_KINDS", "Scene", "SynthSummary", "load_scenes",
+__all__ = ["DEFAULT_ORIGIN", "SCENE_KINDS", "Scene", "SynthSummary", "check_options", "load_scenes",
            "make_scene", "render_equirect", "render_pinhole", "scene_for", "synth_dataset", "synth_path"]

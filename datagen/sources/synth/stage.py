@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,21 @@ from datagen.sources.synth.scene import SCENE_KINDS, Scene, make_scene
 CAMERA_HEIGHT_M = 1.7
 SCENE_SPACING_EAST_M = 200.0  # scenes of one dataset sit this far apart, so no pair spans two
 DEFAULT_ORIGIN = (47.3769, 8.5417, 408.0)  # lat, lon, alt of ENU (0, 0, 0) with --geodetic
+
+# Bounds of synth_dataset's options. A panorama has (width x supersample)^2 / 2 rays, and a ray costs
+# about 500-650 bytes of memory and 3-5 us: 4096 x 2048 rays take about 5 GB (a hall: 5.2 GB) and
+# 30-45 s per worker.
+MAX_WIDTH = 4096             # the pipeline's 256 px, 90-degree crops need 1024
+MAX_SUPERSAMPLE = 8
+MAX_RAYS_PER_ROW = 4096      # width x supersample
+MAX_PANOS = 10_000
+SPACING_RANGE_M = (0.1, 100.0)
+MAX_PATH_M = 10_000.0        # path length of one scene (a longer scene is slow to build)
+ALT_RANGE_M = (-11_000.0, 100_000.0)
+# With --geodetic the flat world sits on the tangent plane at the origin while a catalog reads it
+# in its own frame at the panoramas' centroid: scene k is 200 k m east, so 10 scenes tilt the two
+# frames by 1.4e-4 rad (1.6 mm on a 10 m translation); more would bend the translation labels.
+MAX_GEODETIC_SCENES = 10
 
 
 @dataclass
@@ -90,23 +106,69 @@ def _render_unit(unit) -> bytes:
     return buf.tobytes()
 
 
+def _number(name: str, value, lo, hi, *, integer: bool = False, unit: str = ""):
+    """value as int or float if it lies in [lo, hi], else a one-line DatagenError naming the option."""
+    ok_types = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+    if isinstance(value, bool) or not isinstance(value, ok_types):
+        raise DatagenError(f"{name} must be {'an integer' if integer else 'a number'}, got {value!r}")
+    v = int(value) if integer else float(value)
+    if not lo <= v <= hi:  # (NaN fails too)
+        show = str if integer else (lambda x: f"{x:g}")
+        raise DatagenError(f"{name} {show(v)}{unit} is outside [{show(lo)}, {show(hi)}]{unit}")
+    return v
+
+
+def check_options(*, kind, n_panos, n_scenes, spacing_m, width, supersample, geodetic, origin, workers) -> dict:
+    """synth_dataset's options, validated and normalised; bad ones raise DatagenError (one line)."""
+    if kind not in SCENE_KINDS:
+        raise DatagenError(f"unknown scene {kind!r}: expected one of {', '.join(SCENE_KINDS)}")
+    n_panos = _number("n-panos", n_panos, 1, MAX_PANOS, integer=True)
+    n_scenes = _number("n-scenes", n_scenes, 1, MAX_PANOS, integer=True)
+    if n_scenes > n_panos:
+        raise DatagenError(f"n-scenes {n_scenes} is above n-panos {n_panos} (every scene needs a panorama)")
+    if geodetic and n_scenes > MAX_GEODETIC_SCENES:
+        raise DatagenError(f"n-scenes {n_scenes} is outside [1, {MAX_GEODETIC_SCENES}] with geodetic (scenes sit "
+                           f"{SCENE_SPACING_EAST_M:g} m apart on one flat plane; farther ones bend translations)")
+    spacing_m = _number("spacing", spacing_m, *SPACING_RANGE_M, unit=" m")
+    path_m = (-(-n_panos // n_scenes) - 1) * spacing_m
+    if path_m > MAX_PATH_M:
+        raise DatagenError(f"path of {path_m:g} m per scene (n-panos {n_panos} in {n_scenes} scene(s) at spacing "
+                           f"{spacing_m:g} m) is above {MAX_PATH_M:g} m: add scenes or reduce the spacing")
+    width = _number("width", width, 16, MAX_WIDTH, integer=True)
+    if width % 2:
+        raise DatagenError(f"width {width} must be even (height = width / 2)")
+    supersample = _number("supersample", supersample, 1, MAX_SUPERSAMPLE, integer=True)
+    if width * supersample > MAX_RAYS_PER_ROW:
+        raise DatagenError(f"width x supersample {width} x {supersample} is above {MAX_RAYS_PER_ROW} rays per "
+                           f"panorama row (memory and time grow with its square)")
+    workers = _number("workers", workers, 1, math.inf, integer=True)
+    try:
+        lat0, lon0, alt0 = (float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise DatagenError(f"origin {origin!r}: expected LAT, LON, ALT") from None
+    g.check_geodetic(lat0, lon0, "origin")
+    alt0 = _number("origin altitude", alt0, *ALT_RANGE_M, unit=" m")
+    return dict(kind=kind, n_panos=n_panos, n_scenes=n_scenes, spacing_m=spacing_m, width=width,
+                supersample=supersample, geodetic=bool(geodetic), origin=(lat0, lon0, alt0), workers=workers)
 
 
 def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: float = 3.0, width: int = 1024,
                   seed: int = 0, n_scenes: int = 2, geodetic: bool = False, origin=DEFAULT_ORIGIN,
                   supersample: int = 1, workers: int = 1, overwrite: bool = False) -> SynthSummary:
-    """Render panoramas along paths through `n_scenes` procedural scenes; write DIR/catalog.csv."""
+    """Render panoramas along paths through `n_scenes` procedural scenes; write DIR/catalog.csv.
+
+    Bounds (bad values raise DatagenError before anything is written): n_panos in [1, 10000],
+    n_scenes in [1, n_panos] (at most 10 with geodetic), spacing_m in [0.1, 100] with at most
+    10 km of path per scene, width even in [16, 4096], supersample in [1, 8] with
+    width x supersample <= 4096, workers >= 1, seed in [0, 2**63 - 1], origin lat in [-90, 90],
+    lon in [-180, 180], alt in [-11000, 100000] m.
+    """
     t0 = time.perf_counter()
-    if kind not in SCENE_KINDS:
-        raise DatagenError(f"unknown scene {kind!r}: expected one of {', '.join(SCENE_KINDS)}")
-    if n_panos < 1 or n_scenes < 1 or n_scenes > n_panos:
-        raise DatagenError(f"need 1 <= n_scenes ({n_scenes}) <= n_panos ({n_panos})")
-    if int(supersample) < 1:
-        raise DatagenError(f"supersample must be >= 1 (got {supersample})")
-    if not (spacing_m > 0) or width < 16 or width % 2:
-        raise DatagenError(f"spacing must be > 0 and width an even number >= 16 (got {spacing_m}, {width})")
-    width, supersample, geodetic = int(width), int(supersample), bool(geodetic)
-    origin = tuple(float(v) for v in origin)
+    seed = seeding.check_seed(seed, "seed")
+    o = check_options(kind=kind, n_panos=n_panos, n_scenes=n_scenes, spacing_m=spacing_m, width=width,
+                      supersample=supersample, geodetic=geodetic, origin=origin, workers=workers)
+    n_panos, n_scenes, spacing_m, width = o["n_panos"], o["n_scenes"], o["spacing_m"], o["width"]
+    supersample, geodetic, origin = o["supersample"], o["geodetic"], o["origin"]
     out = Path(out)
     catalog = out / "catalog.csv"
     if catalog.exists() and not overwrite:
@@ -136,7 +198,7 @@ def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: fl
         if name.startswith("synth_") and name.endswith(".jpg") and name not in keep:
             storage.remove(out / "panoramas" / name)
     # one unit per panorama; the bytes do not depend on the worker count
-    for r, jpg in zip(rows, map_units(_render_unit, units, workers)):
+    for r, jpg in zip(rows, map_units(_render_unit, units, o["workers"])):
         storage.write_bytes(out / r[1], jpg)
     storage.write_text(out / "synth.json", json.dumps(
         {"datagen_version": __version__, "kind": kind, "n_panos": n_panos, "spacing_m": spacing_m, "width": width,
