@@ -1,7 +1,8 @@
 """The `datagen` command line: a thin layer over library functions.
 
 Each command parses options, calls one function of the library and prints its summary.
-Errors a user can act on (DatagenError) print as one line and exit with status 2.
+Errors a user can act on (DatagenError) print as one line and exit with status 2; Ctrl-C prints
+one line and exits with 130 (the shell's code for SIGINT).
 """
 from __future__ import annotations
 
@@ -20,12 +21,16 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 @contextmanager
-def _user_errors():
+def _user_errors(resume: str = "rerun the same command to resume"):
     try:
         yield
     except DatagenError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
+    except KeyboardInterrupt:
+        # Workers are stopped and temporaries removed by then; complete shards are kept.
+        typer.secho(f"interrupted: {resume}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(130)
 
 
 def main() -> None:  # pragma: no cover - entry point
@@ -66,8 +71,8 @@ def render(
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
 ) -> None:
     """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
-    from datagen.views.render import render_dataset
     with _user_errors():
+        from datagen.views.render import render_dataset
         summary = render_dataset(panoramas, out, views_per_pano=views_per_pano, size=size, fov=fov,
                                  pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
                                  quality=quality, on_error=on_error.value, panos_per_shard=panos_per_shard,
@@ -120,8 +125,8 @@ def pair(
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
 ) -> None:
     """Pair the views of DIR within and across panoramas into pair shards and pairs.parquet."""
-    from datagen.pairs.stage import pair_dataset
     with _user_errors():
+        from datagen.pairs.stage import pair_dataset
         summary = pair_dataset(data_dir, max_translation=max_translation, min_translation=min_translation,
                                pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
                                overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes,
@@ -231,7 +236,7 @@ def train_cmd(
     import os
 
     from datagen.train import train
-    with _user_errors():
+    with _user_errors(resume="rerun with --resume to continue from the last checkpoint"):
         s = train(data, out, epochs=epochs, steps=steps, batch_size=batch_size, lr=lr, image_size=image_size,
                   workers=workers, seed=seed, resume=resume, overwrite=overwrite,
                   checkpoint_every=checkpoint_every, device=device, progress=sys.stderr.isatty())

@@ -5,8 +5,13 @@ the bytes written; results come back in unit order.
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import operator
 import os
+import signal
+import socket
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
 
@@ -22,6 +27,32 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def check_workers(workers, name: str = "workers") -> int | None:
+    """The one worker rule of every command: an integer >= 1, or None for the default."""
+    if workers is None:
+        return None
+    try:
+        if isinstance(workers, bool):
+            raise TypeError
+        n = operator.index(workers)  # int or numpy integer; not 2.0, not "2"
+    except TypeError:
+        raise DatagenError(f"{name} must be an integer, got {workers!r}") from None
+    if n < 1:
+        raise DatagenError(f"{name} must be >= 1, got {n}")
+    return n
+
+
+def check_executor(executor: str, ray_address: str | None = None, *, probe: bool = True) -> None:
+    """A known executor; a Ray address only with executor 'ray' (elsewhere it would be ignored),
+    and one that answers (`probe`), so that a typo fails before any work."""
+    if executor not in EXECUTORS:
+        raise DatagenError(f"unknown executor {executor!r}: expected one of {', '.join(EXECUTORS)}")
+    if ray_address is not None and executor != "ray":
+        raise DatagenError(f"--ray-address {ray_address}: needs --executor ray")
+    if probe and ray_address:
+        probe_ray_address(ray_address)
+
+
 def map_units(fn: Callable[[T], R], units: Sequence[T], workers: int = 1,
               on_done: Callable[[R], None] | None = None, *, executor: str = "local",
               ray_address: str | None = None, max_in_flight: int | None = None,
@@ -34,11 +65,11 @@ def map_units(fn: Callable[[T], R], units: Sequence[T], workers: int = 1,
     yielded at once (default 2 x cluster CPUs), and a unit that raises or whose worker dies is
     retried `retries` times (a DatagenError is a user error and is not retried).
     """
-    if executor == "local":
-        return _map_local(fn, units, workers, on_done)
+    check_executor(executor, ray_address, probe=False)  # ray_init probes
+    workers = default_workers() if workers is None else check_workers(workers)
     if executor == "ray":
         return _map_ray(fn, units, workers, on_done, ray_address, max_in_flight, retries)
-    raise DatagenError(f"unknown executor {executor!r}: expected one of {', '.join(EXECUTORS)}")
+    return _map_local(fn, units, workers, on_done)
 
 
 def _map_local(fn, units, workers, on_done):
@@ -50,18 +81,64 @@ def _map_local(fn, units, workers, on_done):
             yield r
         return
     ctx = mp.get_context("spawn")  # torch/OpenCV threads and fork do not mix
-    with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx) as pool:
-        futures = [pool.submit(fn, u) for u in units]
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_worker_init)
+    try:
+        with _sigint_blocked():  # the workers start (spawn) inside submit
+            futures = [pool.submit(fn, u) for u in units]
         if on_done:
             for f in futures:
-                f.add_done_callback(lambda f: on_done(f.result()) if not f.exception() else None)
-        try:
-            for f in futures:
-                yield f.result()
-        except BaseException:
-            # fail fast: a broken unit (or Ctrl-C) should not wait for every queued one
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+                f.add_done_callback(lambda f: _report(f, on_done))
+        for f in futures:
+            yield f.result()
+    except BaseException:
+        # Fail fast: a broken unit, Ctrl-C or an abandoned generator stops the queued units and
+        # the running ones (their temporaries are removed by the output lock or the next run).
+        _stop(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _report(future, on_done) -> None:
+    if not future.cancelled() and future.exception() is None:
+        on_done(future.result())
+
+
+def _worker_init() -> None:
+    """Ctrl-C reaches the whole process group: the parent alone handles it, workers ignore it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+@contextlib.contextmanager
+def _sigint_blocked():
+    """Start child processes with SIGINT blocked (the mask survives exec), so a Ctrl-C while a
+    worker is still importing cannot print its traceback; _worker_init then ignores SIGINT.
+    Only this thread's mask changes: the parent still sees a Ctrl-C (through another thread
+    at once, or when the mask is restored)."""
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued units, end the running ones and wait until every worker is gone."""
+    # The stdlib has no public way to stop busy workers before Python 3.14 (terminate_workers);
+    # take them before shutdown forgets them.
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(10)
 
 
 # ---- Ray ----------------------------------------------------------------------------------------
@@ -88,14 +165,55 @@ def _import_ray():
     return ray
 
 
+PROBE_TIMEOUT_S = 5.0
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+_HTTP2_SETTINGS = 0x4  # frame type of the first frame a gRPC (HTTP/2) server sends
+
+
+def probe_ray_address(address: str, timeout: float = PROBE_TIMEOUT_S) -> None:
+    """Fail in seconds, naming the address, where ray.init would retry for many minutes.
+
+    'host:port' or 'ray://host:port' must accept a TCP connection and answer like a gRPC server
+    (Ray's GCS and Ray Client both are one): an HTTP/2 SETTINGS frame in reply to the client
+    preface. Other forms ('auto', 'local') are left to Ray.
+    """
+    target = address.split("://", 1)[1] if address.startswith("ray://") else address
+    host, sep, port = target.rpartition(":")
+    if "://" in target or not sep or not port.isdigit():
+        return
+    host = host.strip("[]")  # [::1]:6379
+    why = None
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout) as s:
+            if os.environ.get("RAY_USE_TLS", "0") in ("0", "", "false", "False"):
+                s.sendall(_HTTP2_PREFACE)
+                head = b""
+                while len(head) < 9:  # a frame header: length (3 bytes), type, flags, stream id
+                    got = s.recv(9 - len(head))
+                    if not got:
+                        break
+                    head += got
+                if len(head) < 4 or head[3] != _HTTP2_SETTINGS:
+                    why = "something listens there, but it is not a Ray head node (no gRPC reply)"
+    except socket.timeout:
+        why = f"no answer within {timeout:g} s"
+    except OSError as e:
+        why = getattr(e, "strerror", None) or str(e) or type(e).__name__
+    if why:
+        raise DatagenError(f"cannot reach Ray at {address}: {why}")
+
+
 def ray_init(ray_address: str | None = None, workers: int | None = None):
     """Join the Ray at `ray_address` (or $RAY_ADDRESS), else start a local one with `workers` CPUs.
 
-    A Ray already initialised in this process is reused as it is.
+    A Ray already initialised in this process is reused as it is. An address that does not
+    answer fails within seconds (probe_ray_address) instead of ray.init's endless retries.
     """
     ray = _import_ray()
     if not ray.is_initialized():
         address = ray_address or os.environ.get("RAY_ADDRESS") or None
+        if address:
+            probe_ray_address(address)
         kw = {} if address else {"num_cpus": max(1, workers or default_workers())}
         try:
             ray.init(address=address, include_dashboard=False, log_to_driver=False, **kw)

@@ -26,7 +26,7 @@ from typing import Any, Iterable
 import torch
 from torch import nn
 
-from datagen import DatagenError, storage
+from datagen import DatagenError, seeding, storage
 from datagen.model import HEADS, RotationModel, count_parameters, rotation_loss
 
 CHECKPOINT = "checkpoint.pt"
@@ -153,6 +153,7 @@ def train(data, out, *, loader: Iterable | None = None, resume: bool = False, ov
     if unknown:
         raise TypeError(f"unknown train options: {sorted(unknown)}")
     cfg = {**DEFAULTS, **{k: v for k, v in opts.items() if v is not None}}
+    seeding.check_seed(cfg["seed"])
     out = Path(out)
     ckpt_path, metrics_path = out / CHECKPOINT, out / METRICS
 

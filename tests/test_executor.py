@@ -2,14 +2,22 @@
 from __future__ import annotations
 
 import os
+import shutil
+import signal
+import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
 from datagen import DatagenError
-from datagen.executor import map_units
+from datagen.cli import app
+from datagen.executor import check_workers, map_units, probe_ray_address
 from scale_support import ray_session  # noqa: F401  (fixture)
 
 # Ray workers cannot import this test module: ship its functions by value.
@@ -118,3 +126,216 @@ def test_local_pool_fails_fast_without_running_the_queue(tmp_path):
     # queued units are cancelled: only those already handed to a worker may still run
     time.sleep(1.5)
     assert len(list(tmp_path.glob("ran-*"))) < 8
+
+
+# ---- Ctrl-C -----------------------------------------------------------------------------------
+
+UNITS_PY = '''
+import time
+from pathlib import Path
+
+def sleepy(args):
+    folder, i = args
+    Path(folder, f"start-{i}").touch()
+    time.sleep(30)
+    Path(folder, f"done-{i}").touch()
+    return i
+'''
+
+DRIVER_PY = '''
+import os, signal, sys, time
+from pathlib import Path
+if __name__ == "__mp_main__":  # a worker re-imports this file before its initializer runs
+    blocked = signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    Path(sys.argv[1], f"boot-{os.getpid()}").write_text(str(blocked))
+    time.sleep(float(sys.argv[2]))
+if __name__ == "__main__":
+    from datagen.executor import map_units
+    import units
+    print("mapping", flush=True)
+    try:
+        list(map_units(units.sleepy, [(sys.argv[1], i) for i in range(6)], 2, on_done=print))
+    except KeyboardInterrupt:
+        sys.exit(130)
+'''
+
+
+def live_members(pgid: int) -> list[int]:
+    """Processes of a process group that are not zombies (reaping one is up to init)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            stat = (d / "stat").read_text()
+        except (OSError, ValueError):
+            continue
+        fields = stat.rsplit(")", 1)[1].split()  # state, ppid, pgrp, ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def _interrupt(tmp_path, worker_boot_s: float, when) -> tuple[subprocess.CompletedProcess, float]:
+    (tmp_path / "units.py").write_text(UNITS_PY)
+    (tmp_path / "driver.py").write_text(DRIVER_PY)
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    p = subprocess.Popen([sys.executable, str(tmp_path / "driver.py"), str(marks), str(worker_boot_s)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                         start_new_session=True)  # its own group: the signal a terminal sends on Ctrl-C
+    try:
+        assert p.stdout.readline() == "mapping\n"
+        when(marks)
+        t = time.monotonic()
+        os.killpg(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=20)
+        took = time.monotonic() - t
+        deadline = time.monotonic() + 5
+        while live_members(p.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not live_members(p.pid), "a worker outlived the interrupted parent"
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    return subprocess.CompletedProcess(p.args, p.returncode, out, err), took
+
+
+def test_ctrl_c_stops_busy_local_workers(tmp_path):
+    """Ctrl-C while both workers run a 30 s unit: the parent stops them at once, no tracebacks
+    (workers ignore SIGINT; no CancelledError from the on_done callbacks of cancelled units)."""
+    def both_started(marks):
+        deadline = time.monotonic() + 30
+        while len(list(marks.glob("start-*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    r, took = _interrupt(tmp_path, 0, both_started)
+    assert r.returncode == 130, r.stderr
+    assert r.stderr == "", r.stderr
+    assert took < 10  # the units sleep 30 s: they were stopped, not waited for
+    time.sleep(0.5)
+    assert not list((tmp_path / "marks").glob("done-*"))
+
+
+def test_ctrl_c_while_workers_start(tmp_path):
+    """Ctrl-C while the workers are still booting: they start with SIGINT blocked, so none
+    prints a KeyboardInterrupt (the parent stops them)."""
+    def booting(marks):
+        deadline = time.monotonic() + 30
+        while len(list(marks.glob("boot-*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    r, took = _interrupt(tmp_path, 30, booting)
+    assert r.returncode == 130, r.stderr
+    assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr
+    boots = [p.read_text() for p in (tmp_path / "marks").glob("boot-*")]
+    assert boots == ["True", "True"]  # SIGINT blocked from the first instruction on
+    assert not list((tmp_path / "marks").glob("start-*")) and took < 10
+
+
+def sigint_state(_) -> tuple[bool, bool]:
+    return (signal.getsignal(signal.SIGINT) == signal.SIG_IGN,
+            signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
+
+
+def test_local_workers_ignore_sigint():
+    """Ctrl-C reaches every process of the group: workers ignore it (the parent stops them),
+    and the parent's own SIGINT handling is as before the pool."""
+    before = signal.getsignal(signal.SIGINT)
+    assert list(map_units(sigint_state, [0, 1], 2)) == [(True, False)] * 2
+    assert signal.getsignal(signal.SIGINT) is before
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
+# ---- one seed, worker and executor rule for every command ---------------------------------------
+
+def test_check_workers():
+    assert check_workers(None) is None and check_workers(3) == 3 and check_workers(np.int64(2)) == 2
+    for bad, msg in [(0, ">= 1, got 0"), (-1, ">= 1, got -1"), (2.0, "an integer"), ("2", "an integer"),
+                     (True, "an integer")]:
+        with pytest.raises(DatagenError, match=f"workers must be {msg}"):
+            check_workers(bad)
+
+
+def _cli(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def _one_line_error(r, needle: str) -> None:
+    assert r.exit_code == 2, r.output
+    assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("option,value,needle", [("--seed", -1, "seed -1 is outside [0, 2**63 - 1]"),
+                                                 ("--seed", 2 ** 64, f"seed {2 ** 64} is outside"),
+                                                 ("--workers", 0, "workers must be >= 1, got 0")])
+@pytest.mark.parametrize("command", ["render", "pair", "synth"])
+def test_seed_and_workers_rule(command, option, value, needle, tmp_path):
+    target = {"render": ["--out", tmp_path / "o"], "pair": [tmp_path / "o"], "synth": ["--out", tmp_path / "o"]}
+    r = _cli(command, *target[command], option, value)
+    _one_line_error(r, needle.replace("2**63 - 1", str(2 ** 63 - 1)))
+    assert not (tmp_path / "o").exists()  # refused before anything was written
+
+
+def test_pair_seeds_never_alias(tmp_path):
+    """2**32 is not 0 in disguise (it was: the seed was masked to 32 bits); equal seeds agree."""
+    src = tmp_path / "views"
+    r = _cli("render", "--out", src, "--views-per-pano", 6, "--size", 32, "--workers", 1)
+    assert r.exit_code == 0, r.output
+    order = {}
+    for name, seed in [("a", 0), ("b", 2 ** 32), ("c", 0)]:
+        shutil.copytree(src, tmp_path / name)
+        r = _cli("pair", tmp_path / name, "--seed", seed, "--test-pairs", 4, "--workers", 1)
+        assert r.exit_code == 0, r.output
+        t = pq.read_table(tmp_path / name / "pairs.parquet")
+        order[name] = list(zip(t["view1"].to_pylist(), t["view2"].to_pylist()))
+    assert order["a"] == order["c"]
+    assert order["a"] != order["b"]
+
+
+@pytest.mark.parametrize("command", ["render", "pair"])
+def test_ray_address_needs_executor_ray(command, tmp_path):
+    target = ["--out", tmp_path / "o"] if command == "render" else [tmp_path / "o"]
+    _one_line_error(_cli(command, *target, "--ray-address", "10.0.0.1:6379"),
+                    "--ray-address 10.0.0.1:6379: needs --executor ray")
+
+
+@pytest.mark.parametrize("command", ["render", "pair"])
+def test_unreachable_ray_fails_fast(command, tmp_path):
+    target = ["--out", tmp_path / "o"] if command == "render" else [tmp_path / "o"]
+    t = time.monotonic()
+    r = _cli(command, *target, "--executor", "ray", "--ray-address", "127.0.0.1:1")
+    _one_line_error(r, "cannot reach Ray at 127.0.0.1:1: Connection refused")
+    assert time.monotonic() - t < 5  # was: GCS errors for ever
+    assert not (tmp_path / "o").exists()
+
+
+def test_silent_port_is_not_a_ray_head():
+    """A port that accepts connections but never speaks gRPC: refused within the probe timeout."""
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        t = time.monotonic()
+        with pytest.raises(DatagenError, match=r"cannot reach Ray at 127.0.0.1:\d+: no answer within 0.5 s"):
+            probe_ray_address(f"127.0.0.1:{srv.getsockname()[1]}", timeout=0.5)
+        assert time.monotonic() - t < 3
+
+
+def test_other_server_is_not_a_ray_head():
+    """Something else listens there (an SSH server, say): named as such, at once."""
+    import threading
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+
+        def banner():
+            conn, _ = srv.accept()
+            with conn:
+                conn.sendall(b"SSH-2.0-OpenSSH_9.6\r\n")
+                time.sleep(0.5)
+        threading.Thread(target=banner, daemon=True).start()
+        with pytest.raises(DatagenError, match="something listens there, but it is not a Ray head node"):
+            probe_ray_address(f"127.0.0.1:{srv.getsockname()[1]}")
+
+
+def test_probe_accepts_a_real_ray_head(ray_session):
+    probe_ray_address(ray_session.get_runtime_context().gcs_address)  # gRPC answers the preface

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen import DatagenError
+from datagen import DatagenError, seeding
 from datagen import geometry as geo
 from datagen.shards import manifest
 from datagen.pairs.stage import PAIRS_PARQUET, read_ranges, read_views
@@ -100,6 +100,7 @@ def choose_pairs(pairs: dict, n: int, seed: int) -> list[int]:
 
 def preview_pairs(data_dir, out, *, n: int = 4, seed: int = 0, pair_ids: list[str] | None = None) -> str:
     """Write a PNG with one row per pair: crop 1, crop 2, panorama(s) with both footprints."""
+    seed = seeding.check_seed(seed)
     data_dir = Path(data_dir)
     if n < 1:
         raise DatagenError(f"--n must be >= 1 (got {n})")

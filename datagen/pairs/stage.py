@@ -7,7 +7,6 @@ Outputs under DIR: `pairs/{train,test}-NNNNNN.tar` (samples `<pair_id>.img1.jpg`
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import os
 import threading
@@ -24,7 +23,7 @@ from datagen import geometry as geo
 from datagen.shards import manifest
 from datagen.pairs.select import LABEL_COLUMNS, SPLITS, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs, stream
 from datagen.shards.tar import sha256_file, shard_name
-from datagen import storage
+from datagen import seeding, storage
 from datagen.progress import Bar
 from datagen.storage import atomic_write, listdir, remove, remove_temporaries
 
@@ -245,18 +244,6 @@ def write_pair_shard(unit: tuple) -> dict:
     return {"path": rel, **info}
 
 
-def _map(fn, units, workers, executor, ray_address, on_done):
-    if executor in (None, "local"):
-        return ex.map_units(fn, units, workers, on_done=on_done)
-    params = inspect.signature(ex.map_units).parameters
-    if "executor" not in params:
-        raise DatagenError(f"executor {executor!r} is not available (use local)")
-    kw = {"executor": executor}
-    if "ray_address" in params:
-        kw["ray_address"] = ray_address
-    return ex.map_units(fn, units, workers, on_done=on_done, **kw)
-
-
 # --- the table ---
 
 def pairs_table(rows: dict[str, np.ndarray]) -> pa.Table:
@@ -337,6 +324,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                  progress=True) -> PairSummary:
     """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
     t0 = time.perf_counter()
+    seed, workers = seeding.check_seed(seed), ex.check_workers(workers)
+    ex.check_executor(executor, ray_address)
     data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://...
     views_path = data_dir / VIEWS_PARQUET
     if int(shard_size) < 1:
@@ -395,9 +384,10 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                 continue
         units.append((str(data_dir), rel, shard_columns(rows, views, by_shard[rel])))
 
-    n_workers = ex.default_workers() if workers is None else max(1, int(workers))
+    n_workers = ex.default_workers() if workers is None else workers
     with Bar("pair shards", len(units), enabled=progress and bool(units), transient=True) as bar:
-        for r in _map(write_pair_shard, units, n_workers, executor, ray_address, lambda r: bar.advance()):
+        for r in ex.map_units(write_pair_shard, units, n_workers, lambda r: bar.advance(),
+                              executor=executor, ray_address=ray_address):
             done[r["path"]] = r
 
     table = pairs_table(rows)

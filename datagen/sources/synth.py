@@ -25,7 +25,7 @@ import numpy as np
 from datagen import DatagenError, __version__
 from datagen import geometry as g
 from datagen import seeding, storage
-from datagen.executor import map_units
+from datagen.executor import check_workers, map_units
 
 SCENE_KINDS = ("street", "room")
 CAMERA_HEIGHT_M = 1.7
@@ -742,6 +742,7 @@ def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: fl
                   seed: int = 0, n_scenes: int = 2, geodetic: bool = False, origin=DEFAULT_ORIGIN,
                   supersample: int = 1, workers: int = 1, overwrite: bool = False) -> SynthSummary:
     """Render panoramas along paths through `n_scenes` procedural scenes; write DIR/catalog.csv."""
+    seed, workers = seeding.check_seed(seed), check_workers(workers)
     import time
     t0 = time.perf_counter()
     if kind not in SCENE_KINDS:

@@ -10,7 +10,6 @@ depend on the worker count or the order units finish in. A final merge writes `v
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import math
 import os
@@ -24,7 +23,7 @@ import pyarrow as pa
 from datagen import FORMAT_VERSION, DatagenError, __version__
 from datagen.shards import manifest
 from datagen.sources.catalog import Catalog, Panorama, load_catalog
-from datagen.executor import default_workers, map_units
+from datagen.executor import check_executor, check_workers, default_workers, map_units
 from datagen.geometry import wrap_deg, world_to_camera
 from datagen.shards.tar import sha256_file, shard_name, write_shard
 from datagen import seeding, storage
@@ -278,25 +277,12 @@ def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quali
          "fov": _check_number("fov", fov, lo=0.0, hi=180.0, lo_open=True, hi_open=True),
          "pitch_min": _check_number("pitch-min", pitch_min, lo=-90.0, hi=90.0),
          "pitch_max": _check_number("pitch-max", pitch_max, lo=-90.0, hi=90.0),
-         "seed": _check_number("seed", seed, integer=True, lo=0),
+         "seed": seeding.check_seed(seed),
          "quality": _check_number("quality", quality, integer=True, lo=1, hi=100),
          "panos_per_shard": _check_number("panos-per-shard", panos_per_shard, integer=True, lo=1)}
     if p["pitch_min"] > p["pitch_max"]:
         raise DatagenError(f"pitch range [{p['pitch_min']:g}, {p['pitch_max']:g}]: pitch-min is above pitch-max")
     return p
-
-
-def _map_kwargs(executor: str, ray_address: str | None) -> dict:
-    """Pass executor options through only if this datagen's map_units takes them."""
-    accepted = inspect.signature(map_units).parameters
-    if "executor" in accepted:
-        kw = {"executor": executor}
-        if "ray_address" in accepted:
-            kw["ray_address"] = ray_address
-        return kw
-    if executor != "local" or ray_address:
-        raise DatagenError(f"executor {executor!r}: only 'local' is available in this datagen")
-    return {}
 
 
 def _existing_params(out: Path) -> tuple[str, dict] | None:
@@ -341,8 +327,8 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
                           pitch_max=pitch_max, seed=seed, quality=quality, panos_per_shard=panos_per_shard)
     if on_error not in ("fail", "skip"):
         raise DatagenError(f"on-error {on_error!r}: use 'fail' or 'skip'")
-    workers = default_workers() if workers is None else int(_check_number("workers", workers, integer=True, lo=1))
-    map_kw = _map_kwargs(executor, ray_address)
+    workers = default_workers() if workers is None else check_workers(workers)
+    check_executor(executor, ray_address)
     catalog = load_catalog(panoramas)
     out = storage.path(out) if storage.is_url(out) else Path(out).expanduser().resolve()
     if out.exists() and not out.is_dir():
@@ -385,7 +371,8 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
     done = sum(r.count + len(r.skipped) * params["views_per_pano"] for r in results.values())
     with Bar("render", total, enabled=progress, unit="views", completed=done) as bar:
         on_done = lambda r: bar.advance(r.count + len(r.skipped) * params["views_per_pano"])  # noqa: E731
-        for r in map_units(render_unit, todo, workers, on_done=on_done, **map_kw):
+        for r in map_units(render_unit, todo, workers, on_done=on_done, executor=executor,
+                           ray_address=ray_address):
             results[r.index] = r
 
     ordered = [results[u.index] for u in units]
