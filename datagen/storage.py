@@ -22,6 +22,7 @@ from datagen import DatagenError
 # Stores where a "folder" is only a key prefix: makedirs must not create buckets there.
 _OBJECT_STORES = {"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "oss", "r2"}
 _TMP = re.compile(r"\.tmp-")  # marks a temporary name (left behind only by a killed process)
+LOCK_NAME = ".datagen.lock"  # in an output folder while a command writes there (datagen/locks.py)
 
 
 def is_url(path: str | os.PathLike) -> bool:
@@ -118,6 +119,31 @@ def _atomic_write_remote(path, mode):
         fs.pipe_file(p, data)  # one PUT (multipart above 100 MB, which also appears whole)
     except Exception as e:
         raise DatagenError(f"{path}: cannot write: {_why(e)}") from e
+
+
+def create_exclusive(path: str | os.PathLike, data: bytes) -> None:
+    """Create a small file or object that must not exist yet: FileExistsError when it does.
+
+    Locally O_EXCL; on object storage a conditional PUT (If-None-Match on S3), or, on a store
+    without one, a check then a write (the caller reads back to detect a lost race).
+    """
+    try:
+        if not is_url(path):
+            with open(_local(path), "xb") as f:
+                f.write(data)
+            return
+        fs, p = _fs(path)
+        try:
+            with fs.open(p, "xb") as f:
+                f.write(data)
+        except (ValueError, NotImplementedError, TypeError):  # no exclusive mode in this store
+            if fs.exists(p):
+                raise FileExistsError(p) from None
+            fs.pipe_file(p, data)
+    except (FileExistsError, DatagenError):
+        raise
+    except Exception as e:  # OSError locally; botocore/aiohttp/... errors remotely
+        raise DatagenError(f"{path}: cannot create: {_why(e)}") from e
 
 
 def _unlink(p: str) -> None:

@@ -23,7 +23,7 @@ from datagen import geometry as geo
 from datagen.shards import manifest
 from datagen.pairs.select import LABEL_COLUMNS, SPLITS, pair_labels, parse_overlap_mix, parse_test_scenes, select_pairs, stream
 from datagen.shards.tar import sha256_file, shard_name
-from datagen import seeding, storage
+from datagen import locks, seeding, storage
 from datagen.progress import Bar
 from datagen.storage import atomic_write, listdir, remove, remove_temporaries
 
@@ -318,6 +318,7 @@ def _counts(rows) -> dict:
     return out
 
 
+@locks.locks_output("data_dir", command="pair")
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
                  cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
                  shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,

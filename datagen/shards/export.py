@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import DatagenError
+from datagen import DatagenError, locks
 from datagen.shards import manifest
 from datagen.pairs.stage import PAIRS_PARQUET, read_ranges, read_views
 from datagen.storage import atomic_write, makedirs
@@ -40,6 +40,7 @@ def _safe_dir(name: str, where: str) -> str:
     return name
 
 
+@locks.locks_output("dest", command="export")
 def export_extremerotation(data_dir, dest, *, overwrite: bool = False) -> ExportSummary:
     """Write DEST/{train,test}_pair_rotation.npy and DEST/<pano_id>/<view_id>.jpg from DIR's pairs."""
     data_dir, dest = Path(data_dir), Path(dest)

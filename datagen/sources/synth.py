@@ -24,7 +24,7 @@ import numpy as np
 
 from datagen import DatagenError, __version__
 from datagen import geometry as g
-from datagen import seeding, storage
+from datagen import locks, seeding, storage
 from datagen.executor import check_workers, map_units
 
 SCENE_KINDS = ("street", "room")
@@ -738,6 +738,7 @@ def _render_unit(unit) -> bytes:
     return buf.tobytes()
 
 
+@locks.locks_output("out", command="synth")
 def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: float = 3.0, width: int = 1024,
                   seed: int = 0, n_scenes: int = 2, geodetic: bool = False, origin=DEFAULT_ORIGIN,
                   supersample: int = 1, workers: int = 1, overwrite: bool = False) -> SynthSummary:

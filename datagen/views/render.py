@@ -26,7 +26,7 @@ from datagen.sources.catalog import Catalog, Panorama, load_catalog
 from datagen.executor import check_executor, check_workers, default_workers, map_units
 from datagen.geometry import wrap_deg, world_to_camera
 from datagen.shards.tar import sha256_file, shard_name, write_shard
-from datagen import seeding, storage
+from datagen import locks, seeding, storage
 from datagen.progress import Bar
 from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
@@ -317,6 +317,7 @@ def _clear(out: Path) -> None:
     remove(out / PAIRS_PARQUET)
 
 
+@locks.locks_output("out", command="render")
 def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_pano=100, size=256, fov=90.0,
                    pitch_min=-30.0, pitch_max=30.0, seed=0, workers=None, quality=95, on_error="fail",
                    panos_per_shard=10, overwrite=False, executor="local", ray_address=None,
