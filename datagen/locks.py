@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import errno
 import fcntl
 import functools
 import inspect
@@ -29,6 +30,7 @@ from datagen import DatagenError, storage
 from datagen.storage import LOCK_NAME
 
 STALE_LOCK_HOURS = 24  # object storage only: no kernel there tells a live holder from a dead one
+_NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS}  # the file system has no flock
 
 
 def locks_output(param: str, *, command: str):
@@ -130,9 +132,14 @@ def _flock(path: Path) -> int:
             holder = _parse(os.pread(fd, 4096, 0))
             os.close(fd)
             raise _busy(path.parent, holder) from None
-        except OSError as e:  # a file system without flock
-            os.close(fd)
-            raise DatagenError(f"{path}: cannot lock: {_why(e)}") from e
+        except OSError as e:
+            if e.errno not in _NO_FLOCK:
+                os.close(fd)
+                raise DatagenError(f"{path}: cannot lock: {_why(e)}") from e
+            # Refusing would make such a folder (some FUSE mounts) unusable: write, but say so.
+            warnings.warn(f"{path}: this file system cannot lock files ({_why(e)}); two runs writing "
+                          "this folder at once would mix their data", RuntimeWarning, stacklevel=5)
+            return fd
         # A holder unlinks the file before it unlocks it: had we opened it just before that, we
         # would hold the lock of a file no one else can see. Then lock the new one.
         with contextlib.suppress(FileNotFoundError):

@@ -243,3 +243,17 @@ def test_lock_of_a_file_its_holder_just_removed_is_no_lock(tmp_path, monkeypatch
     with output_lock(tmp_path, command="render"):
         assert len(calls) == 2
         assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+
+
+def test_file_system_without_flock_warns_and_writes(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
+    with pytest.warns(RuntimeWarning, match="cannot lock files .*would mix"):
+        with output_lock(tmp_path, command="render"):
+            assert (tmp_path / LOCK_NAME).exists()
+    assert not (tmp_path / LOCK_NAME).exists()
