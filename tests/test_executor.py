@@ -275,6 +275,12 @@ def test_seed_and_workers_rule(command, option, value, needle, tmp_path):
     assert not (tmp_path / "o").exists()  # refused before anything was written
 
 
+@pytest.mark.parametrize("command", ["preview", "train"])
+def test_seed_rule_of_the_other_commands(command, tmp_path):
+    args = {"preview": ["preview", tmp_path], "train": ["train", tmp_path, "--out", tmp_path / "run"]}[command]
+    _one_line_error(_cli(*args, "--seed", -1), "seed -1 is outside")
+
+
 def test_pair_seeds_never_alias(tmp_path):
     """2**32 is not 0 in disguise (it was: the seed was masked to 32 bits); equal seeds agree."""
     src = tmp_path / "views"
