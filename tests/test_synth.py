@@ -350,7 +350,7 @@ def no_rendering(monkeypatch):
     (["--origin", "95,0,0"], "origin: latitude 95"),  # a bad origin is refused even without --geodetic
     (["--seed", "-1"], "seed -1 is outside [0, 9223372036854775807]"),
     (["--seed", "9223372036854775808"], "seed 9223372036854775808 is outside"),
-    (["--workers", "0"], "workers 0 is outside [1, inf]"),
+    (["--workers", "0"], "workers must be >= 1, got 0"),
 ])
 def test_cli_synth_bad_option_is_one_line_exit_2(tmp_path, no_rendering, args, needle):
     from typer.testing import CliRunner

@@ -17,7 +17,7 @@ import numpy as np
 
 from datagen import DatagenError
 from datagen import executor as ex
-from datagen import storage
+from datagen import locks, seeding, storage
 from datagen.pairs.select import parse_overlap_mix, parse_test_scenes, select_pairs
 from datagen.pairs.table import (build_pairs, count_pairs, pairs_table, shard_columns, shard_ranges,
                                  write_pair_shard)
@@ -101,12 +101,15 @@ def check_view_shards(data_dir, shards: list[str], render: dict, workers: int = 
                                "rerun datagen render")
 
 
+@locks.locks_output("data_dir", command="pair")
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
                  cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
                  shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
                  progress=True) -> PairSummary:
     """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
     t0 = time.perf_counter()
+    seed, workers = seeding.check_seed(seed), ex.check_workers(workers)
+    ex.check_executor(executor, ray_address)
     data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://...
     views_path = data_dir / VIEWS_PARQUET
     if int(shard_size) < 1:
@@ -158,7 +161,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                              "sha256": sha256_file(path)}
                 continue
         todo.append(rel)
-    n_workers = ex.default_workers() if workers is None else max(1, int(workers))
+    n_workers = ex.default_workers() if workers is None else workers
     # before anything changes: the view shards these pair shards copy from are as rendered
     used = set()
     for rel in todo:

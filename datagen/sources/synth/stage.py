@@ -18,8 +18,8 @@ import numpy as np
 
 from datagen import DatagenError, __version__
 from datagen import geometry as g
-from datagen import seeding, storage
-from datagen.executor import map_units
+from datagen import locks, seeding, storage
+from datagen.executor import check_workers, map_units
 from datagen.sources.synth.camera import render_equirect
 from datagen.sources.synth.raycast import near_boxes
 from datagen.sources.synth.scene import SCENE_KINDS, Scene, make_scene
@@ -141,7 +141,7 @@ def check_options(*, kind, n_panos, n_scenes, spacing_m, width, supersample, geo
     if width * supersample > MAX_RAYS_PER_ROW:
         raise DatagenError(f"width x supersample {width} x {supersample} is above {MAX_RAYS_PER_ROW} rays per "
                            f"panorama row (memory and time grow with its square)")
-    workers = _number("workers", workers, 1, math.inf, integer=True)
+    workers = check_workers(workers)
     try:
         lat0, lon0, alt0 = (float(v) for v in origin)
     except (TypeError, ValueError):
@@ -152,6 +152,7 @@ def check_options(*, kind, n_panos, n_scenes, spacing_m, width, supersample, geo
                 supersample=supersample, geodetic=bool(geodetic), origin=(lat0, lon0, alt0), workers=workers)
 
 
+@locks.locks_output("out", command="synth")
 def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: float = 3.0, width: int = 1024,
                   seed: int = 0, n_scenes: int = 2, geodetic: bool = False, origin=DEFAULT_ORIGIN,
                   supersample: int = 1, workers: int = 1, overwrite: bool = False) -> SynthSummary:
