@@ -6,7 +6,7 @@ Builds pair shards of real 256x256 q95 crops (PanoramaSampler over the sample pa
 with every pairs.parquet column, as `datagen pair` writes it), then for each worker count measures,
 interleaved, in the same run:
   floor       the same JPEG pairs decoded and resized in W processes, nothing else, by the loader's
-              own decode (datagen.loader.pairloader.decode_image: libjpeg DCT scaling 256 -> 128, the fastest
+              own decode (datagen.loader.decode.decode_image: libjpeg DCT scaling 256 -> 128, the fastest
               way to these pixels; --exact: full decode + INTER_AREA, for floor and loader alike);
   floor+norm  the floor plus planar RGB ImageNet-normalised float32 at 128, written as batches
               into 4 reused (2, 20, 3, 128, 128) arrays: the loader's output;
@@ -38,7 +38,9 @@ import pyarrow as pa
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from datagen.loader.pairloader import PairLoader, blob_params, decode_image, normalise, planes  # noqa: E402
+from datagen.loader import PairLoader  # noqa: E402
+from datagen.loader.decode import decode_image, parse_labels  # noqa: E402
+from datagen.loader.slots import blob_params, normalise, planes  # noqa: E402
 from datagen.pairs.select import LABEL_COLUMNS  # noqa: E402
 from datagen.shards.manifest import write_table  # noqa: E402
 from datagen.shards.tar import write_shard  # noqa: E402
@@ -198,6 +200,18 @@ def loader_rate(root: Path, workers: int, epoch: int) -> float:
     return n, time.perf_counter() - t
 
 
+def labels_us(root: Path, repeats: int = 5) -> float:
+    """CPU us per sample of the loader's label parsing (json.loads + every check), best of `repeats`."""
+    texts = [p.read_bytes() for p in sorted((root / "files").glob("*.json"))]
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.process_time()
+        for js in texts:
+            parse_labels(js)
+        best = min(best, (time.process_time() - t) / len(texts) * 1e6)
+    return best
+
+
 # --- naive: one file per image, map-style ---
 
 class FolderPairs(torch.utils.data.Dataset):
@@ -308,6 +322,9 @@ def main():
                   f"{best['floor+norm'][1]:>5.0f} {best['loader'][0]:>7.0f} {best['loader'][1]:>5.0f} "
                   f"{ratio:>6.0%} {cpu_ratio:>9.0%} {raw:>8.0%} {raw_cpu:>5.0%} "
                   f"{best['naive'][0]:>7.0f} {best['naive'][1]:>5.0f}", flush=True)
+        lab = labels_us(tmp)
+        print(f"labels: parse_labels (json.loads + checks) {lab:.1f} us per pair = {lab / best['loader'][1]:.1%} of "
+              f"the loader's CPU per pair ({w} workers)")
         print(f"{'PASS' if ok_raw else 'MISS'}: loader >= {GOAL:.0%} of the decode+resize-only floor at every "
               "worker count (the issue's definition of the floor)")
         if not args.memory:

@@ -395,3 +395,62 @@ def path(base: str | os.PathLike, *parts: str) -> "Path | UrlPath":
     if is_url(base):
         return UrlPath(join(base, *parts))
     return Path(_local(base), *parts)
+
+
+# --- streaming reads (the loader) ---
+
+def is_http(path: str | os.PathLike) -> bool:
+    """An http(s) URL: streamed by open_stream, and cannot be listed."""
+    s = os.fspath(path)
+    return "://" in s and s.split("://", 1)[0].lower() in ("http", "https")
+
+
+class _RemoteStream:
+    """A remote reader whose read errors are OSError naming the URL (fsspec and http raise their own
+    exception types; the loader treats an unreadable stream like a corrupt shard, and only that)."""
+
+    def __init__(self, raw, path: str):
+        self.raw, self.path = raw, path
+
+    def read(self, n: int = -1) -> bytes:
+        try:
+            return self.raw.read(n)
+        except OSError:
+            raise
+        except Exception as e:
+            raise OSError(f"{self.path}: cannot read: {_why(e)}") from e
+
+    def seekable(self) -> bool:
+        return bool(getattr(self.raw, "seekable", lambda: False)())
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.raw.seek(offset, whence)
+
+    def close(self) -> None:
+        self.raw.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_stream(path: str | os.PathLike, buffer_size: int = 1 << 20, timeout: float = 60.0) -> IO[bytes]:
+    """A binary reader for one pass from start to end: a local file (file:// too) with a large
+    buffer (members are read one by one, most under 1 MiB), http(s) streamed by urllib (no fsspec
+    needed; not seekable, so skipped data is read), anything else through fsspec. Opening fails
+    with DatagenError naming the path; a remote read error is an OSError naming it."""
+    try:
+        if not is_url(path):
+            return open(_local(path), "rb", buffering=buffer_size)
+        if is_http(path):
+            import urllib.request
+
+            return _RemoteStream(urllib.request.urlopen(os.fspath(path), timeout=timeout), os.fspath(path))
+        fs, p = _fs(path)
+        return _RemoteStream(fs.open(p, "rb"), os.fspath(path))
+    except DatagenError:
+        raise
+    except Exception as e:  # OSError locally; urllib/botocore/aiohttp/... errors remotely
+        raise DatagenError(f"{path}: cannot read: {_why(e)}") from e

@@ -5,8 +5,10 @@ import collections
 import functools
 import http.server
 import json
+import re
 import shutil
 import threading
+import warnings
 
 import cv2
 import numpy as np
@@ -16,11 +18,10 @@ import torch
 
 from datagen import DatagenError
 from datagen import seeding
-from datagen.loader import pairloader as L
-from datagen.shards.tar import tar_samples
-from datagen.loader.pairloader import PairLoader
+from datagen.loader import PairLoader, decode, plan, slots, sources, stages
 from datagen.shards.manifest import write_table
-from datagen.shards.tar import write_shard
+from datagen.shards.tar import read_shard, tar_samples, write_shard
+from datagen.sources.panorama import jpeg_size
 
 SIZES = (7, 13, 4, 9, 11)  # ragged on purpose: 44 samples
 N = sum(SIZES)
@@ -104,7 +105,8 @@ def test_sources_agree(data, tmp_path):
     folder = set(flat(ids(PairLoader(data, **kw))))
     brace = set(flat(ids(PairLoader(str(data / "pairs" / "train-{000000..000004}.tar"), **kw))))
     listed = set(flat(ids(PairLoader(sorted((data / "pairs").glob("*.tar")), **kw))))
-    assert folder == brace == listed == ALL
+    counted = set(flat(ids(PairLoader({str(data / "pairs" / f"train-{k:06d}.tar"): n for k, n in enumerate(SIZES)}, **kw))))
+    assert folder == brace == listed == counted == ALL
     with pytest.raises(DatagenError, match="no pairs in split 'test'"):
         PairLoader(data, split="test")
     with pytest.raises(DatagenError, match="not a data folder"):
@@ -129,8 +131,9 @@ def test_fsspec_and_http_sources(data):
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        url = f"http://127.0.0.1:{server.server_address[1]}/pairs/train-{{000000..000004}}.tar"
-        assert set(flat(ids(PairLoader(url, **kw)))) == ALL
+        base = f"http://127.0.0.1:{server.server_address[1]}"
+        assert set(flat(ids(PairLoader(f"{base}/pairs/train-{{000000..000004}}.tar", **kw)))) == ALL
+        assert set(flat(ids(PairLoader(base, **kw)))) == ALL  # a folder: its pairs.parquet over http
     finally:
         server.shutdown()
 
@@ -141,7 +144,7 @@ def test_epoch_order_reshuffles_and_is_reproducible(data):
     a = PairLoader(data, **kw)
     e0, e1 = flat(ids(a)), flat(ids(a))  # the second pass is epoch 1 (auto-advance)
     assert e0 != e1 and set(e0) == set(e1)
-    assert L.shard_order(5, 5, 0, True) != L.shard_order(5, 5, 1, True)  # shard order too, not only the buffer
+    assert plan.shard_order(5, 5, 0, True) != plan.shard_order(5, 5, 1, True)  # shard order too, not only the buffer
     b = PairLoader(data, **kw)
     b.set_epoch(1)
     assert flat(ids(b)) == e1
@@ -165,8 +168,8 @@ def test_resume_mid_epoch_reproduces_sequence(data, workers, monkeypatch):
     it.close()
     if workers == 0:  # consumed samples are skipped without decoding
         calls = []
-        real = L.decode_pair
-        monkeypatch.setattr(L, "decode_pair", lambda *a: calls.append(a[0]) or real(*a))
+        real = decode.decode_pair
+        monkeypatch.setattr(decode, "decode_pair", lambda *a: calls.append(a[0]) or real(*a))
     resumed = PairLoader(data, **kw)
     resumed.load_state_dict(state)
     resumed.set_epoch(0)  # a trainer's usual call: keeps the resumed place
@@ -233,7 +236,7 @@ def test_tensors_rgb_and_normalisation(tmp_path):
     assert torch.allclose(red, expect, atol=0.05), red
     x = np.random.default_rng(0).integers(0, 256, (2, 3, 5, 7), dtype=np.uint8)
     mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
-    assert np.allclose(L.normalise(x), (x / 255 - mean[:, None, None]) / std[:, None, None], atol=1e-5)
+    assert np.allclose(slots.normalise(x), (x / 255 - mean[:, None, None]) / std[:, None, None], atol=1e-5)
     raw = list(PairLoader(root, batch_size=3, image_size=16, shuffle=False, num_workers=0, world_size=1,
                           normalize=False))[0]
     assert raw["img1"].shape == (3, 3, 16, 16)
@@ -252,18 +255,18 @@ def test_rank_from_environment(data, monkeypatch):
 def test_plan_covers_every_position_once():
     counts = [7, 0, 13, 4]
     order = [2, 0, 1, 3]
-    pieces = L.segments(counts, order, 0, 24)
+    pieces = plan.segments(counts, order, 0, 24)
     seen = collections.Counter((i, j) for i, a, b in pieces for j in range(a, b))
     assert set(seen) == {(i, j) for i, n in enumerate(counts) for j in range(n)}
     assert max(seen.values()) == 1
-    wrapped = L.segments(counts, order, 20, 30)  # pad: positions past 24 restart the order
+    wrapped = plan.segments(counts, order, 20, 30)  # pad: positions past 24 restart the order
     assert wrapped == [(3, 0, 4), (2, 0, 6)]
-    per_worker = [L.worker_range(5, 1, w, 2, 4) for w in range(2)]
+    per_worker = [plan.worker_range(5, 1, w, 2, 4) for w in range(2)]
     assert per_worker == [(20, 32, 3), (32, 40, 2)]
-    order_out = L.buffer_order(50, 8, seeding.py_random(0))
+    order_out = plan.buffer_order(50, 8, seeding.py_random(0))
     assert sorted(order_out) == list(range(50)) and order_out != list(range(50))
     assert all(o <= k + 8 for k, o in enumerate(order_out))  # a buffer of 8 cannot reach further
-    assert list(L.shuffled(iter(range(50)), order_out, 10)) == order_out[10:]
+    assert list(stages.shuffled(iter(range(50)), order_out, 10)) == order_out[10:]
 
 
 @pytest.mark.parametrize("fmt", ["gnu", "pax", "webdataset"])
@@ -291,10 +294,10 @@ def test_tar_reader_reads_other_writers(tmp_path, fmt):
     assert got == samples
     with open(path, "rb") as f:
         assert [k for k, _ in tar_samples(f, 1, 2)] == [samples[1][0]]
-    assert L.scan_shard(str(path)) == (3, None)
+    assert sources.scan_shard(str(path)) == (3, None)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) * 3 // 5])  # cut inside a sample
-    n, problem = L.scan_shard(str(path))
+    n, problem = sources.scan_shard(str(path))
     assert n < 3 and problem
 
 
@@ -308,7 +311,7 @@ def test_workers_survive_opencv_threads_in_parent(data):
         "x = np.zeros((1024, 2048, 3), np.uint8)\n"
         "m = (np.random.rand(2, 512, 512) * 1000).astype(np.float32)\n"
         "for _ in range(3): cv2.remap(x, m[0], m[1], cv2.INTER_LINEAR)  # starts the pool\n"
-        "from datagen.loader.pairloader import PairLoader\n"
+        "from datagen.loader import PairLoader\n"
         f"ld = PairLoader({str(data)!r}, batch_size=4, image_size=32, num_workers=2, world_size=1)\n"
         "print(sum(len(b['pair_id']) for b in ld))\n"
     )
@@ -323,33 +326,33 @@ def test_dct_scaled_decode(tmp_path):
     rng = np.random.default_rng(0)
     smooth = cv2.GaussianBlur(rng.integers(0, 256, (256, 192, 3), dtype=np.uint8), (0, 0), 3)
     data = _jpeg(smooth)
-    assert L.jpeg_size(data) == (256, 192)
-    assert L.jpeg_size(b"not a jpeg") is None and L.jpeg_size(data[:4]) is None
-    assert [L.dct_factor(256, 256, s) for s in (128, 64, 32, 16, 129, 300)] == [2, 4, 8, 8, 1, 1]
-    assert L.dct_factor(256, 192, 96) == 2 and L.dct_factor(256, 190, 96) == 1  # ceil(190/2) = 95 < 96
+    assert jpeg_size(data) == (256, 192)
+    assert jpeg_size(b"not a jpeg") is None and jpeg_size(data[:4]) is None
+    assert [decode.dct_factor(256, 256, s) for s in (128, 64, 32, 16, 129, 300)] == [2, 4, 8, 8, 1, 1]
+    assert decode.dct_factor(256, 192, 96) == 2 and decode.dct_factor(256, 190, 96) == 1  # ceil(190/2) = 95 < 96
     full = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     for size in (96, 64, 32):
-        exact = L.decode_image(data, size, dct=False)
+        exact = decode.decode_image(data, size, dct=False)
         assert np.array_equal(exact, cv2.resize(full, (size, size), interpolation=cv2.INTER_AREA))
-        fast = L.decode_image(data, size)
+        fast = decode.decode_image(data, size)
         assert fast.shape == (size, size, 3) and fast.dtype == np.uint8
         diff = np.abs(fast.astype(int) - exact)
         assert diff.mean() < 2 and not np.array_equal(fast, exact)  # close, and really another path
     odd = _jpeg(smooth[:200, :150])  # 150 px is under 2 x 96: full decode
-    assert np.array_equal(L.decode_image(odd, 96), L.decode_image(odd, 96, dct=False))
+    assert np.array_equal(decode.decode_image(odd, 96), decode.decode_image(odd, 96, dct=False))
     png = cv2.imencode(".png", smooth)[1].tobytes()  # not a JPEG: decoded in full
-    assert np.array_equal(L.decode_image(png, 64), L.decode_image(png, 64, dct=False))
+    assert np.array_equal(decode.decode_image(png, 64), decode.decode_image(png, 64, dct=False))
 
 
 def test_planes_match_reference_normalisation():
     rng = np.random.default_rng(1)
     imgs = [rng.integers(0, 256, (8, 8, 3), dtype=np.uint8) for _ in range(3)]
     rgb = np.stack([im[..., ::-1].transpose(2, 0, 1) for im in imgs])
-    assert np.array_equal(L.planar_rgb(imgs), rgb)
+    assert np.array_equal(slots.planar_rgb(imgs), rgb)
     for normalize in (True, False):
         out = np.full((3, 3, 8, 8), np.nan, np.float32)
-        assert L.planes(imgs, out, L.blob_params(np.float32, normalize)) is out
-        assert np.allclose(out, L.normalise(rgb, normalize), atol=1e-5)
+        assert slots.planes(imgs, out, slots.blob_params(np.float32, normalize)) is out
+        assert np.allclose(out, slots.normalise(rgb, normalize), atol=1e-5)
 
 
 @pytest.mark.filterwarnings("ignore:This DataLoader will create")
@@ -382,14 +385,117 @@ def test_slots_handed_out_without_copy_never_overwritten(data):
     assert ld._ring is ring and set(flat(second)) == set(flat(third))
 
 
-def test_pair_labels_fast_path_agrees_with_json():
+def test_parse_labels_reads_what_pair_writes():
     meta = {"pair_id": "a", "rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": "small",
             "rotation": [0.5, -1e-3, 2.0, 0, 1, 0, -0.25, 3.5e10, 1], "translation": [1, 2, 3], "view1": "rotation"}
     want = {"rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": 1,
             "rotation": [0.5, -1e-3, 2.0, 0.0, 1.0, 0.0, -0.25, 3.5e10, 1.0]}
     for text in (json.dumps(meta, separators=(",", ":")), json.dumps(meta, indent=2),
-                 json.dumps({**meta, "rel_yaw_bin": 359.0}),  # not an int literal: the json.loads path
+                 json.dumps({**meta, "rel_yaw_bin": 359.0}),  # an integral float is an integer
                  json.dumps({k: meta[k] for k in reversed(list(meta))})):
-        assert L.pair_labels(text.encode()) == want
-    with pytest.raises(KeyError):
-        L.pair_labels(json.dumps({k: v for k, v in meta.items() if k != "overlap"}).encode())
+        assert decode.parse_labels(text.encode()) == want
+    with pytest.raises(decode.SampleError, match="lacks overlap"):
+        decode.parse_labels(json.dumps({k: v for k, v in meta.items() if k != "overlap"}).encode())
+
+
+def _rewrite_json(shard, key, edit):
+    """The shard again with sample `key`'s JSON replaced by edit(meta dict) (bytes: taken as they are)."""
+    samples = []
+    for k, parts in read_shard(shard):
+        if k == key:
+            new = edit(json.loads(parts["json"]))
+            parts = {**parts, "json": new if isinstance(new, bytes) else json.dumps(new).encode()}
+        samples.append((k, parts))
+    write_shard(shard, samples)
+
+
+BAD = {  # sample -> (its shard, the edit, what the warning must say)
+    "p0002": ("train-000000.tar", lambda m: {**m, "rotation": m["rotation"][:8]}, "rotation 8 values"),
+    "p0010": ("train-000001.tar", lambda m: {**m, "rel_yaw_bin": 999}, "rel_yaw_bin 999"),
+    "p0030": ("train-000003.tar", lambda m: {**m, "pitch1_bin": -11}, "pitch1_bin -11"),
+    "p0040": ("train-000004.tar", lambda m: b"NOTJSON!!!" + json.dumps(m).encode(), "JSON is not valid"),
+}
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_bad_labels_skipped_counted_and_named(data, tmp_path, workers):
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    for key, (shard, edit, _) in BAD.items():
+        _rewrite_json(root / "pairs" / shard, key, edit)
+    kw = dict(batch_size=4, image_size=32, shuffle_buffer=8, num_workers=workers, world_size=1, ragged="pad")
+    ld = PairLoader(root, **kw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        batches = list(ld)
+    messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    for key, (shard, _, problem) in BAD.items():
+        assert any(f"{shard}: sample {key}: {problem}" in m for m in messages), (key, messages)
+    assert len(batches) == len(ld) == len(list(PairLoader(data, **kw))) and all(len(b["pair_id"]) == 4 for b in batches)
+    got = set(flat(b["pair_id"] for b in batches))
+    assert got == ALL - set(BAD)
+    assert ld.stats["bad_samples"] == len(BAD) and ld.stats["skipped_samples"] == len(BAD)
+    for b in batches:  # nothing out of range reached a batch
+        for k in ("rel_yaw_bin", "pitch1_bin", "pitch2_bin"):
+            assert 0 <= int(b[k].min()) and int(b[k].max()) < 360
+        assert b["rotation"].shape == (4, 3, 3) and torch.isfinite(b["rotation"]).all()
+
+
+def test_parse_labels_rejects_every_bad_field():
+    good = {"rel_yaw_bin": 3, "pitch1_bin": 0, "pitch2_bin": 359, "overlap": "none", "rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1]}
+    assert decode.parse_labels(json.dumps(good).encode())["overlap"] == 2
+    bad = [
+        ({"rel_yaw_bin": 360}, "rel_yaw_bin 360"), ({"pitch2_bin": -1}, "pitch2_bin -1"),
+        ({"pitch1_bin": 4.5}, "pitch1_bin 4.5"), ({"pitch1_bin": True}, "pitch1_bin True"),
+        ({"rel_yaw_bin": "7"}, "rel_yaw_bin '7'"), ({"rel_yaw_bin": None}, "rel_yaw_bin None"),
+        ({"overlap": "medium"}, "overlap 'medium'"), ({"overlap": 1}, "overlap 1"),
+        ({"rotation": [1] * 10}, "rotation 10 values"), ({"rotation": "eye"}, "rotation 'eye'"),
+        ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, float("nan")]}, "rotation 9 values"),
+        ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1e39]}, "rotation 9 values"),  # inf as float32
+        ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, "1"]}, "rotation 9 values"),
+    ]
+    for change, problem in bad:
+        with pytest.raises(decode.SampleError, match=re.escape(problem)):
+            decode.parse_labels(json.dumps({**good, **change}).encode())
+    for text, problem in ((b"NOTJSON!!!" + json.dumps(good).encode(), "not valid"),
+                          (json.dumps(good).encode() + b"}", "not valid"), (b"\xff\xfe\x00", "not valid"),
+                          (b"[1, 2]", "a list, not an object"), (b"{}", "lacks rel_yaw_bin")):
+        with pytest.raises(decode.SampleError, match=problem):
+            decode.parse_labels(text)
+    with pytest.raises(decode.SampleError, match="undecodable image"):
+        decode.decode_image(b"", 32)
+    with pytest.raises(decode.SampleError, match="undecodable image"):
+        decode.decode_image(b"\xff\xd8 not really a jpeg", 32)
+
+
+def test_missing_shards_fail_at_construction(data, tmp_path):
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    (root / "pairs" / "train-000003.tar").unlink()
+    with pytest.raises(DatagenError, match=r"pairs/train-000003\.tar: named in .*pairs\.parquet"):
+        PairLoader(root, num_workers=0)
+    shutil.rmtree(root / "pairs")
+    with pytest.raises(DatagenError, match=rf"{re.escape(str(root / 'pairs'))}/train-000000\.tar and 4 more.*"
+                                           r"missing or empty"):
+        PairLoader(root, num_workers=0)
+
+
+def test_file_urls(data):
+    kw = dict(batch_size=4, image_size=32, num_workers=0, ragged="pad", world_size=1, shuffle=False)
+    ref = ids(PairLoader(data, **kw))
+    assert ids(PairLoader(f"file://{data}", **kw)) == ref
+    assert ids(PairLoader(f"file://{data}/pairs/train-{{000000..000004}}.tar", **kw)) == ref
+    with pytest.raises(DatagenError, match="not a data folder"):
+        PairLoader(f"file://{data}/nothing", **kw)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_bug_in_decode_propagates(data, monkeypatch, workers):
+    """A bug in our own decode (here a TypeError) ends the epoch; it is not taken for bad data."""
+    def broken(*a):
+        raise TypeError("a bug, not bad data")
+
+    monkeypatch.setattr(decode, "dct_factor", broken)
+    ld = PairLoader(data, batch_size=4, image_size=16, num_workers=workers, world_size=1)
+    with pytest.raises(TypeError, match="a bug, not bad data"):
+        list(ld)

@@ -215,3 +215,45 @@ def test_temporaries_are_hidden_and_removable(tmp_path):
     assert storage.listdir(tmp_path, temporary=True) == ["views-000000.tar", "views-000001.tar.tmp-abc123"]
     assert storage.remove_temporaries(tmp_path) == ["views-000001.tar.tmp-abc123"]
     assert sorted(os.listdir(tmp_path)) == ["views-000000.tar"]
+
+
+# ---- file:// URLs are local; open_stream ----------------------------------------------------------
+
+def test_file_urls_are_local(tmp_path):
+    url = f"file://{tmp_path}"
+    assert not storage.is_url(url) and not storage.is_http(url) and storage.is_http("HTTPS://h/x")
+    assert not storage.is_http(tmp_path / "http")  # a local name is never a URL
+    storage.write_bytes(storage.join(url, "sub", "a.bin"), b"0123456789")
+    assert (tmp_path / "sub" / "a.bin").read_bytes() == b"0123456789"
+    assert storage.join(url, "sub") == str(tmp_path / "sub")
+    assert storage.exists(f"{url}/sub/a.bin") and storage.listdir(f"{url}/sub") == ["a.bin"]
+    assert storage.read_bytes(f"{url}/sub/a.bin") == b"0123456789"
+    assert storage.path(url, "sub").is_dir()
+    with storage.open_stream(f"{url}/sub/a.bin") as f:
+        assert f.seekable() and f.read(3) == b"012"
+        f.seek(2, os.SEEK_CUR)
+        assert f.read() == b"56789"
+    with pytest.raises(DatagenError, match=r"nothing\.bin: cannot read"):
+        storage.open_stream(f"{url}/nothing.bin")
+
+
+def test_open_stream_remote_errors_are_os_errors(monkeypatch):
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    fs.pipe("/stream/a.bin", b"abcdef")
+    with storage.open_stream("memory://stream/a.bin") as f:
+        assert f.read(2) == b"ab" and f.seekable()
+        f.seek(1, os.SEEK_CUR)
+        assert f.read() == b"def"
+
+    class Broken(io.BytesIO):
+        def read(self, n=-1):
+            raise RuntimeError("connection reset by a library")
+
+    monkeypatch.setattr(type(fs), "_open", lambda self, path, mode="rb", **kw: Broken(b""))
+    with storage.open_stream("memory://stream/a.bin") as f:
+        with pytest.raises(OSError, match=r"memory://stream/a\.bin: cannot read: connection reset"):
+            f.read(1)
+    with pytest.raises(DatagenError, match="cannot read"):
+        storage.open_stream("http://127.0.0.1:9/nothing.tar", timeout=5)  # port 9: refused

@@ -1,0 +1,118 @@
+"""One sample's bytes -> pixels and labels, or SampleError: JPEG decode + resize, label parsing.
+
+Everything a shard can hold that is not a valid pair sample (an undecodable JPEG, JSON that is
+not JSON, a bin outside 0..359, a rotation that is not 9 finite numbers, an unknown overlap
+class) raises SampleError, and only that: the decode stage skips such a sample and counts it,
+while any other exception is a bug in the loader and propagates.
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import Mapping
+
+import cv2
+import numpy as np
+
+from datagen.geometry import NUM_BINS, OVERLAP_CLASSES
+from datagen.sources.panorama import jpeg_size
+
+BINS = ("rel_yaw_bin", "pitch1_bin", "pitch2_bin")
+OVERLAP = {name: i for i, name in enumerate(OVERLAP_CLASSES)}  # large 0, small 1, none 2
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+class SampleError(ValueError):
+    """A sample whose bytes are not a valid pair (the data's fault, not the loader's)."""
+
+
+def dct_factor(height: int, width: int, size: int) -> int:
+    """The largest libjpeg scale-down (1, 2, 4, 8) that still gives at least size x size pixels."""
+    for k in (8, 4, 2):
+        if -(-height // k) >= size and -(-width // k) >= size:
+            return k
+    return 1
+
+
+def decode_image(data: bytes, size: int, dct: bool = True) -> np.ndarray:
+    """JPEG bytes -> BGR uint8 (size, size, 3) (RGB comes with the planes).
+
+    With `dct`, libjpeg decodes at 1/2, 1/4 or 1/8 scale (DCT scaling, as PIL's draft mode) when the
+    image is at least that many times `size`: a 256 crop for 128 decodes ~25 % faster and needs no
+    resize. What is left over is resized with INTER_AREA, which is all that happens without `dct`."""
+    k = 1
+    if dct:
+        hw = jpeg_size(data)
+        k = dct_factor(*hw, size) if hw else 1
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[k] if k > 1 else cv2.IMREAD_COLOR)
+    except cv2.error as e:  # e.g. an empty member: the data's fault
+        raise SampleError(f"undecodable image ({str(e).strip().splitlines()[-1]})") from e
+    if img is None:
+        raise SampleError("undecodable image")
+    if img.shape[0] != size or img.shape[1] != size:
+        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+    return img
+
+
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_NUMBER = {int, float}  # by type: True/False are not numbers here
+
+
+def _bin(v) -> int | None:
+    """v as a bin index, or None: an int (or integral float) in 0..NUM_BINS-1."""
+    if type(v) is float and v.is_integer():  # inf and NaN are not
+        v = int(v)
+    return v if type(v) is int and 0 <= v < NUM_BINS else None
+
+
+def _rotation(rot) -> list[float] | None:
+    """rot as 9 floats, or None unless it is a list of 9 numbers finite as float32 (the batch's)."""
+    if type(rot) is not list or len(rot) != 9 or not set(map(type, rot)) <= _NUMBER:
+        return None
+    if any(type(x) is int and abs(x) > _FLOAT32_MAX for x in rot):  # float() of a huge int overflows
+        return None
+    r = [float(x) for x in rot]
+    ok = math.isfinite(sum(r)) and -_FLOAT32_MAX <= min(r) and max(r) <= _FLOAT32_MAX  # sum: NaN, inf
+    return r if ok else None
+
+
+def parse_labels(data: bytes) -> dict:
+    """The batch's fields from a sample's JSON, every one checked: bins integers in 0..NUM_BINS-1
+    (an integral float such as 17.0 is taken), `overlap` a class name, `rotation` 9 finite numbers
+    (row-major 3x3). json.loads of the whole JSON: the regex fast path this replaces was ~2x faster
+    (under 1 % of the loader's CPU per pair: bench/loader.py prints it) but took text that is not
+    JSON, and a regex that validates JSON is slower than json.loads."""
+    try:
+        meta = json.loads(data)
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise SampleError(f"JSON is not valid: {e}") from e
+    if type(meta) is not dict:
+        raise SampleError(f"JSON is a {type(meta).__name__}, not an object")
+    missing = [k for k in (*BINS, "overlap", "rotation") if k not in meta]
+    if missing:
+        raise SampleError(f"JSON lacks {', '.join(missing)}")
+    out = {k: _bin(meta[k]) for k in BINS}
+    for k, v in out.items():
+        if v is None:
+            raise SampleError(f"{k} {meta[k]!r}: expected an integer in 0..{NUM_BINS - 1}")
+    overlap = meta["overlap"]
+    out["overlap"] = OVERLAP.get(overlap) if type(overlap) is str else None
+    if out["overlap"] is None:
+        raise SampleError(f"overlap {overlap!r}: expected one of {', '.join(OVERLAP)}")
+    out["rotation"] = _rotation(meta["rotation"])
+    if out["rotation"] is None:
+        rot = meta["rotation"]
+        what = f"{len(rot)} values" if isinstance(rot, list) else repr(rot)[:40]
+        raise SampleError(f"rotation {what}: expected 9 numbers, finite as float32")
+    return out
+
+
+def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = True) -> dict:
+    """A sample's labels and both images (BGR, size x size); SampleError for bad data."""
+    return {
+        **parse_labels(parts["json"]),
+        "img1": decode_image(parts["img1.jpg"], size, dct),
+        "img2": decode_image(parts["img2.jpg"], size, dct),
+        "pair_id": key,
+    }

@@ -1,0 +1,135 @@
+"""A worker's pipeline stages (webdataset style: each takes an iterator and yields):
+
+    pieces -> read_samples (tar members, still encoded) -> shuffled (replays a seeded buffer order)
+           -> decoded (pixels + checked labels) -> batched (slots.collate)
+
+Every stage yields exactly as many items as the plan says: a sample lost to a corrupt shard or
+rejected as bad data is replaced by a repeat of a good one (counted and reported), so every rank
+keeps its batch count and no DDP rank waits for another.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from datagen import DatagenError, storage
+from datagen.loader import decode
+from datagen.loader.sources import READ_ERRORS, missing_members
+from datagen.shards.tar import tar_samples
+
+
+class Counters:
+    """Per-worker counts and warnings, handed to the main process with the next batch."""
+
+    def __init__(self):
+        self.counts: dict[str, int] = {}
+        self.events: list[tuple[str, str]] = []  # (corrupt shard's url or "", message)
+
+    def add(self, name: str, n: int = 1) -> None:
+        self.counts[name] = self.counts.get(name, 0) + n
+
+    def take(self) -> dict:
+        out = {"counts": self.counts, "events": self.events}
+        self.counts, self.events = {}, []
+        return out
+
+
+def read_samples(pieces: Iterable[tuple[str, int, int]], counters: Counters,
+                 fallback: Sequence[str] = ()) -> Iterator[tuple[str, str, dict]]:
+    """(shard url, key, {ext: bytes}) for samples start..stop-1 of each (url, start, stop) piece:
+    exactly sum(stop - start) of them; lost ones (corrupt shard) become repeats of a good one."""
+    last, pending = None, 0
+    for url, start, stop in pieces:
+        good, problem = 0, None
+        try:
+            with storage.open_stream(url) as f:
+                for key, parts in tar_samples(f, start, stop):
+                    if missing_members(parts):
+                        problem = f"sample {key} lacks {missing_members(parts)}"
+                        continue
+                    good += 1
+                    last = (url, key, parts)
+                    yield last
+                    for _ in range(pending):
+                        counters.add("padded_samples")
+                        yield last
+                    pending = 0
+        except READ_ERRORS as e:  # an unreadable shard: skip, count, keep the batch count
+            problem = f"{type(e).__name__}: {e}"
+        lost = (stop - start) - good
+        if lost:
+            problem = problem or "truncated"
+            counters.add("skipped_samples", lost)
+            counters.events.append((url, f"{url}: corrupt shard ({problem}): {lost} sample(s) of "
+                                         f"{start}..{stop - 1} skipped, replaced by repeats"))
+            if last is None:
+                pending += lost
+                continue
+            for _ in range(lost):
+                counters.add("padded_samples")
+                yield last
+    if pending:
+        last = _first_sample(fallback)
+        for _ in range(pending):
+            counters.add("padded_samples")
+            yield last
+
+
+def _first_sample(urls: Sequence[str]) -> tuple[str, str, dict]:
+    """Nothing readable in a worker's range: borrow the first complete sample of any shard."""
+    for url in urls:
+        try:
+            with storage.open_stream(url) as f:
+                found = next(((url, k, p) for k, p in tar_samples(f) if not missing_members(p)), None)
+        except READ_ERRORS:
+            found = None
+        if found is not None:
+            return found
+    raise DatagenError("no readable sample in any shard")
+
+
+def shuffled(items: Iterable[Any], order: Sequence[int], skip: int = 0) -> Iterator[Any]:
+    """Items in `order` (arrival indices, from plan.buffer_order), minus the first `skip` outputs,
+    which are dropped as they arrive; holds about as many items as the buffer it replays."""
+    need = order[skip:]
+    dropped = np.zeros(len(order), bool)
+    dropped[list(order[:skip])] = True
+    held: dict[int, Any] = {}
+    j = i = 0
+    for i, item in enumerate(items, 1):
+        if not dropped[i - 1]:
+            held[i - 1] = item
+        while j < len(need) and need[j] in held:
+            yield held.pop(need[j])
+            j += 1
+    if j != len(need):
+        raise RuntimeError(f"shuffle got {i} items, expected {len(order)}")
+
+
+def decoded(samples: Iterable[tuple[str, str, dict]], size: int, counters: Counters,
+            dct: bool = True) -> Iterator[dict]:
+    """Decoded samples; one whose data is bad (decode.SampleError: undecodable image, invalid JSON
+    or labels) is replaced by the previous good one, counted and named. Any other error is a bug
+    and propagates."""
+    last, pending = None, 0
+    for url, key, parts in samples:
+        try:
+            out = decode.decode_pair(key, parts, size, dct)
+        except decode.SampleError as e:
+            counters.add("bad_samples")
+            counters.add("skipped_samples")
+            counters.add("padded_samples")
+            counters.events.append(("", f"{url}: sample {key}: {e}: skipped, replaced by a repeat"))
+            if last is None:
+                pending += 1
+            else:
+                yield last
+            continue
+        last = out
+        yield out
+        for _ in range(pending):
+            yield out
+        pending = 0
+    if pending:
+        raise DatagenError("no decodable sample in this worker's range")
