@@ -7,6 +7,7 @@ import http.server
 import json
 import re
 import shutil
+import sys
 import threading
 import warnings
 
@@ -117,7 +118,7 @@ def test_sources_agree(data, tmp_path):
         PairLoader(data, batch_size=40, world_size=2, rank=0)
 
 
-def test_fsspec_and_http_sources(data):
+def test_fsspec_and_http_sources(data, monkeypatch):
     import fsspec
 
     fs = fsspec.filesystem("memory")
@@ -130,6 +131,7 @@ def test_fsspec_and_http_sources(data):
     handler.log_message = lambda *a, **k: None
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
+    monkeypatch.setitem(sys.modules, "fsspec", None)  # http(s) needs no fsspec (not in the base install)
     try:
         base = f"http://127.0.0.1:{server.server_address[1]}"
         assert set(flat(ids(PairLoader(f"{base}/pairs/train-{{000000..000004}}.tar", **kw)))) == ALL
@@ -304,7 +306,6 @@ def test_tar_reader_reads_other_writers(tmp_path, fmt):
 def test_workers_survive_opencv_threads_in_parent(data):
     """A parent whose OpenCV thread pool is running (as after any cv2 work) must not hang its workers."""
     import subprocess
-    import sys
 
     code = (
         "import cv2, numpy as np\n"

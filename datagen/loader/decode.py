@@ -80,9 +80,9 @@ def _rotation(rot) -> list[float] | None:
 def parse_labels(data: bytes) -> dict:
     """The batch's fields from a sample's JSON, every one checked: bins integers in 0..NUM_BINS-1
     (an integral float such as 17.0 is taken), `overlap` a class name, `rotation` 9 finite numbers
-    (row-major 3x3). json.loads of the whole JSON: the regex fast path this replaces was ~2x faster
-    (under 1 % of the loader's CPU per pair: bench/loader.py prints it) but took text that is not
-    JSON, and a regex that validates JSON is slower than json.loads."""
+    (row-major 3x3). json.loads of the whole JSON, ~15 us for the ~900 bytes `datagen pair` writes,
+    1-2 % of the loader's CPU per pair (bench/loader.py prints it): a regex that picks out the
+    labels is ~2x faster but takes text that is not JSON, and one that validates JSON is slower."""
     try:
         meta = json.loads(data)
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError

@@ -108,7 +108,11 @@ class PairLoader:
     """Batches of pair shards for one rank; see the module docstring for the guarantees.
 
     `source`: a data folder (its pairs.parquet names the shards of `split`), a brace pattern or a
-    list of shard paths/URLs (counted by a header scan), or a mapping {url: sample count}.
+    list of shard paths/URLs (counted by a header scan), or a mapping {url: sample count}; paths
+    may be local, file://, http(s):// or any fsspec URL (all through datagen.storage).
+    `stats`: samples and batches delivered; corrupt_shards; skipped_samples (lost to a corrupt shard
+    or bad data), of which bad_samples (an undecodable image or invalid JSON/labels); padded_samples
+    (repeats standing in for them, and the "pad" policy's); dropped_samples (the "drop" policy's).
     """
 
     def __init__(self, source, *, split: str = "train", batch_size: int = 20, image_size: int = 128,
