@@ -412,6 +412,15 @@ class _RemoteStream:
     def __init__(self, raw, path: str):
         self.raw, self.path = raw, path
 
+    def __getattr__(self, name):  # seek, seekable, close...
+        return getattr(self.raw, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.raw.close()
+
     def read(self, n: int = -1) -> bytes:
         try:
             return self.raw.read(n)
@@ -419,21 +428,6 @@ class _RemoteStream:
             raise
         except Exception as e:
             raise OSError(f"{self.path}: cannot read: {_why(e)}") from e
-
-    def seekable(self) -> bool:
-        return bool(getattr(self.raw, "seekable", lambda: False)())
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self.raw.seek(offset, whence)
-
-    def close(self) -> None:
-        self.raw.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def open_stream(path: str | os.PathLike, buffer_size: int = 1 << 20, timeout: float = 60.0) -> IO[bytes]:
