@@ -73,7 +73,12 @@ def test_two_concurrent_renders_one_wins(panos, tmp_path):
     assert sorted(r[0] for r in results) == [0, 2], results
     (_, _, err), = [r for r in results if r[0] == 2]
     winner = runs[[r[0] for r in results].index(0)]
-    assert f"in use by datagen render (pid {winner.pid}@" in err and len(err.strip().splitlines()) == 1
+    # Usually the second stops at the lock; on a loaded machine the first may be done before the second
+    # starts, and then the finished dataset refuses it. Either way: one line, and nothing mixed.
+    # (The lock itself is tested deterministically by test_every_writer_takes_the_lock.)
+    assert len(err.strip().splitlines()) == 1, err
+    assert (f"in use by datagen render (pid {winner.pid}@" in err
+            or "output folder holds a different dataset" in err), err
     seed = json.loads((out / "dataset.json").read_text())["render"]["params"]["seed"]
     assert seed == (1, 2)[runs.index(winner)]
     r = CliRunner().invoke(app, ["verify", str(out)])
