@@ -6,10 +6,17 @@ JPEG-encoding our crops alone: no renderer can beat it, so "within 1.5x of the f
 decode + sampling cost at most half the encode.
 
     .venv/bin/python bench/render.py [--views 100] [--repeats 3] [--clock wall|cpu]
+    .venv/bin/python bench/render.py --cli [--panos 24] [--views 100] [--repeats 3]
 
 The three measurements are interleaved panorama by panorama and each stage time is the best
 over the repeats (the least disturbed by other processes); on a busy machine `--clock cpu`
 (this process's CPU time; everything runs on one thread) is steadier.
+
+--cli times the command a user runs: `python -m datagen render --panoramas DIR --out OUT --workers 1
+--views-per-pano N` as a subprocess (wall time, process start and the manifests included) on `--panos`
+copies of the samples under distinct names, and in the same run py360convert decoding each panorama
+once and cutting + encoding the very views the render drew (yaw/pitch read from its views.parquet).
+Both are repeated, interleaved; the best of each gives the ratio, the per-repeat ratios its range.
 """
 from __future__ import annotations
 
@@ -33,14 +40,17 @@ from datagen.views.perspective import PanoramaSampler  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, FOV, QUALITY = 256, 90.0, 95
-GOAL_VS_PY360, GOAL_VS_FLOOR = 15.0, 1.5
+GOAL_VS_PY360, GOAL_VS_FLOOR, GOAL_CLI = 17.0, 1.5, 13.0
 clock = time.perf_counter
 
 
 def panorama_files() -> list[Path]:
-    shared = ROOT.parent / "shared" / "panoramas"
-    folder = shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
-    return sorted(folder.glob("*.jpg"))
+    """The five shared samples (beside the project, or /work/shared), else the three embedded ones."""
+    for folder in (ROOT.parent / "shared" / "panoramas", Path("/work/shared/panoramas"),
+                   ROOT / "datagen" / "data" / "panoramas"):
+        if folder.is_dir():
+            return sorted(folder.glob("*.jpg"))
+    raise SystemExit("no sample panoramas found")
 
 
 def views(n: int, seed: int = 0) -> np.ndarray:
@@ -112,12 +122,81 @@ def best(runs):
     return {k: min(r[k] for r in runs) for k in runs[0]}
 
 
+def cli_render(panos: Path, out: Path, n_views: int) -> float:
+    """Wall seconds of `datagen render --workers 1` as a user runs it (a fresh process)."""
+    import shutil
+    import subprocess
+    import sys
+
+    shutil.rmtree(out, ignore_errors=True)
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "datagen", "render", "--panoramas", str(panos), "--out", str(out),
+           "--workers", "1", "--views-per-pano", str(n_views)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def py360_pipeline(panos: Path, out: Path) -> tuple[float, int]:
+    """Wall seconds of py360convert (decode once, e2p + encode q95 each view) on the render's views."""
+    import py360convert
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(out / "views.parquet", columns=["pano_id", "yaw_deg", "pitch_deg"]).to_pylist()
+    by_pano: dict[str, list] = {}
+    for r in rows:
+        by_pano.setdefault(r["pano_id"], []).append((r["yaw_deg"], r["pitch_deg"]))
+    t0 = time.perf_counter()
+    for f in sorted(panos.glob("*.jpg")):
+        equi = cv2.imdecode(np.frombuffer(f.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
+        for yaw, pitch in by_pano[f.stem]:
+            encode(py360convert.e2p(equi, FOV, float(yaw), float(pitch), (SIZE, SIZE), mode="bilinear"))
+    return time.perf_counter() - t0, len(rows)
+
+
+def main_cli(args) -> int:
+    import tempfile
+
+    files = panorama_files()
+    with tempfile.TemporaryDirectory(prefix="bench-render-") as tmp:
+        panos, out = Path(tmp) / "panos", Path(tmp) / "out"
+        panos.mkdir()
+        for i in range(args.panos):  # distinct names, so distinct view streams
+            src = files[i % len(files)]
+            (panos / f"p{i:03d}_{src.stem}.jpg").write_bytes(src.read_bytes())
+        n = args.panos * args.views
+        print(f"render CLI benchmark: {args.panos} panoramas (copies of {', '.join(f.name for f in files)}), "
+              f"{args.views} views each, {SIZE}x{SIZE} fov {FOV:g}, JPEG q{QUALITY}; `datagen render --workers 1` "
+              f"(a subprocess, wall clock) vs py360convert in this process, {args.repeats} interleaved repeats "
+              f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+              f"load average {os.getloadavg()[0]:.2f})")
+        cli_s, py_s = [], []
+        for _ in range(args.repeats):
+            cli_s.append(cli_render(panos, out, args.views))
+            t, rows = py360_pipeline(panos, out)
+            assert rows == n, (rows, n)
+            py_s.append(t)
+    ratios = [p / c for c, p in zip(cli_s, py_s)]
+    print(f"  datagen render CLI {n / min(cli_s):8.1f} views/s   best {min(cli_s):.2f} s "
+          f"(runs {', '.join(f'{t:.2f}' for t in cli_s)})")
+    print(f"  py360convert       {n / min(py_s):8.1f} views/s   best {min(py_s):.2f} s "
+          f"(runs {', '.join(f'{t:.2f}' for t in py_s)})")
+    ratio = min(py_s) / min(cli_s)
+    print(f"datagen render CLI / py360convert: {ratio:.1f}x (per repeat {min(ratios):.1f}-{max(ratios):.1f}x)  "
+          f"(goal >= {GOAL_CLI:g}x)  {'PASS' if ratio >= GOAL_CLI else 'MISS'}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=100, help="views per panorama")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats (the best is reported)")
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    ap.add_argument("--cli", action="store_true", help="time `datagen render --workers 1` through the CLI")
+    ap.add_argument("--panos", type=int, default=24, help="with --cli: panoramas (copies of the samples)")
     args = ap.parse_args()
+    if args.cli:
+        return main_cli(args)
     global clock
     clock = time.perf_counter if args.clock == "wall" else time.process_time
 

@@ -64,6 +64,8 @@ def render(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
     executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
+    allow_small: bool = typer.Option(False, "--allow-small", help="Render panoramas under a quarter of the width "
+                                     "the crops need (refused by default)."),
 ) -> None:
     """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
     from datagen.views.render import render_dataset
@@ -72,7 +74,7 @@ def render(
                                  pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
                                  quality=quality, on_error=on_error.value, panos_per_shard=panos_per_shard,
                                  overwrite=overwrite, executor=executor.value, ray_address=ray_address,
-                                 progress=sys.stderr.isatty())
+                                 progress=sys.stderr.isatty(), allow_small=allow_small)
     typer.echo(str(summary))
 
 

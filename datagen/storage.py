@@ -395,3 +395,12 @@ def path(base: str | os.PathLike, *parts: str) -> "Path | UrlPath":
     if is_url(base):
         return UrlPath(join(base, *parts))
     return Path(_local(base), *parts)
+
+
+def check_output_path(value: str | os.PathLike | None, option: str) -> str:
+    """A path given for a command-line option, refused when empty or only whitespace (it would mean
+    the current folder). Returns it unchanged; usable for input options too."""
+    s = "" if value is None else os.fspath(value)
+    if not s.strip():
+        raise DatagenError(f"{option} {s!r}: an empty path is not allowed (use . for the current folder)")
+    return s

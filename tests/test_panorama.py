@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from datagen import DatagenError
-from datagen.sources.panorama import MAX_WIDTH, needed_width, read_panorama
+from datagen.sources.panorama import (MAX_WIDTH, PanoramaHeader, check_resolution, needed_width, probe_panorama,
+                                      read_panorama)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -171,3 +172,145 @@ def test_exif_orientation_is_ignored():
     img = read_panorama(data)
     assert img.shape == (64, 128, 3)
     assert np.array_equal(img, read_panorama(jpeg(gradient(128, 64))))
+
+
+# --- damaged entropy-coded data: libjpeg warns on stderr and decodes on; we refuse ---
+
+def _zeroed_middle(data: bytes, lo: float = 1 / 3, hi: float = 1 / 2) -> bytes:
+    n = len(data)
+    out = bytearray(data)
+    out[int(n * lo):int(n * hi)] = bytes(int(n * hi) - int(n * lo))
+    assert out[-2:] == b"\xff\xd9"  # the end marker is intact: no truncation check can see it
+    return bytes(out)
+
+
+@pytest.mark.parametrize("name,min_width", [("city", None), ("city", 256), ("interior", None)])
+def test_zeroed_middle_of_a_real_jpeg_is_a_decode_error(tmp_path, capfd, name, min_width):
+    good = sample_file(name).read_bytes()
+    p = tmp_path / f"{name}-zeroed.jpg"
+    p.write_bytes(_zeroed_middle(good))
+    # what OpenCV alone does: an image of the right shape, garbage in its lower half
+    raw = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
+    assert raw is not None and raw.shape == (512, 1024, 3)
+    capfd.readouterr()
+    with pytest.raises(DatagenError, match=rf"{name}-zeroed\.jpg: damaged image data \(libjpeg: Corrupt JPEG data"):
+        read_panorama(p, min_width=min_width)
+    assert "Corrupt JPEG" not in capfd.readouterr().err  # reported once, in the error
+    assert read_panorama(good, min_width=min_width).shape[1] == (min_width or 1024)  # the intact file still reads
+
+
+def test_other_stderr_text_during_decode_is_passed_on(monkeypatch, capfd):
+    import os
+    import datagen.sources.panorama as pano
+
+    real = cv2.imdecode
+
+    def noisy(buf, flags):
+        os.write(2, b"some other library: hello\n")
+        return real(buf, flags)
+
+    monkeypatch.setattr(pano.cv2, "imdecode", noisy)
+    img = read_panorama(jpeg(gradient(128, 64)))
+    assert img.shape == (64, 128, 3)
+    assert "some other library: hello" in capfd.readouterr().err
+
+    def corrupt(buf, flags):
+        os.write(2, b"before\nCorrupt JPEG data: premature end of data segment\nafter\n")
+        return real(buf, flags)
+
+    monkeypatch.setattr(pano.cv2, "imdecode", corrupt)
+    with pytest.raises(DatagenError, match=r"blob: damaged image data \(libjpeg: Corrupt JPEG data: premature end"):
+        read_panorama(jpeg(gradient(128, 64)), name="blob")
+    err = capfd.readouterr().err
+    assert "before" in err and "after" in err and "Corrupt" not in err
+
+
+def test_decodes_in_threads_get_their_own_warnings():
+    from concurrent.futures import ThreadPoolExecutor
+    good = sample_file("city").read_bytes()
+    bad = _zeroed_middle(good)
+
+    def one(k):
+        try:
+            read_panorama(bad if k % 2 else good, name=f"p{k}", min_width=256)
+            return k, "ok"
+        except DatagenError as e:
+            return k, str(e)
+
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(one, range(12)))
+    for k, r in results:
+        assert (r == "ok") == (k % 2 == 0), (k, r)
+        assert r == "ok" or r.startswith(f"p{k}: damaged image data")
+
+
+# --- the header alone: probe_panorama ---
+
+def test_probe_reads_the_ends_only(tmp_path, monkeypatch):
+    import datagen.sources.panorama as pano
+    p = tmp_path / "a.jpg"
+    p.write_bytes(_zeroed_middle(sample_file().read_bytes()))  # decoding fails; header and end are fine
+    monkeypatch.setattr(pano, "read_file", None)  # a whole-file read would now fail
+    assert probe_panorama(p) == PanoramaHeader("jpeg", 1024, 512)
+    png = cv2.imencode(".png", gradient(64, 32))[1].tobytes()
+    (tmp_path / "b.png").write_bytes(png)
+    assert probe_panorama(tmp_path / "b.png") == PanoramaHeader("png", 64, 32)
+
+
+def test_probe_finds_a_frame_header_behind_big_segments(tmp_path):
+    data = jpeg(gradient(128, 64))
+    app = b"\xff\xe2" + struct.pack(">H", 65535) + bytes(65533)  # three 64 KB APP2 segments (an ICC profile)
+    p = tmp_path / "icc.jpg"
+    p.write_bytes(data[:2] + app * 3 + data[2:])
+    assert probe_panorama(p) == PanoramaHeader("jpeg", 128, 64)
+    assert read_panorama(p).shape == (64, 128, 3)
+
+
+@pytest.mark.parametrize("content,needle", [
+    (b"", "empty file"),
+    (b"GIF89a" + bytes(100), "neither JPEG nor PNG"),
+    (b"\xff\xd8\xff\xe0\x00\x10JFIF" + bytes(6), "no JPEG size header"),
+])
+def test_probe_refuses_with_the_file_name(tmp_path, content, needle):
+    p = tmp_path / "x.img"
+    p.write_bytes(content)
+    with pytest.raises(DatagenError, match=rf"x\.img: .*{needle}"):
+        probe_panorama(p)
+
+
+@pytest.mark.parametrize("w,h,needle", [(2, 1, "too small to sample"), (300, 100, "not a 2:1"),
+                                        (MAX_WIDTH + 2, MAX_WIDTH // 2 + 1, "wider than")])
+def test_probe_checks_the_size(tmp_path, w, h, needle):
+    p = tmp_path / "s.jpg"
+    p.write_bytes(_patch_jpeg_size(jpeg(gradient(64, 32)), w, h))
+    with pytest.raises(DatagenError, match=rf"s\.jpg: .*{needle}"):
+        probe_panorama(p)
+    if (w, h) == (2, 1):  # a real 2x1 image, decoded
+        p.write_bytes(jpeg(gradient(2, 1)))
+        with pytest.raises(DatagenError, match=r"s\.jpg: panorama 2x1 is too small to sample"):
+            read_panorama(p)
+
+
+def test_check_resolution_quarter_of_the_needed_width():
+    need = 256 * 360 // 90  # pixel pitch of a 256-px, 90-degree crop: 1024 px per turn
+    check_resolution("a.jpg", need // 4, need // 8, 256, 90.0)  # exactly a quarter: fine
+    with pytest.raises(DatagenError, match=r"a\.jpg: panorama 254x127 is too small for 256x256 crops at fov 90 "
+                                           r"\(needs >= 256 px wide, 1024 for full detail\)"):
+        check_resolution("a.jpg", need // 4 - 2, need // 8 - 1, 256, 90.0)
+
+
+def test_probe_sees_a_missing_end_marker(tmp_path):
+    data = sample_file().read_bytes()
+    p = tmp_path / "cut.jpg"
+    p.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(DatagenError, match=r"cut\.jpg: truncated JPEG"):
+        probe_panorama(p)
+    p.write_bytes(data + bytes(8000))  # zeros after the end marker: complete (read_panorama agrees)
+    assert probe_panorama(p).width == 1024 and read_panorama(p).shape[1] == 1024
+    png = cv2.imencode(".png", gradient(64, 32))[1].tobytes()
+    p = tmp_path / "z.png"
+    p.write_bytes(png + bytes(8000))
+    assert probe_panorama(p).width == 64 and read_panorama(p).shape[1] == 64
+    p.write_bytes(png[:-30] + bytes(8000))
+    with pytest.raises(DatagenError, match=r"z\.png: truncated PNG"):
+        probe_panorama(p)

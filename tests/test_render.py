@@ -230,23 +230,40 @@ def _bad_folder(tmp_path, panos, kind):
         bad.write_bytes(data[: len(data) // 2])
     elif kind == "not21":
         cv2.imwrite(str(bad), np.zeros((100, 300, 3), np.uint8))
+    elif kind == "zeroed":  # a real photograph whose middle is zeros, end marker intact
+        data = bytearray((sample_dir() / "city.jpg").read_bytes())
+        n = len(data)
+        data[n // 3:n // 2] = bytes(n // 2 - n // 3)
+        bad.write_bytes(bytes(data))
+    elif kind == "tiny":
+        cv2.imwrite(str(bad), np.full((1, 2, 3), 128, np.uint8))
+    elif kind == "small":  # 32-px crops at fov 90 need 128 px for full detail; a quarter of that is 32
+        cv2.imwrite(str(bad), cv2.resize(cv2.imread(str(panos / "interior.jpg")), (30, 15)))
     return d, bad
 
 
 @pytest.mark.parametrize("kind,needle", [("unreadable", "not a readable image"), ("garbage", "not a readable image"),
-                                         ("truncated", "truncated"), ("not21", "not a 2:1")])
+                                         ("truncated", "truncated"), ("not21", "not a 2:1"),
+                                         ("zeroed", "damaged image data (libjpeg: Corrupt JPEG data"),
+                                         ("tiny", "panorama 2x1 is too small"),
+                                         ("small", "panorama 30x15 is too small for 32x32 crops at fov 90 "
+                                                   "(needs >= 32 px wide, 128 for full detail)")])
 def test_cli_bad_image_fails_cleanly_or_is_skipped(tmp_path, panos, kind, needle):
     d, bad = _bad_folder(tmp_path, panos, kind)
     out = tmp_path / "o"
-    r = cli("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1)
+    # one panorama per shard: the good one's shard would be written first without the up-front checks
+    # of the header and the end; damaged data in the middle shows only in decoding (one shard then)
+    per_shard = 10 if kind == "zeroed" else 1
+    r = cli("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1,
+            "--panos-per-shard", per_shard)
     assert r.exit_code == 2
     assert r.output.startswith("error: ") and r.output.count("\n") == 1
     assert str(bad) in r.output and needle in r.output
     assert not [p for p in out.rglob("*") if p.is_file()]  # nothing under a final name, no temporaries
     r = cli("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1,
-            "--on-error", "skip")
+            "--panos-per-shard", per_shard, "--on-error", "skip")
     assert r.exit_code == 0, r.output
-    assert "skipped 1 panorama" in r.output
+    assert "skipped 1 panorama" in r.output and needle in r.output
     render = json.loads((out / "dataset.json").read_text())["render"]
     assert [s["path"] for s in render["skipped"]] == [str(bad)] and render["views"] == 2
     assert set(pq.read_table(out / "views.parquet")["pano_id"].to_pylist()) == {"city"}
@@ -314,3 +331,98 @@ def test_overwrite_removes_pairs_built_on_the_old_views(tmp_path, panos):
     assert (out / "pairs.parquet").exists() and list((out / "pairs").glob("*.tar"))
     render_dataset(panos, out, workers=1, overwrite=True, **{**SMALL, "size": 32})
     assert not (out / "pairs.parquet").exists() and not list((out / "pairs").glob("*.tar"))
+
+
+def test_cli_allow_small_renders_a_small_panorama_but_never_an_unsamplable_one(tmp_path, panos):
+    d, bad = _bad_folder(tmp_path, panos, "small")
+    out = tmp_path / "o"
+    args = ("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1)
+    r = cli(*args, "--on-error", "skip")
+    assert r.exit_code == 0 and "skipped 1 panorama" in r.output, r.output
+    r = cli(*args, "--on-error", "skip", "--allow-small")  # the unit that skipped it is redone
+    assert r.exit_code == 0 and "skipped" not in r.output, r.output
+    assert set(pq.read_table(out / "views.parquet")["pano_id"].to_pylist()) == {"city", "zz_bad"}
+    assert json.loads((out / "dataset.json").read_text())["render"]["params"]["allow_small"] is True
+    cv2.imwrite(str(d / "zz_tiny.jpg"), np.full((1, 2, 3), 128, np.uint8))
+    r = cli(*args, "--allow-small", "--out", tmp_path / "o2")
+    assert r.exit_code == 2 and f"{d / 'zz_tiny.jpg'}: panorama 2x1 is too small to sample" in r.output, r.output
+
+
+def _same_size_new_pixels(path: Path) -> None:
+    """Change a panorama's pixels, keeping its file size: re-encode an uncompressed PNG."""
+    img = cv2.imread(str(path))
+    img = 255 - img
+    before = path.stat().st_size
+    cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    assert path.stat().st_size == before
+
+
+def _flip_entropy_byte(path: Path) -> None:
+    """Change a JPEG's pixels in place (one bit inside its entropy-coded data), size unchanged."""
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x04
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("ext,change", [("png", _same_size_new_pixels), ("jpg", _flip_entropy_byte)])
+def test_rerun_after_a_panorama_changed_is_refused_not_resumed(tmp_path, panos, ext, change):
+    import hashlib
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in ("city", "interior"):
+        cv2.imwrite(str(d / f"{name}.{ext}"), cv2.imread(str(panos / f"{name}.jpg")),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 0] if ext == "png" else [])
+    out = tmp_path / "o"
+    args = ("render", "--panoramas", d, "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1,
+            "--panos-per-shard", 1)
+    assert cli(*args).exit_code == 0
+    rows = pq.read_table(out / "panoramas.parquet").to_pylist()
+    assert [r["sha256"] for r in rows] == [hashlib.sha256((d / f"{n}.{ext}").read_bytes()).hexdigest()
+                                           for n in ("city", "interior")]
+    before = files(out)
+    size = (d / f"interior.{ext}").stat().st_size
+    change(d / f"interior.{ext}")
+    assert (d / f"interior.{ext}").stat().st_size == size
+    r = cli(*args)
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert f"error: {d / f'interior.{ext}'}: panorama changed since the last run" in r.output
+    assert "--overwrite" in r.output and "resumed" not in r.output
+    assert files(out) == before  # nothing touched
+    r = cli(*args, "--overwrite")
+    if ext == "jpg" and r.exit_code == 2:  # the flipped bit may also be damage libjpeg reports
+        assert "damaged image data" in r.output
+        return
+    assert r.exit_code == 0 and "resumed" not in r.output, r.output
+    after = files(out)
+    assert after["views/views-000000.tar"] == before["views/views-000000.tar"]  # city: same bytes
+    assert after["views/views-000001.tar"] != before["views/views-000001.tar"]  # interior: its new pixels
+    assert cli(*args).output.count("resumed: 2 of 2") == 1  # and now resumes
+
+
+@pytest.mark.parametrize("value", ["", "   ", "\t"])
+@pytest.mark.parametrize("option", ["--out", "--panoramas"])
+def test_cli_empty_path_is_an_error(tmp_path, panos, monkeypatch, option, value):
+    monkeypatch.chdir(tmp_path)
+    args = {"--out": tmp_path / "o", "--panoramas": panos, option: value}
+    r = cli("render", "--panoramas", args["--panoramas"], "--out", args["--out"], "--size", 32,
+            "--views-per-pano", 2, "--workers", 1)
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert f"error: {option} {value!r}: an empty path is not allowed" in r.output
+    assert list(tmp_path.iterdir()) == []  # nothing in the current folder
+
+
+def test_cli_out_in_the_panorama_folder_is_refused(tmp_path, panos):
+    d = tmp_path / "in"
+    shutil.copytree(panos, d)
+    names = sorted(p.name for p in d.iterdir())
+    for out in (d, d / "out", d / "a" / "b"):
+        r = cli("render", "--panoramas", d, "--out", out, "--size", 32, "--views-per-pano", 2, "--workers", 1)
+        assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+        assert f"--out {out}: is {'the' if out == d else 'inside the'} panorama folder {d}" in r.output
+        assert sorted(p.name for p in d.iterdir()) == names
+    cat = _catalog(tmp_path, d, "pano_id,path\na,{d}/city.jpg\n")  # a catalog: the folders its images are in
+    r = cli("render", "--panoramas", cat, "--out", d / "o", "--size", 32, "--views-per-pano", 2, "--workers", 1)
+    assert r.exit_code == 2 and "inside the panorama folder" in r.output
+    r = cli("render", "--panoramas", cat, "--out", tmp_path / "o", "--size", 32, "--views-per-pano", 2,
+            "--workers", 1)
+    assert r.exit_code == 0, r.output  # beside the panorama folder is fine

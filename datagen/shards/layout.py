@@ -39,7 +39,7 @@ PANORAMA_SCHEMA = pa.schema([
     ("path", pa.string()), ("rel_path", pa.string()),
     ("east_m", pa.float64()), ("north_m", pa.float64()), ("up_m", pa.float64()),
     ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
-    ("views", pa.int32()), ("shard", pa.string()), ("skipped", pa.string()),
+    ("views", pa.int32()), ("shard", pa.string()), ("skipped", pa.string()), ("sha256", pa.string()),
 ])
 SPLITS = ("train", "test")
 PAIR_MEMBERS = ("img1.jpg", "img2.jpg", "json")

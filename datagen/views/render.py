@@ -6,11 +6,15 @@ manifest part `parts/views-{i:06d}.parquet` (the part is written last: it marks 
 Each panorama's views come from its own generator seeded by (seed, pano_id), so the bytes never
 depend on the worker count or the order units finish in. A final merge writes `views.parquet`,
 `panoramas.parquet` and `dataset.json`.
+
+Before anything is written every panorama's header is checked (type, 2:1, size limits), so a bad
+file fails the run up front, naming it. Each unit records the sha256 of every panorama it read; a
+rerun resumes a finished unit only if its panoramas' contents are unchanged, and refuses a changed
+one (its old views, and pairs built on them, would be kept) unless --overwrite.
 """
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import math
 import os
@@ -26,7 +30,9 @@ from datagen.shards import manifest
 from datagen.shards.layout import (DATASET_JSON, PAIRS_DIR, PAIRS_PARQUET, PANORAMA_SCHEMA, PANORAMAS_PARQUET, PARTS_DIR,
                                    VIEW_JSON_FIELDS, VIEW_SCHEMA, VIEWS_DIR, VIEWS_PARQUET)
 from datagen.sources.catalog import Catalog, Panorama, load_catalog
-from datagen.sources.panorama import needed_width, read_panorama
+from datagen.sources.panorama import (check_resolution, content_sha256, needed_width, probe_panorama, read_file,
+                                      read_panorama)
+from datagen.views.inputs import check_headers, check_number, check_out_outside_panoramas, check_params, map_io
 from datagen.views.perspective import PanoramaSampler
 from datagen.executor import default_workers, map_units
 from datagen.geometry import wrap_deg, world_to_camera
@@ -68,6 +74,8 @@ class Unit:
     on_error: str = "fail"
     single_thread: bool = False
     dataset: str = "{}"  # JSON of the dataset parameters, stamped into the part
+    allow_small: bool = False
+    rejected: dict = field(default_factory=dict)  # pano_id -> why its header was refused (--on-error skip)
 
 
 @dataclass
@@ -79,11 +87,14 @@ class UnitResult:
     sha256: str | None
     panoramas: int
     skipped: list[dict] = field(default_factory=list)
+    pano_sha256: dict = field(default_factory=dict)  # pano_id -> sha256 of the file as read (None: unreadable)
+    allow_small: bool = False
     resumed: bool = False
 
     def info(self) -> dict:
         return {"index": self.index, "shard": self.shard, "count": self.count, "size": self.size,
-                "sha256": self.sha256, "panoramas": self.panoramas, "skipped": self.skipped}
+                "sha256": self.sha256, "panoramas": self.panoramas, "skipped": self.skipped,
+                "pano_sha256": self.pano_sha256, "allow_small": self.allow_small}
 
 
 def _part_path(out: str, index: int) -> Path:
@@ -102,17 +113,21 @@ def _file_size(path: str) -> int | None:
 
 
 def _unit_fingerprint(params: dict, panos: list[Panorama]) -> str:
+    """The unit's parameters and catalog rows; the panoramas' contents are compared one by one."""
     doc = {"params": params, "format_version": FORMAT_VERSION, "datagen_version": __version__,
-           "panoramas": [dict(p.record(), file_size=_file_size(p.path)) for p in panos]}
+           "panoramas": [p.record() for p in panos]}
     return hashlib.sha256(manifest.json_bytes(doc)).hexdigest()
 
 
-def _render_panorama(p: Panorama, params: dict):
+def _render_panorama(p: Panorama, data: bytes, params: dict, allow_small: bool):
     """Decode once, cut every view; returns the samples and the manifest rows (without offsets)."""
     import cv2
 
     size, fov, n = params["size"], params["fov"], params["views_per_pano"]
-    equi = read_panorama(p.path, min_width=needed_width(size, fov))
+    if not allow_small:  # (checked up front too; the file may have changed since)
+        head = probe_panorama(data, name=p.path)
+        check_resolution(p.path, head.width, head.height, size, fov)
+    equi = read_panorama(data, name=p.path, min_width=needed_width(size, fov))
     sampler = PanoramaSampler(equi, size, size, fov)
     yaw, pitch = draw_views(params["seed"], p.pano_id, n, params["pitch_min"], params["pitch_max"])
     world_yaw = wrap_deg(p.heading_deg + yaw)
@@ -152,14 +167,19 @@ def render_unit(unit: Unit) -> UnitResult:
     if unit.single_thread:
         import cv2
         cv2.setNumThreads(1)  # one process per core already
-    samples, rows, skipped, done = [], [], [], 0
+    samples, rows, skipped, hashes, done = [], [], [], {}, 0
     for p in unit.panoramas:
+        hashes[p.pano_id] = None
         try:
-            s, r = _render_panorama(p, unit.params)
+            data = read_file(p.path)
+            hashes[p.pano_id] = content_sha256(data)  # of the very bytes decoded
+            if p.pano_id in unit.rejected:
+                raise DatagenError(unit.rejected[p.pano_id])
+            s, r = _render_panorama(p, data, unit.params, unit.allow_small)
         except DatagenError as e:
             if unit.on_error != "skip":
                 raise
-            skipped.append({"pano_id": p.pano_id, "path": p.path, "reason": str(e)})
+            skipped.append({"pano_id": p.pano_id, "path": p.path, "reason": unit.rejected.get(p.pano_id, str(e))})
             continue
         samples += s
         rows += r
@@ -172,7 +192,7 @@ def render_unit(unit: Unit) -> UnitResult:
             m = info.members[row["view_id"]]["jpg"]
             row.update(shard=rel, offset=m.offset, size=m.size)
     result = UnitResult(unit.index, rel, len(rows), info.size if info else 0, info.sha256 if info else None,
-                        done, skipped)
+                        done, skipped, hashes, unit.allow_small)
     table = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
     manifest.write_table(_part_path(unit.out, unit.index), table, kind="views",
                          extra={UNIT_KEY: json.dumps({"fingerprint": unit.fingerprint, **result.info()}),
@@ -180,8 +200,16 @@ def render_unit(unit: Unit) -> UnitResult:
     return result
 
 
+def _current_sha256(path: str) -> str | None:
+    try:
+        return content_sha256(read_file(path))
+    except DatagenError:
+        return None
+
+
 def _completed(unit: Unit) -> UnitResult | None:
-    """The result of a unit an earlier run finished with the same inputs, or None."""
+    """The result of a unit an earlier run finished with the same inputs, or None; DatagenError when
+    one of its panoramas' contents changed since."""
     part = _part_path(unit.out, unit.index)
     meta = manifest.table_metadata(part)
     try:
@@ -189,16 +217,22 @@ def _completed(unit: Unit) -> UnitResult | None:
     except (KeyError, ValueError):
         return None
     if (meta.get(manifest.VERSION_KEY.decode()) != str(FORMAT_VERSION)
-            or info.get("fingerprint") != unit.fingerprint):
+            or info.get("fingerprint") != unit.fingerprint or not isinstance(info.get("pano_sha256"), dict)):
         return None
-    if info["skipped"] and unit.on_error != "skip":
-        return None  # rerun it so that the bad panorama fails as asked
+    paths = [p.path for p in unit.panoramas]
+    for p, now in zip(unit.panoramas, map_io(_current_sha256, paths, paths)):
+        if now != info["pano_sha256"].get(p.pano_id):
+            raise DatagenError(f"{p.path}: panorama changed since the last run into {unit.out} (its views "
+                               f"are in {part}); use --overwrite to render again, or another --out")
+    if info["skipped"] and (unit.on_error != "skip" or unit.allow_small != info.get("allow_small")):
+        return None  # rerun it so that the bad panorama fails, or is rendered, as asked
     if info["shard"] is not None:
         shard = storage.path(unit.out, info["shard"])
         if _file_size(str(shard)) != info["size"] or sha256_file(shard) != info["sha256"]:
             return None
     return UnitResult(unit.index, info["shard"], info["count"], info["size"], info["sha256"],
-                      info["panoramas"], info["skipped"], resumed=True)
+                      info["panoramas"], info["skipped"], info["pano_sha256"], bool(info.get("allow_small")),
+                      resumed=True)
 
 
 # --- the stage ---
@@ -231,53 +265,6 @@ class RenderSummary:
             lines.append(f"skipped {len(self.skipped)} panorama(s):")
             lines += [f"  {s['path']}: {s['reason']}" for s in self.skipped]
         return "\n".join(lines)
-
-
-def _check_number(name, value, *, integer=False, lo=None, hi=None, lo_open=False, hi_open=False):
-    kind = "an integer" if integer else "a number"
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise DatagenError(f"{name} must be {kind}, got {value!r}")
-    if integer and float(value) != int(value):
-        raise DatagenError(f"{name} must be {kind}, got {value!r}")
-    v = int(value) if integer else float(value)
-    if not math.isfinite(v):
-        raise DatagenError(f"{name} must be finite, got {value!r}")
-    bad_lo = lo is not None and (v <= lo if lo_open else v < lo)
-    bad_hi = hi is not None and (v >= hi if hi_open else v > hi)
-    if bad_lo or bad_hi:
-        lb = "(" if lo_open else "["
-        rb = ")" if hi_open else "]"
-        rng = f"{lb}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}{rb}"
-        raise DatagenError(f"{name} {v:g} is outside {rng}")
-    return v
-
-
-def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quality, panos_per_shard) -> dict:
-    """Validated data parameters (the ones recorded in dataset.json and compared on reruns)."""
-    p = {"views_per_pano": _check_number("views-per-pano", views_per_pano, integer=True, lo=1),
-         "size": _check_number("size", size, integer=True, lo=8, hi=8192),
-         "fov": _check_number("fov", fov, lo=0.0, hi=180.0, lo_open=True, hi_open=True),
-         "pitch_min": _check_number("pitch-min", pitch_min, lo=-90.0, hi=90.0),
-         "pitch_max": _check_number("pitch-max", pitch_max, lo=-90.0, hi=90.0),
-         "seed": _check_number("seed", seed, integer=True, lo=0),
-         "quality": _check_number("quality", quality, integer=True, lo=1, hi=100),
-         "panos_per_shard": _check_number("panos-per-shard", panos_per_shard, integer=True, lo=1)}
-    if p["pitch_min"] > p["pitch_max"]:
-        raise DatagenError(f"pitch range [{p['pitch_min']:g}, {p['pitch_max']:g}]: pitch-min is above pitch-max")
-    return p
-
-
-def _map_kwargs(executor: str, ray_address: str | None) -> dict:
-    """Pass executor options through only if this datagen's map_units takes them."""
-    accepted = inspect.signature(map_units).parameters
-    if "executor" in accepted:
-        kw = {"executor": executor}
-        if "ray_address" in accepted:
-            kw["ray_address"] = ray_address
-        return kw
-    if executor != "local" or ray_address:
-        raise DatagenError(f"executor {executor!r}: only 'local' is available in this datagen")
-    return {}
 
 
 def _existing_params(out: Path) -> tuple[str, dict] | None:
@@ -314,19 +301,25 @@ def _clear(out: Path) -> None:
 def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_pano=100, size=256, fov=90.0,
                    pitch_min=-30.0, pitch_max=30.0, seed=0, workers=None, quality=95, on_error="fail",
                    panos_per_shard=10, overwrite=False, executor="local", ray_address=None,
-                   progress=True) -> RenderSummary:
-    """Render `views_per_pano` views of every panorama into DIR (see the module docstring)."""
+                   progress=True, allow_small=False) -> RenderSummary:
+    """Render `views_per_pano` views of every panorama into DIR (see the module docstring).
+
+    allow_small: render panoramas under a quarter of needed_width(size, fov) too (refused by default).
+    """
     t0 = time.perf_counter()
+    storage.check_output_path(out, "--out")
+    if panoramas is not None:
+        storage.check_output_path(panoramas, "--panoramas")
     params = check_params(views_per_pano=views_per_pano, size=size, fov=fov, pitch_min=pitch_min,
                           pitch_max=pitch_max, seed=seed, quality=quality, panos_per_shard=panos_per_shard)
     if on_error not in ("fail", "skip"):
         raise DatagenError(f"on-error {on_error!r}: use 'fail' or 'skip'")
-    workers = default_workers() if workers is None else int(_check_number("workers", workers, integer=True, lo=1))
-    map_kw = _map_kwargs(executor, ray_address)
+    workers = default_workers() if workers is None else int(check_number("workers", workers, integer=True, lo=1))
     catalog = load_catalog(panoramas)
     out = storage.path(out) if storage.is_url(out) else Path(out).expanduser().resolve()
     if out.exists() and not out.is_dir():
         raise DatagenError(f"{out}: exists and is not a folder")
+    check_out_outside_panoramas(out, catalog)
     dataset_params = {**params, "catalog_sha256": catalog.fingerprint()}
 
     existing = _existing_params(out) if out.exists() and not overwrite else None
@@ -335,13 +328,14 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
             diffs = "; ".join(manifest.param_differences(existing[1], dataset_params))
             raise DatagenError(f"{existing[0]}: output folder holds a different dataset ({diffs}); "
                                f"use --overwrite or another --out")
-    if overwrite:
-        _clear(out)
 
     if on_error == "fail":  # fail fast, before any work, on files that are not there
         for p in catalog.panoramas:
             if not (storage.exists(p.path) if storage.is_url(p.path) else os.path.isfile(p.path)):
                 raise DatagenError(f"{p.path}: panorama file does not exist (pano {p.pano_id!r} of {catalog.source})")
+    rejected = check_headers(catalog, params, on_error, allow_small)
+    if overwrite:
+        _clear(out)
     makedirs(out / VIEWS_DIR)
     makedirs(out / PARTS_DIR)
     for folder in (out, out / VIEWS_DIR, out / PARTS_DIR):  # a killed run's temporaries: never merged
@@ -350,7 +344,8 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
     panos = catalog.panoramas
     step, stamp = params["panos_per_shard"], json.dumps(dataset_params, sort_keys=True)
     units = [Unit(i, str(out), panos[s:s + step], params, _unit_fingerprint(params, panos[s:s + step]),
-                  on_error, False, stamp)
+                  on_error, False, stamp, allow_small,
+                  {p.pano_id: rejected[p.pano_id] for p in panos[s:s + step] if p.pano_id in rejected})
              for i, s in enumerate(range(0, len(panos), step))]
     results: dict[int, UnitResult] = {}
     for u in units:
@@ -365,7 +360,8 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
     done = sum(r.count + len(r.skipped) * params["views_per_pano"] for r in results.values())
     with Bar("render", total, enabled=progress, unit="views", completed=done) as bar:
         on_done = lambda r: bar.advance(r.count + len(r.skipped) * params["views_per_pano"])  # noqa: E731
-        for r in map_units(render_unit, todo, workers, on_done=on_done, **map_kw):
+        for r in map_units(render_unit, todo, workers, on_done=on_done, executor=executor,
+                           ray_address=ray_address):
             results[r.index] = r
 
     ordered = [results[u.index] for u in units]
@@ -376,7 +372,7 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
     _merge(out, catalog, units, ordered)
     shards = [r for r in ordered if r.shard]
     section = {
-        "params": {**params, "on_error": on_error},
+        "params": {**params, "on_error": on_error, **({"allow_small": True} if allow_small else {})},
         "seed": params["seed"],
         "catalog": catalog.describe(),
         "views": sum(r.count for r in ordered),
@@ -406,6 +402,7 @@ def _merge(out: Path, catalog: Catalog, units: list[Unit], results: list[UnitRes
                          "rel_path": p.rel_path, "east_m": p.east_m, "north_m": p.north_m, "up_m": p.up_m,
                          "heading_deg": p.heading_deg, "pano_pitch_deg": p.pano_pitch_deg,
                          "pano_roll_deg": p.pano_roll_deg, "views": 0 if bad else u.params["views_per_pano"],
-                         "shard": None if bad else r.shard, "skipped": reasons.get(p.pano_id, "")})
+                         "shard": None if bad else r.shard, "skipped": reasons.get(p.pano_id, ""),
+                         "sha256": r.pano_sha256.get(p.pano_id)})
     manifest.write_table(out / PANORAMAS_PARQUET, pa.Table.from_pylist(rows, schema=PANORAMA_SCHEMA),
                          kind="panoramas")
