@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -19,7 +20,8 @@ from datagen.geometry import wrap_deg, world_to_camera
 from datagen.sources.panorama import read_panorama
 from datagen.views.perspective import PanoramaSampler
 from datagen.shards.layout import VIEW_JSON_FIELDS, VIEW_SCHEMA
-from datagen.views.render import draw_views, render_dataset
+from datagen.views.render import render_dataset
+from datagen.views.samples import draw_views
 from datagen.shards.tar import read_shard, sha256_file
 from datagen.storage import read_range
 
@@ -426,3 +428,29 @@ def test_cli_out_in_the_panorama_folder_is_refused(tmp_path, panos):
     r = cli("render", "--panoramas", cat, "--out", tmp_path / "o", "--size", 32, "--views-per-pano", 2,
             "--workers", 1)
     assert r.exit_code == 0, r.output  # beside the panorama folder is fine
+
+
+def test_view_json_is_byte_for_byte_json_dumps():
+    """The spliced JSON encoder against the plain one (the stdlib json.dumps of the same dict)."""
+    from datagen.views.samples import ViewJson
+    rng = np.random.default_rng(5)
+    edge = [0.0, -0.0, 1e-300, -1e300, 5e-324, 0.1, 1 / 3, 179.99999999999997, -180.0, 1e16, 123456789.125]
+    for trial in range(40):
+        floats = list(rng.uniform(-200, 200, 16) * 10.0 ** rng.integers(-8, 8, 16)) + edge
+        pick = lambda: float(floats[rng.integers(len(floats))])  # noqa: E731
+        const = {"pano_id": ["a", "ü-ñ \"q\" \\ /\t", "日本", "x" * 50][trial % 4], "scene_id": f"s{trial}",
+                 "roll_deg": 0.0, "fov_deg": pick(), "width": int(rng.integers(8, 9000)),
+                 "height": int(rng.integers(8, 9000)), "heading_deg": pick(), "pano_pitch_deg": pick(),
+                 "pano_roll_deg": pick(), "east_m": math.nan if trial % 3 == 0 else pick(),
+                 "north_m": math.nan if trial % 3 == 0 else pick(), "up_m": math.nan if trial % 2 else pick()}
+        enc = ViewJson(const)
+        for k in range(5):
+            view = {"view_id": f"{const['pano_id']}_{k:04d}", "yaw_deg": pick(), "pitch_deg": pick(),
+                    "world_yaw_deg": pick(), "rotation": [pick() for _ in range(9)]}
+            d = {f: ({**const, **view}[f]) for f in VIEW_JSON_FIELDS}
+            d = {f: (None if isinstance(v, float) and math.isnan(v) else v) for f, v in d.items()}
+            want = json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
+            assert enc.encode(view["view_id"], view["yaw_deg"], view["pitch_deg"], view["world_yaw_deg"],
+                              view["rotation"]) == want
+    with pytest.raises(ValueError, match="heading_deg"):
+        ViewJson({**const, "heading_deg": math.nan})  # NaN is null only for a missing position

@@ -16,28 +16,24 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
 from datagen import FORMAT_VERSION, DatagenError, __version__
 from datagen.shards import manifest
 from datagen.shards.layout import (DATASET_JSON, PAIRS_DIR, PAIRS_PARQUET, PANORAMA_SCHEMA, PANORAMAS_PARQUET, PARTS_DIR,
-                                   VIEW_JSON_FIELDS, VIEW_SCHEMA, VIEWS_DIR, VIEWS_PARQUET)
+                                   VIEW_SCHEMA, VIEWS_DIR, VIEWS_PARQUET)
 from datagen.sources.catalog import Catalog, Panorama, load_catalog
-from datagen.sources.panorama import (check_resolution, content_sha256, needed_width, probe_panorama, read_file,
-                                      read_panorama)
+from datagen.sources.panorama import content_sha256, read_file
 from datagen.views.inputs import check_headers, check_number, check_out_outside_panoramas, check_params, map_io
-from datagen.views.perspective import PanoramaSampler
+from datagen.views.samples import render_panorama, views_table
 from datagen.executor import default_workers, map_units
-from datagen.geometry import wrap_deg, world_to_camera
 from datagen.shards.tar import sha256_file, shard_name, write_shard
-from datagen import seeding, storage
+from datagen import storage
 from datagen.progress import Bar
 from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
@@ -45,21 +41,6 @@ UNIT_KEY = "datagen_unit"
 # Parameters that define the bytes written (workers, executor and progress never do).
 DATA_PARAMS = ("views_per_pano", "size", "fov", "pitch_min", "pitch_max", "seed", "quality", "panos_per_shard")
 
-
-
-# --- views: angles and ids ---
-
-def draw_views(seed: int, pano_id: str, n: int, pitch_min: float, pitch_max: float):
-    """(yaw, pitch) in degrees: yaw uniform in [-180, 180), pitch uniform in [pitch_min, pitch_max]."""
-    rng = seeding.generator(seed, seeding.name_key(pano_id))  # one stream per panorama
-    yaw = rng.uniform(-180.0, 180.0, n)
-    pitch = rng.uniform(pitch_min, pitch_max, n) if pitch_max > pitch_min else np.full(n, float(pitch_min))
-    return yaw, pitch
-
-
-def view_ids(key: str, n: int) -> list[str]:
-    digits = max(4, len(str(n - 1)))
-    return [f"{key}_{k:0{digits}d}" for k in range(n)]
 
 
 # --- work units ---
@@ -119,55 +100,12 @@ def _unit_fingerprint(params: dict, panos: list[Panorama]) -> str:
     return hashlib.sha256(manifest.json_bytes(doc)).hexdigest()
 
 
-def _render_panorama(p: Panorama, data: bytes, params: dict, allow_small: bool):
-    """Decode once, cut every view; returns the samples and the manifest rows (without offsets)."""
-    import cv2
-
-    size, fov, n = params["size"], params["fov"], params["views_per_pano"]
-    if not allow_small:  # (checked up front too; the file may have changed since)
-        head = probe_panorama(data, name=p.path)
-        check_resolution(p.path, head.width, head.height, size, fov)
-    equi = read_panorama(data, name=p.path, min_width=needed_width(size, fov))
-    sampler = PanoramaSampler(equi, size, size, fov)
-    yaw, pitch = draw_views(params["seed"], p.pano_id, n, params["pitch_min"], params["pitch_max"])
-    world_yaw = wrap_deg(p.heading_deg + yaw)
-    rot = world_to_camera(world_yaw, pitch, 0.0).reshape(n, 9)
-    enc = [int(cv2.IMWRITE_JPEG_QUALITY), int(params["quality"])]
-    samples, rows = [], []
-    for k, vid in enumerate(view_ids(p.key, n)):
-        crop = sampler.render(float(yaw[k]), float(pitch[k]), 0.0, heading_deg=p.heading_deg,
-                              pano_pitch_deg=p.pano_pitch_deg, pano_roll_deg=p.pano_roll_deg)
-        ok, jpg = cv2.imencode(".jpg", crop, enc)
-        if not ok:  # pragma: no cover - cv2 fails only on invalid arrays
-            raise DatagenError(f"{p.path}: JPEG encoding failed for view {vid}")
-        row = {"view_id": vid, "pano_id": p.pano_id, "scene_id": p.scene_id,
-               "yaw_deg": float(yaw[k]), "pitch_deg": float(pitch[k]), "roll_deg": 0.0,
-               "fov_deg": float(fov), "width": size, "height": size,
-               "heading_deg": p.heading_deg, "pano_pitch_deg": p.pano_pitch_deg,
-               "pano_roll_deg": p.pano_roll_deg, "world_yaw_deg": float(world_yaw[k]),
-               "east_m": p.east_m, "north_m": p.north_m, "up_m": p.up_m,
-               "rotation": [float(x) for x in rot[k]]}
-        meta = _view_json(row)
-        samples.append((vid, {"jpg": jpg.tobytes(), "json": meta}))
-        rows.append(row)
-    return samples, rows
-
-
-def _view_json(row: dict) -> bytes:
-    """The view's JSON member (NaN positions as null); plain json.dumps is the hot path here."""
-    d = {f: row[f] for f in VIEW_JSON_FIELDS}
-    for f in ("east_m", "north_m", "up_m"):
-        if math.isnan(d[f]):
-            d[f] = None
-    return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
-
-
 def render_unit(unit: Unit) -> UnitResult:
     """Render one unit and write its shard and manifest part (top level: runs in worker processes)."""
     if unit.single_thread:
         import cv2
         cv2.setNumThreads(1)  # one process per core already
-    samples, rows, skipped, hashes, done = [], [], [], {}, 0
+    samples, columns, skipped, hashes = [], [], [], {}
     for p in unit.panoramas:
         hashes[p.pano_id] = None
         try:
@@ -175,25 +113,22 @@ def render_unit(unit: Unit) -> UnitResult:
             hashes[p.pano_id] = content_sha256(data)  # of the very bytes decoded
             if p.pano_id in unit.rejected:
                 raise DatagenError(unit.rejected[p.pano_id])
-            s, r = _render_panorama(p, data, unit.params, unit.allow_small)
+            s, c = render_panorama(p, data, unit.params, unit.allow_small)
         except DatagenError as e:
             if unit.on_error != "skip":
                 raise
             skipped.append({"pano_id": p.pano_id, "path": p.path, "reason": unit.rejected.get(p.pano_id, str(e))})
             continue
         samples += s
-        rows += r
-        done += 1
-    rel, info = None, None
+        columns.append(c)
+    rel, info, places = None, None, []
     if samples:
         rel = _shard_rel(unit.index)
         info = write_shard(storage.path(unit.out, rel), samples)
-        for row in rows:
-            m = info.members[row["view_id"]]["jpg"]
-            row.update(shard=rel, offset=m.offset, size=m.size)
-    result = UnitResult(unit.index, rel, len(rows), info.size if info else 0, info.sha256 if info else None,
-                        done, skipped, hashes, unit.allow_small)
-    table = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
+        places = [(m.offset, m.size) for m in (info.members[key]["jpg"] for key, _ in samples)]
+    result = UnitResult(unit.index, rel, len(samples), info.size if info else 0, info.sha256 if info else None,
+                        len(columns), skipped, hashes, unit.allow_small)
+    table = views_table(columns, rel, places)
     manifest.write_table(_part_path(unit.out, unit.index), table, kind="views",
                          extra={UNIT_KEY: json.dumps({"fingerprint": unit.fingerprint, **result.info()}),
                                 "datagen_dataset": unit.dataset})
