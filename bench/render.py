@@ -17,6 +17,9 @@ over the repeats (the least disturbed by other processes); on a busy machine `--
 copies of the samples under distinct names, and in the same run py360convert decoding each panorama
 once and cutting + encoding the very views the render drew (yaw/pitch read from its views.parquet).
 Both are repeated, interleaved; the best of each gives the ratio, the per-repeat ratios its range.
+An untimed warm-up run comes first, and the subprocess may cache bytecode (in a temporary folder)
+as an installed package has it. `--cv2-threads 1` pins OpenCV's own thread pool in the render
+(OPENCV_FOR_THREADS_NUM; by default it uses every core even with --workers 1).
 """
 from __future__ import annotations
 
@@ -122,14 +125,18 @@ def best(runs):
     return {k: min(r[k] for r in runs) for k in runs[0]}
 
 
-def cli_render(panos: Path, out: Path, n_views: int) -> float:
+def cli_render(panos: Path, out: Path, n_views: int, cv2_threads: int | None = None) -> float:
     """Wall seconds of `datagen render --workers 1` as a user runs it (a fresh process)."""
     import shutil
     import subprocess
     import sys
 
     shutil.rmtree(out, ignore_errors=True)
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+           "PYTHONPYCACHEPREFIX": str(out.parent / "pycache")}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    if cv2_threads:
+        env["OPENCV_FOR_THREADS_NUM"] = str(cv2_threads)
     cmd = [sys.executable, "-m", "datagen", "render", "--panoramas", str(panos), "--out", str(out),
            "--workers", "1", "--views-per-pano", str(n_views)]
     t0 = time.perf_counter()
@@ -167,12 +174,14 @@ def main_cli(args) -> int:
         n = args.panos * args.views
         print(f"render CLI benchmark: {args.panos} panoramas (copies of {', '.join(f.name for f in files)}), "
               f"{args.views} views each, {SIZE}x{SIZE} fov {FOV:g}, JPEG q{QUALITY}; `datagen render --workers 1` "
-              f"(a subprocess, wall clock) vs py360convert in this process, {args.repeats} interleaved repeats "
+              f"(a subprocess, wall clock, cv2 threads {args.cv2_threads or 'default'}) vs py360convert in "
+              f"this process (one thread), {args.repeats} interleaved repeats "
               f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
               f"load average {os.getloadavg()[0]:.2f})")
+        cli_render(panos, out, 1, args.cv2_threads)  # warm-up: file cache, bytecode
         cli_s, py_s = [], []
         for _ in range(args.repeats):
-            cli_s.append(cli_render(panos, out, args.views))
+            cli_s.append(cli_render(panos, out, args.views, args.cv2_threads))
             t, rows = py360_pipeline(panos, out)
             assert rows == n, (rows, n)
             py_s.append(t)
@@ -194,6 +203,7 @@ def main() -> int:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     ap.add_argument("--cli", action="store_true", help="time `datagen render --workers 1` through the CLI")
     ap.add_argument("--panos", type=int, default=24, help="with --cli: panoramas (copies of the samples)")
+    ap.add_argument("--cv2-threads", type=int, default=None, help="with --cli: OpenCV threads in the render")
     args = ap.parse_args()
     if args.cli:
         return main_cli(args)

@@ -16,7 +16,6 @@ from typing import Any, Mapping
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError, __version__
@@ -184,6 +183,7 @@ def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
             continue
         col = table.column(name)
         if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            import pyarrow.compute as pc  # here only: importing it costs ~0.1 s of every command's start
             views[name] = pc.fill_null(col, "").to_numpy(zero_copy_only=False).astype(str)
         else:
             views[name] = col.to_numpy(zero_copy_only=False)
