@@ -413,6 +413,14 @@ def test_cli_empty_path_is_an_error(tmp_path, panos, monkeypatch, option, value)
     assert list(tmp_path.iterdir()) == []  # nothing in the current folder
 
 
+@pytest.mark.parametrize("value", ["", " "])
+def test_cli_pair_empty_dir_is_an_error(tmp_path, monkeypatch, value):
+    monkeypatch.chdir(tmp_path)
+    r = cli("pair", value)
+    assert r.exit_code == 2
+    assert r.output == f"error: DIR {value!r}: an empty path is not allowed (use . for the current folder)\n"
+
+
 def test_cli_out_in_the_panorama_folder_is_refused(tmp_path, panos):
     d = tmp_path / "in"
     shutil.copytree(panos, d)

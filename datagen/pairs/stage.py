@@ -183,7 +183,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                  progress=True) -> PairSummary:
     """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
     t0 = time.perf_counter()
-    data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://...
+    data_dir = storage.path(storage.check_output_path(data_dir, "DIR"))  # a Path, or a UrlPath for s3://...
     views_path = data_dir / VIEWS_PARQUET
     if int(shard_size) < 1:
         raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")
