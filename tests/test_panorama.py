@@ -225,23 +225,27 @@ def test_other_stderr_text_during_decode_is_passed_on(monkeypatch, capfd):
     assert "before" in err and "after" in err and "Corrupt" not in err
 
 
-def test_decodes_in_threads_get_their_own_warnings():
+def test_decodes_in_threads_get_their_own_warnings(capfd):
+    import os
     from concurrent.futures import ThreadPoolExecutor
     good = sample_file("city").read_bytes()
     bad = _zeroed_middle(good)
 
     def one(k):
         try:
-            read_panorama(bad if k % 2 else good, name=f"p{k}", min_width=256)
+            read_panorama(bad if k % 3 == 0 else good, name=f"p{k}", min_width=256 if k % 2 else None)
             return k, "ok"
         except DatagenError as e:
             return k, str(e)
 
     with ThreadPoolExecutor(4) as pool:
-        results = list(pool.map(one, range(12)))
+        results = list(pool.map(one, range(24)))
     for k, r in results:
-        assert (r == "ok") == (k % 2 == 0), (k, r)
+        assert (r == "ok") == (k % 3 != 0), (k, r)
         assert r == "ok" or r.startswith(f"p{k}: damaged image data")
+    capfd.readouterr()
+    os.write(2, b"stderr is back\n")  # the C-level stderr was restored, not left in a capture
+    assert capfd.readouterr().err == "stderr is back\n"
 
 
 # --- the header alone: probe_panorama ---
