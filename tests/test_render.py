@@ -430,12 +430,12 @@ def test_cli_out_in_the_panorama_folder_is_refused(tmp_path, panos):
         assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
         assert f"--out {out}: is {'the' if out == d else 'inside the'} panorama folder {d}" in r.output
         assert sorted(p.name for p in d.iterdir()) == names
-    cat = _catalog(tmp_path, d, "pano_id,path\na,{d}/city.jpg\n")  # a catalog: the folders its images are in
-    r = cli("render", "--panoramas", cat, "--out", d / "o", "--size", 32, "--views-per-pano", 2, "--workers", 1)
-    assert r.exit_code == 2 and "inside the panorama folder" in r.output
-    r = cli("render", "--panoramas", cat, "--out", tmp_path / "o", "--size", 32, "--views-per-pano", 2,
+    cat = _catalog(tmp_path, d, "pano_id,path\na,{d}/city.jpg\n")  # a catalog: not a folder its images are in
+    r = cli("render", "--panoramas", cat, "--out", d, "--size", 32, "--views-per-pano", 2, "--workers", 1)
+    assert r.exit_code == 2 and f"--out {d}: is the panorama folder {d}" in r.output
+    r = cli("render", "--panoramas", cat, "--out", d / "o", "--size", 32, "--views-per-pano", 2,
             "--workers", 1)
-    assert r.exit_code == 0, r.output  # beside the panorama folder is fine
+    assert r.exit_code == 0, r.output  # a sub-folder beside a catalog's images is fine
 
 
 def test_view_json_is_byte_for_byte_json_dumps():

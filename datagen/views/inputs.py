@@ -80,18 +80,23 @@ def check_headers(catalog: Catalog, params: dict, on_error: str, allow_small: bo
 
 
 def check_out_outside_panoramas(out, catalog: Catalog) -> None:
-    """--out must not be (inside) a folder holding panoramas: a folder catalog would then pick up
-    the outputs (a stats.png is an image), and an overwrite clears files there."""
+    """--out must not be a folder that holds panoramas (outputs would mix with the inputs, and a
+    folder catalog would pick up images written there, e.g. a stats.png), nor lie inside the
+    panorama folder given as --panoramas. (Beside the images of a catalog, e.g. a sub-folder of
+    the folder holding the catalog and its images, is fine.)"""
     url = storage.is_url(str(out))
     dirname = posixpath.dirname if url else os.path.dirname
-    folders = {dirname(p.path) for p in catalog.panoramas}
-    if catalog.kind == "folder":
-        folders.add(catalog.source)
-    if not url:
-        folders = {str(Path(f).resolve()) for f in folders}
-    cur, prev = str(out).rstrip("/") or "/", None
-    while cur != prev:
-        if cur in folders:
-            raise DatagenError(f"--out {out}: is {'the' if cur == str(out) else 'inside the'} panorama folder "
-                               f"{cur}; choose a folder outside it")
-        cur, prev = dirname(cur), cur
+    norm = (lambda f: f.rstrip("/")) if url else (lambda f: str(Path(f).resolve()))
+    target = norm(str(out))
+    holding = {norm(f) for f in {dirname(p.path) for p in catalog.panoramas}}
+    if catalog.kind in ("folder", "embedded"):
+        holding.add(norm(str(catalog.source)))
+    if target in holding:
+        raise DatagenError(f"--out {out}: is the panorama folder {target}; choose a folder outside it")
+    if catalog.kind in ("folder", "embedded"):
+        folder, cur, prev = norm(str(catalog.source)), target, None
+        while cur != prev:
+            if cur == folder:
+                raise DatagenError(f"--out {out}: is inside the panorama folder {folder}; choose a folder "
+                                   f"outside it")
+            cur, prev = dirname(cur), cur
