@@ -139,9 +139,17 @@ def cli_render(panos: Path, out: Path, n_views: int, cv2_threads: int | None = N
         env["OPENCV_FOR_THREADS_NUM"] = str(cv2_threads)
     cmd = [sys.executable, "-m", "datagen", "render", "--panoramas", str(panos), "--out", str(out),
            "--workers", "1", "--views-per-pano", str(n_views)]
+    import resource
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    CPU.append(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime)  # all its threads' CPU seconds
+    return wall
+
+
+CPU: list[float] = []  # CPU seconds of each timed run (the CLI's, then py360convert's), for a busy machine
 
 
 def py360_pipeline(panos: Path, out: Path) -> tuple[float, int]:
@@ -153,11 +161,12 @@ def py360_pipeline(panos: Path, out: Path) -> tuple[float, int]:
     by_pano: dict[str, list] = {}
     for r in rows:
         by_pano.setdefault(r["pano_id"], []).append((r["yaw_deg"], r["pitch_deg"]))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in sorted(panos.glob("*.jpg")):
         equi = cv2.imdecode(np.frombuffer(f.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
         for yaw, pitch in by_pano[f.stem]:
             encode(py360convert.e2p(equi, FOV, float(yaw), float(pitch), (SIZE, SIZE), mode="bilinear"))
+    CPU.append(time.process_time() - c0)
     return time.perf_counter() - t0, len(rows)
 
 
@@ -179,6 +188,7 @@ def main_cli(args) -> int:
               f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
               f"load average {os.getloadavg()[0]:.2f})")
         cli_render(panos, out, 1, args.cv2_threads)  # warm-up: file cache, bytecode
+        CPU.clear()
         cli_s, py_s = [], []
         for _ in range(args.repeats):
             cli_s.append(cli_render(panos, out, args.views, args.cv2_threads))
@@ -193,6 +203,9 @@ def main_cli(args) -> int:
     ratio = min(py_s) / min(cli_s)
     print(f"datagen render CLI / py360convert: {ratio:.1f}x (per repeat {min(ratios):.1f}-{max(ratios):.1f}x)  "
           f"(goal >= {GOAL_CLI:g}x)  {'PASS' if ratio >= GOAL_CLI else 'MISS'}")
+    cli_cpu, py_cpu = CPU[0::2], CPU[1::2]
+    print(f"  in CPU seconds (steadier on a busy machine): CLI best {min(cli_cpu):.2f} s, py360convert best "
+          f"{min(py_cpu):.2f} s: {min(py_cpu) / min(cli_cpu):.1f}x")
     return 0
 
 
