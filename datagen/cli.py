@@ -69,6 +69,8 @@ def render(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
     executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
+    allow_small: bool = typer.Option(False, "--allow-small", help="Render panoramas under a quarter of the width "
+                                     "the crops need (refused by default)."),
 ) -> None:
     """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
     with _user_errors():
@@ -77,14 +79,14 @@ def render(
                                  pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
                                  quality=quality, on_error=on_error.value, panos_per_shard=panos_per_shard,
                                  overwrite=overwrite, executor=executor.value, ray_address=ray_address,
-                                 progress=sys.stderr.isatty())
+                                 progress=sys.stderr.isatty(), allow_small=allow_small)
     typer.echo(str(summary))
 
 
 @app.command()
 def run(
     preset: str = typer.Argument(..., help="indoor, outdoor, or a path to a preset .toml (see pipelines/)."),
-    out: Path = typer.Option(..., "--out", help="Output folder."),
+    out: str = typer.Option(..., "--out", help="Output folder."),
     panoramas: Optional[Path] = typer.Option(None, "--panoramas", help="Panorama folder or catalog "
                                              "(overrides the preset; default: the embedded samples)."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed for every stage (overrides the preset)."),
@@ -140,7 +142,7 @@ def pair(
 # synth
 @app.command()
 def synth(
-    out: Path = typer.Option(..., "--out", help="Folder for panoramas/*.jpg, catalog.csv and synth.json."),
+    out: str = typer.Option(..., "--out", help="Folder for panoramas/*.jpg, catalog.csv and synth.json."),
     scene: str = typer.Option("street", "--scene", help="street or room."),
     n_panos: int = typer.Option(12, "--n-panos", help="Panoramas in all, 1 to 10000, split evenly over "
                                 "the scenes."),
@@ -182,7 +184,7 @@ app.add_typer(export_app, name="export")
 @export_app.command("extremerotation")
 def export_extremerotation_cmd(
     data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet (after `datagen pair`)."),
-    dest: Path = typer.Option(..., "--dest", help="Output folder: {train,test}_pair_rotation.npy, <pano_id>/*.jpg."),
+    dest: str = typer.Option(..., "--dest", help="Output folder: {train,test}_pair_rotation.npy, <pano_id>/*.jpg."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an export already in --dest."),
 ) -> None:
     """The layout of RuojinCai/ExtremeRotation_code (its dataloader reads it unchanged)."""

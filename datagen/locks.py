@@ -33,28 +33,28 @@ STALE_LOCK_HOURS = 24  # object storage only: no kernel there tells a live holde
 _NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS}  # the file system has no flock
 
 
-def locks_output(param: str, *, command: str):
-    """Decorator: the function runs holding output_lock on its argument named `param`."""
+def locks_output(param: str, *, command: str, option: str):
+    """Decorator: the function runs holding output_lock on its argument named `param` (`option` on the
+    command line, for messages)."""
     def wrap(fn):
         signature = inspect.signature(fn)
 
         @functools.wraps(fn)  # keeps the signature for inspect (presets read it)
         def locked(*args, **kwargs):
-            with output_lock(signature.bind(*args, **kwargs).arguments[param], command=command):
+            with output_lock(signature.bind(*args, **kwargs).arguments[param], command=command, option=option):
                 return fn(*args, **kwargs)
         return locked
     return wrap
 
 
 @contextlib.contextmanager
-def output_lock(folder: str | os.PathLike, *, command: str) -> Iterator[None]:
+def output_lock(folder: str | os.PathLike, *, command: str, option: str = "output folder") -> Iterator[None]:
     """Hold the exclusive write lock of `folder` (created if missing) for the block.
 
     When the block ends in an exception (Ctrl-C included) the temporaries of workers stopped
     mid-write are removed, so the folder holds only complete files; a rerun resumes from them.
     """
-    if not os.fspath(folder).strip():
-        raise DatagenError("output folder: the path is empty")
+    storage.check_output_path(folder, option)
     holder = {"pid": os.getpid(), "host": socket.gethostname(), "command": command,
               "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "token": uuid.uuid4().hex}

@@ -119,7 +119,7 @@ def test_failed_start_leaves_no_folder(tmp_path):
 
 
 def test_bad_paths(tmp_path):
-    with pytest.raises(DatagenError, match="the path is empty"):
+    with pytest.raises(DatagenError, match="an empty path is not allowed"):
         with output_lock("  ", command="render"):
             pass
     (tmp_path / "f").write_text("x")

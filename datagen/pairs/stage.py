@@ -101,7 +101,7 @@ def check_view_shards(data_dir, shards: list[str], render: dict, workers: int = 
                                "rerun datagen render")
 
 
-@locks.locks_output("data_dir", command="pair")
+@locks.locks_output("data_dir", command="pair", option="DIR")
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
                  cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
                  shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
@@ -110,7 +110,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     t0 = time.perf_counter()
     seed, workers = seeding.check_seed(seed), ex.check_workers(workers)
     ex.check_executor(executor, ray_address)
-    data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://...
+    data_dir = storage.path(storage.check_output_path(data_dir, "DIR"))  # a Path, or a UrlPath for s3://...
     views_path = data_dir / VIEWS_PARQUET
     if int(shard_size) < 1:
         raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")

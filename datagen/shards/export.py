@@ -42,7 +42,7 @@ def _safe_dir(name: str, where: str) -> str:
     return name
 
 
-@locks.locks_output("dest", command="export")
+@locks.locks_output("dest", command="export", option="--dest")
 def export_extremerotation(data_dir, dest, *, overwrite: bool = False) -> ExportSummary:
     """Write DEST/{train,test}_pair_rotation.npy and DEST/<pano_id>/<view_id>.jpg from DIR's pairs."""
     data_dir, dest = Path(data_dir), Path(dest)

@@ -15,9 +15,9 @@ from datagen.storage.files import (LOCK_NAME, OBJECT_STORES, atomic_write, creat
                                    listdir, makedirs, open_read, open_stream, read_bytes, read_range, read_ranges,
                                    remove, remove_temporaries, size, write_bytes, write_text)
 from datagen.storage.paths import UrlPath, path
-from datagen.storage.urls import filesystem, is_http, is_url, join, local_path, reason
+from datagen.storage.urls import check_output_path, filesystem, is_http, is_url, join, local_path, reason
 
-__all__ = ["LOCK_NAME", "OBJECT_STORES", "UrlPath", "atomic_write", "create_exclusive", "exists", "filesystem",
+__all__ = ["LOCK_NAME", "OBJECT_STORES", "UrlPath", "atomic_write", "check_output_path", "create_exclusive", "exists", "filesystem",
            "is_http", "is_temporary", "is_url", "join", "listdir", "local_path", "makedirs", "open_read",
            "open_stream", "path", "read_bytes", "read_range", "read_ranges", "reason", "remove",
            "remove_temporaries", "size", "write_bytes", "write_text"]

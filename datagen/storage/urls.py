@@ -67,3 +67,12 @@ def is_http(path: str | os.PathLike) -> bool:
     """An http(s) URL: streamed by open_stream, and cannot be listed."""
     s = os.fspath(path)
     return "://" in s and s.split("://", 1)[0].lower() in ("http", "https")
+
+
+def check_output_path(value: str | os.PathLike | None, option: str) -> str:
+    """A path given for a command-line option, refused when empty or only whitespace (it would mean
+    the current folder). Returns it unchanged; usable for input options too."""
+    s = "" if value is None else os.fspath(value)
+    if not s.strip():
+        raise DatagenError(f"{option} {s!r}: an empty path is not allowed (use . for the current folder)")
+    return s

@@ -151,7 +151,7 @@ def check_options(*, kind, n_panos, n_scenes, spacing_m, width, supersample, geo
                 supersample=supersample, geodetic=bool(geodetic), origin=(lat0, lon0, alt0), workers=workers)
 
 
-@locks.locks_output("out", command="synth")
+@locks.locks_output("out", command="synth", option="--out")
 def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: float = 3.0, width: int = 1024,
                   seed: int = 0, n_scenes: int = 2, geodetic: bool = False, origin=DEFAULT_ORIGIN,
                   supersample: int = 1, workers: int = 1, overwrite: bool = False) -> SynthSummary:
