@@ -21,7 +21,8 @@ import numpy as np
 
 from datagen import DatagenError, storage
 from datagen import geometry as geo
-from datagen.evaluate import GROUPS, metrics_table
+from datagen.evaluate import GROUPS, PAIRS_TABLE, metrics_table
+from datagen.shards.manifest import read_table
 
 RATIO = 0.75
 MIN_INLIERS = 10
@@ -122,15 +123,11 @@ def estimate_rotation(img1: np.ndarray, img2: np.ndarray, K: np.ndarray, *, tran
 
 def read_pairs(data, split: str = "test"):
     """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order."""
-    import pyarrow.parquet as pq
     data = os.fspath(data)
-    path = storage.join(data, "pairs.parquet")
+    path = storage.join(data, PAIRS_TABLE)
     if not storage.exists(path):
         raise DatagenError(f"{path}: no pairs manifest (run `datagen pair` first)")
-    try:
-        t = pq.read_table(io.BytesIO(storage.read_bytes(path)), columns=["split", "shard"]).to_pydict()
-    except Exception as e:
-        raise DatagenError(f"{path}: unreadable pairs manifest: {e}") from e
+    t = read_table(path, kind="pairs", columns=["split", "shard"], required=["split", "shard"]).to_pydict()
     shards = sorted({s for s, sp in zip(t["shard"], t["split"]) if sp == split})
     if not shards:
         raise DatagenError(f"{path}: no {split} pairs")
@@ -154,8 +151,7 @@ def _view_fov(data) -> dict[str, float]:
     path = storage.join(os.fspath(data), "views.parquet")
     if not storage.exists(path):
         return {}
-    import pyarrow.parquet as pq
-    t = pq.read_table(io.BytesIO(storage.read_bytes(path)), columns=["view_id", "fov_deg"]).to_pydict()
+    t = read_table(path, kind="views", columns=["view_id", "fov_deg"], required=["view_id", "fov_deg"]).to_pydict()
     return dict(zip(t["view_id"], t["fov_deg"]))
 
 

@@ -296,7 +296,7 @@ def demo_train_cmd(
 ) -> None:
     """A CPU-sized training on data from the embedded default (real + procedural scenes): errors of
     constant, untrained and trained model on held-out scenes."""
-    from datagen.train import demo_lines, demo_train
+    from datagen.demo_train import demo_lines, demo_train
     with _user_errors():
         r = demo_train(out, overwrite=overwrite, seed=seed, steps=steps, image_size=image_size,
                        batch_size=batch_size, progress=sys.stderr.isatty())

@@ -21,7 +21,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -31,11 +30,16 @@ import torch
 from datagen import DatagenError, storage
 from datagen import geometry as geo
 from datagen.model import HEADS
+from datagen.model.checkpoint import CHECKPOINT, load_checkpoint, model_from_checkpoint
+from datagen.model.device import pick_device
+from datagen.shards.manifest import read_table
 
 GROUPS = ("large", "small", "none", "all")
 WITHIN_DEG = 10.0
 METRICS = ("rotation", "rotation_top2", "rel_yaw", "pitch1", "pitch2")
 EVAL_JSON = "eval.json"
+PAIRS_TABLE = "pairs.parquet"
+TRUE_ANGLE_COLUMNS = ("rel_yaw_deg", "pitch1_deg", "pitch2_deg")
 
 
 def overlap_codes(overlap) -> np.ndarray:
@@ -133,6 +137,13 @@ def constant_table(true_R, overlap, true_angles=None) -> dict:
 
 # --- running a model over a split ---
 
+def eval_loader(data, *, split: str = "test", batch_size: int = 50, image_size: int = 128, workers: int = 2):
+    """DATA's `split` in manifest order, unshuffled, each pair once (the last batch padded by repeats)."""
+    from datagen.loader import PairLoader  # late: the tables above work without the loader's imports
+    return PairLoader(data, split=split, batch_size=batch_size, image_size=image_size, shuffle=False,
+                      shuffle_buffer=1, seed=0, num_workers=workers, rank=0, world_size=1, ragged="pad")
+
+
 @torch.no_grad()
 def predict(model: torch.nn.Module, batches: Iterable[dict], device: torch.device | str = "cpu") -> dict:
     """Logits and targets over `batches` (loader dicts), each pair once (padding repeats dropped)."""
@@ -163,14 +174,14 @@ def predict(model: torch.nn.Module, batches: Iterable[dict], device: torch.devic
 
 def true_angles_for(data, pair_ids: list[str], bins: np.ndarray) -> np.ndarray:
     """Exact label angles from DATA/pairs.parquet when present, else the labels' bin centres."""
-    path = os.path.join(os.fspath(data), "pairs.parquet") if data is not None else None
+    path = storage.join(data, PAIRS_TABLE) if data is not None else None
     if path and storage.exists(path):
-        import pyarrow.parquet as pq
-        t = pq.read_table(path, columns=["pair_id", "rel_yaw_deg", "pitch1_deg", "pitch2_deg"]).to_pydict()
+        t = read_table(path, kind="pairs", columns=["pair_id", *TRUE_ANGLE_COLUMNS],
+                       required=["pair_id", *TRUE_ANGLE_COLUMNS]).to_pydict()
         index = {p: i for i, p in enumerate(t["pair_id"])}
         if all(p in index for p in pair_ids):
             rows = [index[p] for p in pair_ids]
-            return np.stack([np.asarray(t[c], float)[rows] for c in ("rel_yaw_deg", "pitch1_deg", "pitch2_deg")], -1)
+            return np.stack([np.asarray(t[c], float)[rows] for c in TRUE_ANGLE_COLUMNS], -1)
     return geo.bin_to_angle(bins)
 
 
@@ -178,11 +189,9 @@ def evaluate_model(model: torch.nn.Module, data, *, loader=None, split: str = "t
                    image_size: int = 128, workers: int = 2, device: str | None = None,
                    baselines: bool = False) -> dict:
     """The table of an in-memory model on DATA's split (optionally with the constant predictor's)."""
-    from datagen.train import make_loader, pick_device
     dev = pick_device(device)
     if loader is None:
-        loader = make_loader(data, batch_size=batch_size, image_size=image_size, workers=workers, seed=0,
-                             shuffle_buffer=1, rank=0, world_size=1, split=split, shuffle=False, ragged="pad")
+        loader = eval_loader(data, split=split, batch_size=batch_size, image_size=image_size, workers=workers)
     p = predict(model.to(dev), loader, dev)
     angles = true_angles_for(data, p["pair_id"], p["bins"])
     table = table_from_logits({k: p[k] for k in HEADS}, p["rotation"], p["overlap"], true_angles=angles)
@@ -195,10 +204,9 @@ def evaluate(run, data, *, split: str = "test", batch_size: int = 50, workers: i
              device: str | None = None, json_path=None, loader=None) -> dict:
     """`datagen eval RUN DATA`: the trained model of RUN on DATA's test split; writes RUN/eval.json
     (or json_path) and returns the table."""
-    from datagen.train import CHECKPOINT, build_model, load_checkpoint
-    state = load_checkpoint(Path(run) / CHECKPOINT)
-    model = build_model(state["config"])
-    model.load_state_dict(state["model"])
+    path = Path(run) / CHECKPOINT
+    state = load_checkpoint(path)
+    model = model_from_checkpoint(path, state)
     if device is None and not torch.cuda.is_available():
         torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     table = evaluate_model(model, data, loader=loader, split=split, batch_size=batch_size,

@@ -10,6 +10,7 @@ import pytest
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.baseline import _angles_of, estimate_rotation, kabsch, ransac_rotation, sift_baseline
+from datagen.shards.manifest import write_table
 from datagen.views.perspective import PanoramaSampler
 from datagen.shards.tar import write_shard
 
@@ -76,7 +77,10 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
         samples.append((f"p{k}", {**imgs, "json": json.dumps(meta).encode()}))
         rows.append({"pair_id": f"p{k}", "split": "test", "shard": "pairs/test-000000.tar"})
     write_shard(tmp_path / "pairs" / "test-000000.tar", samples)
-    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "pairs.parquet")
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "pairs.parquet")  # no format version
+    with pytest.raises(DatagenError, match="not a datagen manifest"):
+        sift_baseline(tmp_path)
+    write_table(tmp_path / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
     t = sift_baseline(tmp_path, json_path=tmp_path / "sift.json")
     assert t["pairs"] == 3
     assert t["counts"]["large"] == {"success": 2, "failure": 1} and t["counts"]["none"]["success"] == 0

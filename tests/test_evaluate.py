@@ -115,3 +115,26 @@ def test_predict_keeps_each_pair_once():
     assert t["n"] == 3 and t["constant"]["rotation"]["all"]["mean"] == pytest.approx(0.0, abs=1e-5)
     # true angles fall back to the label bins' centres: (10.5, 0.5, 0.5)
     assert set(t) >= {"rotation", "rotation_top2", "rel_yaw", "pitch1", "pitch2"}
+
+
+def test_true_angles_come_from_a_version_checked_pairs_table(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datagen.evaluate import true_angles_for
+    from datagen.shards.manifest import write_table
+    table = pa.table({"pair_id": ["a", "b"], "rel_yaw_deg": [12.25, -170.5], "pitch1_deg": [3.5, -7.0],
+                      "pitch2_deg": [0.125, 20.0]})
+    bins = np.array([[0, 1, 2], [3, 4, 5]])
+    pq.write_table(table, tmp_path / "pairs.parquet")  # no format version: refused, not trusted
+    with pytest.raises(DatagenError, match="not a datagen manifest"):
+        true_angles_for(tmp_path, ["b", "a"], bins)
+    write_table(tmp_path / "pairs.parquet", table, kind="views")
+    with pytest.raises(DatagenError, match="expected pairs"):
+        true_angles_for(tmp_path, ["b", "a"], bins)
+    write_table(tmp_path / "pairs.parquet", table, kind="pairs")
+    np.testing.assert_array_equal(true_angles_for(tmp_path, ["b", "a"], bins),
+                                  [[-170.5, -7.0, 20.0], [12.25, 3.5, 0.125]])
+    # a pair the table lacks: the label bins' centres (bin k covers [-180 + k, -179 + k))
+    np.testing.assert_array_equal(true_angles_for(tmp_path, ["a", "z"], bins),
+                                  [[-179.5, -178.5, -177.5], [-176.5, -175.5, -174.5]])

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from datagen import DatagenError
-from datagen.train import load_checkpoint, lr_factor, train
+from datagen.model.checkpoint import load_checkpoint
+from datagen.train import lr_factor, train
 
 torch.set_num_threads(2)
 
@@ -153,7 +154,8 @@ def test_demo_data_holds_out_the_fixed_scenes_and_tables_split_real_from_synth(t
 
     from datagen.pairs.stage import pair_dataset
     from datagen.views.render import render_dataset
-    from datagen.train import build_model, demo_catalog, demo_test_scenes, split_tables
+    from datagen.demo_train import demo_catalog, demo_test_scenes, split_tables
+    from datagen.model.checkpoint import build_model
 
     catalog = demo_catalog(tmp_path / "panos", synth_scenes=2, synth_width=64, synth_seed=5)
     rows = catalog.read_text().splitlines()
@@ -174,3 +176,107 @@ def test_demo_data_holds_out_the_fixed_scenes_and_tables_split_real_from_synth(t
     assert n_real and n_synth
     assert tables["real"]["model"]["n"] == tables["real"]["constant"]["rotation"]["all"]["n"] == n_real
     assert tables["synth"]["model"]["rotation"]["all"]["n"] == n_synth
+
+
+# --- checkpoints hold plain data only and are loaded without running code from the file ---
+
+class RunsCode:
+    """Unpickling this object calls open(path, "w"): a stand-in for os.system in a hostile file."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return open, (self.path, "w")
+
+
+class Opaque:
+    def __init__(self):
+        self.position = 3
+
+
+def hostile_checkpoint(path, payload):
+    state = {"model": {}, "config": {"image_size": 64}, "step": 0, "loader": payload}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, path)  # torch.save itself pickles anything: as someone else's tool would
+    return path
+
+
+def test_checkpoint_carrying_a_pickled_object_is_refused_without_running_it(tmp_path):
+    marker = tmp_path / "code-ran"
+    ck = hostile_checkpoint(tmp_path / "run" / "checkpoint.pt", RunsCode(marker))
+    with pytest.raises(DatagenError) as e:
+        load_checkpoint(ck)
+    msg = str(e.value)
+    assert str(ck) in msg and "refused" in msg and ".open)" in msg and "\n" not in msg
+    with pytest.raises(DatagenError, match="refused"):
+        train(None, tmp_path / "run", loader=TinyLoader(), resume=True, steps=1, image_size=64)
+    assert not marker.exists()
+    # an inert custom class is refused too, by name
+    ck2 = hostile_checkpoint(tmp_path / "run2" / "checkpoint.pt", Opaque())
+    with pytest.raises(DatagenError, match=r"refused.*Opaque"):
+        load_checkpoint(ck2)
+    # the payload is live: a full unpickle of the same file does run it
+    torch.load(ck, weights_only=False)
+    assert marker.exists()
+
+
+def test_cli_eval_of_a_hostile_run_exits_2_with_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from datagen.cli import app
+    marker = tmp_path / "code-ran"
+    hostile_checkpoint(tmp_path / "run" / "checkpoint.pt", RunsCode(marker))
+    r = CliRunner().invoke(app, ["eval", str(tmp_path / "run"), str(tmp_path / "data"), "--workers", "0"])
+    assert r.exit_code == 2, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "checkpoint.pt" in lines[0], r.output
+    assert not marker.exists()
+
+
+def test_damaged_or_foreign_checkpoints_are_one_line_errors(tmp_path):
+    from datagen.model.checkpoint import save_checkpoint
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, {"model": {"w": torch.ones(2)}, "config": {"image_size": 64}, "step": 1})
+    (tmp_path / "cut.pt").write_bytes(good.read_bytes()[:100])
+    with pytest.raises(DatagenError, match="unreadable checkpoint") as e:
+        load_checkpoint(tmp_path / "cut.pt")
+    assert "\n" not in str(e.value) and "cut.pt" in str(e.value)
+    torch.save({"weights": torch.ones(2)}, tmp_path / "other.pt")
+    with pytest.raises(DatagenError, match="not a datagen checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(DatagenError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "absent.pt")
+
+
+def test_saved_state_is_plain_data(tmp_path):
+    from collections import OrderedDict
+
+    from datagen.model.checkpoint import save_checkpoint
+    state = {"model": OrderedDict(w=torch.arange(3.0)), "config": {"image_size": 64, "betas": (0.5, 0.9)},
+             "step": np.int64(7), "loader": [{"epoch": np.int32(1), "seed": None, "ragged": "drop"}]}
+    save_checkpoint(tmp_path / "c.pt", state)
+    back = load_checkpoint(tmp_path / "c.pt")
+    assert type(back["step"]) is int and back["step"] == 7 and type(back["loader"][0]["epoch"]) is int
+    assert back["loader"] == [{"epoch": 1, "seed": None, "ragged": "drop"}] and back["config"]["betas"] == (0.5, 0.9)
+    assert isinstance(back["model"], OrderedDict) and torch.equal(back["model"]["w"], torch.arange(3.0))
+    # something a weights-only load would refuse is refused at save time, where it is, nothing written
+    with pytest.raises(DatagenError, match=r"state\['loader'\]\[0\]\['plan'\] is a Opaque"):
+        save_checkpoint(tmp_path / "d.pt", {**state, "loader": [{"plan": Opaque()}]})
+    assert not (tmp_path / "d.pt").exists()
+
+
+def test_seed_follows_the_one_seed_rule(tmp_path):
+    from typer.testing import CliRunner
+
+    from datagen.cli import app
+    from datagen.demo_train import demo_train
+    for bad in (-1, 2 ** 63, True, 1.5):
+        with pytest.raises(DatagenError, match="seed"):
+            train(None, tmp_path / "run", loader=TinyLoader(), steps=1, image_size=64, seed=bad)
+        with pytest.raises(DatagenError, match="seed"):
+            demo_train(tmp_path / "demo", seed=bad)
+    assert not (tmp_path / "run").exists() and not (tmp_path / "demo").exists()
+    for cmd in (["train", str(tmp_path / "data"), "--out", str(tmp_path / "r")], ["demo-train", "--out", str(tmp_path / "d")]):
+        r = CliRunner().invoke(app, cmd + ["--seed", "-1"])
+        assert r.exit_code == 2 and "seed" in r.output and len(r.output.strip().splitlines()) == 1, r.output

@@ -9,11 +9,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .corr import correlation_volume
-from .extractor import PreActBottleneck, ResUNetEncoder, make_stage
+from datagen.geometry import NUM_BINS
+from datagen.model.corr import correlation_volume
+from datagen.model.extractor import PreActBottleneck, ResUNetEncoder, make_stage
 
 HEADS = ("rel_yaw", "pitch1", "pitch2")
-NUM_BINS = 360
 
 
 class AngleHead(nn.Module):
