@@ -13,15 +13,16 @@ torch.set_num_threads(2)
 
 class TinyLoader:
     """Stands in for PairLoader: a fixed set of pairs, reshuffled per epoch from (seed, epoch),
-    with the same set_epoch / len / state_dict / load_state_dict contract."""
+    with the same set_epoch / len / state_dict / load_state_dict contract. `noise`: each batch's img1
+    gets noise from torch's global RNG, as an augmentation would (so a resume must restore that RNG)."""
 
-    def __init__(self, n=6, batch_size=2, size=64, seed=0):
+    def __init__(self, n=6, batch_size=2, size=64, seed=0, noise=False):
         g = np.random.default_rng(123)
         self.img1 = torch.from_numpy(g.standard_normal((n, 3, size, size)).astype(np.float32))
         self.img2 = torch.from_numpy(g.standard_normal((n, 3, size, size)).astype(np.float32))
         self.bins = torch.from_numpy(g.integers(0, 360, (n, 3)))
         self.n, self.bs, self.seed = n, batch_size, seed
-        self.epoch, self.pos = 0, 0
+        self.epoch, self.pos, self.noise = 0, 0, noise
 
     def set_epoch(self, e):
         self.epoch, self.pos = e, 0
@@ -40,7 +41,8 @@ class TinyLoader:
         while self.pos < len(self):
             idx = torch.from_numpy(order[self.pos * self.bs:(self.pos + 1) * self.bs])
             self.pos += 1
-            yield {"img1": self.img1[idx], "img2": self.img2[idx], "rel_yaw_bin": self.bins[idx, 0],
+            img1 = self.img1[idx] + (0.5 * torch.randn(len(idx), *self.img1.shape[1:]) if self.noise else 0)
+            yield {"img1": img1, "img2": self.img2[idx], "rel_yaw_bin": self.bins[idx, 0],
                    "pitch1_bin": self.bins[idx, 1], "pitch2_bin": self.bins[idx, 2],
                    "rotation": torch.eye(3).repeat(len(idx), 1, 1), "overlap": torch.zeros(len(idx), dtype=torch.int64),
                    "pair_id": [f"p{i}" for i in idx.tolist()]}
@@ -78,17 +80,22 @@ def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
     assert cfg["image_size"] == 64 and cfg["parameters"] == summary["parameters"]
 
 
-def test_resume_continues_exactly(tmp_path):
-    # 4 steps over 3-batch epochs straight, vs 2 steps (stopped mid-epoch 0), then resumed to 4.
+@pytest.mark.parametrize("stop", [2, 3])
+def test_resume_continues_exactly(tmp_path, stop):
+    # 4 steps over 3-batch epochs straight, vs `stop` steps (mid-epoch 0, or at its very end: the
+    # loader is spent and the epoch not yet counted), then resumed to 4.
     opts = dict(steps=4, image_size=64, log_every=1, checkpoint_every=0, seed=3)
-    train(None, tmp_path / "a", loader=TinyLoader(), **opts)
-    first = train(None, tmp_path / "b", loader=TinyLoader(), stop_after=2, **opts)
-    assert first["stopped_early"] and first["steps"] == 2
+    train(None, tmp_path / "a", loader=TinyLoader(noise=True), **opts)
+    first = train(None, tmp_path / "b", loader=TinyLoader(noise=True), stop_after=stop, **opts)
+    assert first["stopped_early"] and first["steps"] == stop
     ck = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
-    assert ck["step"] == 2 and ck["epoch"] == 0 and ck["loader"] == {"epoch": 0, "pos": 2}
+    assert ck["step"] == stop and ck["epoch"] == 0 and ck["loader"] == {"epoch": 0, "pos": stop}
     with pytest.raises(DatagenError, match="holds a run"):
-        train(None, tmp_path / "b", loader=TinyLoader(), **opts)
-    second = train(None, tmp_path / "b", loader=TinyLoader(), resume=True, **opts)
+        train(None, tmp_path / "b", loader=TinyLoader(noise=True), **opts)
+    # a process killed after the checkpoint had logged one more step: that line is dropped and redone
+    with open(tmp_path / "b" / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({"step": stop + 1, "loss": -1.0}) + "\n")
+    second = train(None, tmp_path / "b", loader=TinyLoader(noise=True), resume=True, **opts)
     assert second["steps"] == 4 and not second["stopped_early"]
 
     a, b = load_checkpoint(tmp_path / "a" / "checkpoint.pt"), load_checkpoint(tmp_path / "b" / "checkpoint.pt")
@@ -100,9 +107,12 @@ def test_resume_continues_exactly(tmp_path):
     for k in sa:
         torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=0, atol=0)
     assert a["loader"] == b["loader"] and a["epoch"] == b["epoch"] == 1
+    assert torch.equal(a["rng"], b["rng"])
     la = (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()
     lb = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
-    assert [json.loads(x)["loss"] for x in la] == [json.loads(x)["loss"] for x in lb]
+    assert [(json.loads(x)["step"], json.loads(x)["loss"]) for x in la] == \
+        [(json.loads(x)["step"], json.loads(x)["loss"]) for x in lb] == \
+        [(s, json.loads(x)["loss"]) for s, x in enumerate(la, 1)]
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
