@@ -70,7 +70,7 @@ def test_lr_schedule_holds_then_decays_linearly_to_min():
 
 def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
     summary = train(None, tmp_path / "run", loader=FixedBatch(batch_size=4), steps=6, image_size=64, log_every=1,
-                    checkpoint_every=0)
+                    checkpoint_every=0, progress=True)  # the bar (datagen.progress) on stderr
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == list(range(1, 7))
     assert lines[-1]["loss"] < 0.5 * lines[0]["loss"]
