@@ -10,13 +10,10 @@ import os
 import shutil
 import socket
 import uuid
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-_shared = ROOT.parent / "shared" / "panoramas"
-PANORAMAS = _shared if _shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
+from conftest import SAMPLE_PANORAMAS as PANORAMAS
 
 _server = None
 

@@ -1,5 +1,4 @@
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -13,9 +12,7 @@ from datagen.baseline import _angles_of, estimate_rotation, kabsch, ransac_rotat
 from datagen.views.perspective import PanoramaSampler
 from datagen.shards.tar import write_shard
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "panoramas"
-PANOS = SHARED if SHARED.is_dir() else ROOT / "datagen" / "data" / "panoramas"
+from conftest import SAMPLE_PANORAMAS as PANOS
 
 # (yaw1, pitch1, yaw2, pitch2): large-overlap views of one panorama (angles 10-35 deg)
 VIEWS = [(0.0, 0.0, 20.0, 5.0), (-60.0, 10.0, -35.0, -5.0), (100.0, -8.0, 112.0, 12.0), (170.0, 0.0, -165.0, 3.0)]

@@ -16,11 +16,6 @@ from datagen.sources.catalog import embedded_dir, load_catalog, pano_key
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def sample_dir() -> Path:
-    shared = ROOT.parent / "shared" / "panoramas"
-    return shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
-
-
 def write_csv(path: Path, header: list[str], rows: list[list]) -> Path:
     lines = [",".join(header)] + [",".join("" if v is None else str(v) for v in r) for r in rows]
     path.write_text("\n".join(lines) + "\n")

@@ -21,10 +21,7 @@ from datagen.pairs.select import parse_overlap_mix, select_pairs
 from datagen.pairs.stage import pair_dataset, read_views
 from datagen.shards.tar import read_shard, write_shard
 
-ROOT = Path(__file__).resolve().parents[1]
-PANOS = ROOT.parent / "shared" / "panoramas"
-if not PANOS.is_dir():
-    PANOS = ROOT / "datagen" / "data" / "panoramas"
+from conftest import SAMPLE_PANORAMAS as PANOS
 
 
 # --- fixtures: a small DIR as `datagen render` writes it (views.parquet, view shards, dataset.json) ---

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import struct
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,13 +10,7 @@ import pytest
 from datagen import DatagenError
 from datagen.sources.panorama import MAX_WIDTH, needed_width, read_panorama
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def sample_file(name: str = "interior") -> Path:
-    shared = ROOT.parent / "shared" / "panoramas"
-    folder = shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
-    return folder / f"{name}.jpg"
+from conftest import sample_panorama as sample_file
 
 
 def jpeg(img: np.ndarray, quality: int = 90) -> bytes:

@@ -22,13 +22,9 @@ from datagen.views.render import JSON_FIELDS, VIEW_SCHEMA, draw_views, render_da
 from datagen.shards.tar import read_shard, sha256_file
 from datagen.storage import read_range
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import SAMPLE_PANORAMAS
+
 SMALL = dict(views_per_pano=4, size=64, progress=False)
-
-
-def sample_dir() -> Path:
-    shared = ROOT.parent / "shared" / "panoramas"
-    return shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +32,7 @@ def panos(tmp_path_factory) -> Path:
     """Three small (256x128) real panoramas: enough for 64-pixel crops, fast to decode."""
     d = tmp_path_factory.mktemp("panos")
     for name in ("interior", "city", "courtyard"):
-        img = cv2.imread(str(sample_dir() / f"{name}.jpg"))
+        img = cv2.imread(str(SAMPLE_PANORAMAS / f"{name}.jpg"))
         cv2.imwrite(str(d / f"{name}.jpg"), cv2.resize(img, (256, 128), interpolation=cv2.INTER_AREA))
     return d
 
