@@ -11,6 +11,11 @@ pitch +20 our pitch -20, roll +30 our roll +30). An output ray c samples the inp
 and our crop samples the panorama at R_c2p c, so M = R_c2p^T: Y, P and -R are that matrix's
 yaw, pitch and roll in our camera_to_world convention (Ry(yaw) Rx(pitch) Rz(-roll)).
 Hugin's pixel centres sit where ours do (a marker lands within 0.01 px), so no offset is needed.
+
+The view's rotation comes from the reference renderer's camera model (tests/reference_renderer.py),
+not from datagen, so nona checks the renderer and the reference renderer independently: both agree
+with it to a few thousandths of a pixel. Where nona is missing only the comparisons skip (the
+reason shows in pytest's -ra summary); the conversion test runs everywhere.
 """
 from __future__ import annotations
 
@@ -23,13 +28,14 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen import geometry as geo
+import reference_renderer as ref
+from conftest import sample_panorama_files
 from datagen.sources.panorama import read_panorama
 from datagen.views.perspective import PanoramaSampler
 
-ROOT = Path(__file__).resolve().parents[1]
 NONA = shutil.which("nona")
-pytestmark = pytest.mark.skipif(NONA is None, reason="Hugin's nona is not on PATH (Debian: apt-get install hugin-tools)")
+needs_nona = pytest.mark.skipif(NONA is None, reason="Hugin's nona is not on PATH, so the renderer was not "
+                                "compared with it (Debian: apt-get install hugin-tools)")
 
 VIEWS = [  # yaw, pitch, roll, fov, width, height
     (0.0, 0.0, 0.0, 90.0, 256, 256),
@@ -39,19 +45,26 @@ VIEWS = [  # yaw, pitch, roll, fov, width, height
     (60.0, 80.0, 10.0, 90.0, 256, 256),     # over the pole
     (-75.0, 45.0, 0.0, 60.0, 240, 160),     # other fov and aspect
 ]
-MIN_PSNR = 32.0
+# Measured on the five shared sample panoramas: ours vs nona PSNR >= 53.0 dB (54-66), registration
+# <= 0.027 px; the reference renderer vs nona >= 58.9 dB, <= 0.005 px. Half a source pixel off
+# gives <= 42 dB (shifts ~0.4 px), a quarter <= 47.2 dB (~0.2 px). Bounds at 2-3x (MSE for PSNR).
+MIN_PSNR, MAX_SHIFT = 49.0, 0.06
+REF_MIN_PSNR, REF_MAX_SHIFT = 55.0, 0.015
 BORDER = 2
 
 
-def sample_panoramas() -> list[Path]:
-    shared = ROOT.parent / "shared" / "panoramas"
-    folder = shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
-    return sorted(folder.glob("*.jpg"))
+def rot(axis: int, deg: float) -> np.ndarray:
+    """The right-handed rotation by `deg` about coordinate axis 0 (x), 1 (y) or 2 (z)."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    m = np.eye(3)
+    m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+    return m
 
 
 def hugin_angles(yaw: float, pitch: float, roll: float):
     """Hugin's (y, p, r) for the input panorama so that nona's output is our view."""
-    m = geo.camera_to_panorama(yaw, pitch, roll).T
+    m = ref.camera_to_panorama(yaw, pitch, roll).T
     y = math.degrees(math.atan2(m[0, 2], m[2, 2]))
     p = math.degrees(math.asin(-m[1, 2]))
     r = math.degrees(math.atan2(m[1, 0], m[1, 1]))
@@ -77,22 +90,23 @@ def nona_render(pano_png: Path, pano_shape, yaw, pitch, roll, fov, width, height
     return img[..., :3]
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = ((a.astype(np.float64) - b.astype(np.float64)) ** 2).mean()
-    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
-
-
-@pytest.mark.parametrize("path", sample_panoramas(), ids=lambda p: p.stem)
+@needs_nona
+@pytest.mark.parametrize("path", sample_panorama_files(), ids=lambda p: p.stem)
 def test_crops_match_nona(path, tmp_path):
     pano = read_panorama(path)
     png = tmp_path / "pano.png"  # lossless, so both read exactly the same pixels
     cv2.imwrite(str(png), pano)
+    inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
     for yaw, pitch, roll, fov, width, height in VIEWS:
-        ref = nona_render(png, pano.shape, yaw, pitch, roll, fov, width, height, tmp_path)
-        ours = PanoramaSampler(pano, width, height, fov).render(yaw, pitch, roll)
-        inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
-        value = psnr(ours[inner], ref[inner])
-        assert value >= MIN_PSNR, (path.name, (yaw, pitch, roll, fov), value)
+        hugin = nona_render(png, pano.shape, yaw, pitch, roll, fov, width, height, tmp_path)[inner]
+        ours = PanoramaSampler(pano, width, height, fov).render(yaw, pitch, roll)[inner]
+        oracle = ref.render(pano, yaw, pitch, roll, width=width, height=height, fov_deg=fov)[inner]
+        view = (path.name, (yaw, pitch, roll, fov, width, height))
+        value, shift = ref.psnr(ours, hugin), math.hypot(*ref.registration(hugin, ours))
+        assert value >= MIN_PSNR and shift <= MAX_SHIFT, (*view, round(value, 2), round(shift, 4))
+        # the second oracle vouches for the first
+        value, shift = ref.psnr(oracle, hugin), math.hypot(*ref.registration(hugin, oracle))
+        assert value >= REF_MIN_PSNR and shift <= REF_MAX_SHIFT, ("reference", *view, round(value, 2), round(shift, 4))
 
 
 def test_hugin_angle_conversion_round_trips():
@@ -101,5 +115,5 @@ def test_hugin_angle_conversion_round_trips():
     for _ in range(50):
         yaw, pitch, roll = rng.uniform(-180, 180), rng.uniform(-89, 89), rng.uniform(-180, 180)
         y, p, r = hugin_angles(yaw, pitch, roll)
-        m = geo.rot_y(y) @ geo.rot_x(p) @ geo.rot_z(r)
-        assert np.allclose(m, geo.camera_to_panorama(yaw, pitch, roll).T, atol=1e-9)
+        m = rot(1, y) @ rot(0, p) @ rot(2, r)
+        assert np.allclose(m, ref.camera_to_panorama(yaw, pitch, roll).T, atol=1e-9)

@@ -1,27 +1,39 @@
-"""The renderer: conventions on known points, seam and pole continuity, no aliasing, map accuracy."""
+"""The renderer: conventions on known points, agreement with an independent float64 reference
+renderer (tests/reference_renderer.py) to a few hundredths of a pixel, seam and pole continuity,
+no aliasing.
+
+Tolerances are 2-3x what the correct renderer measures (bench/reference_figures.py prints the
+figures); a renderer off by a quarter of a source pixel fails them.
+"""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+import reference_renderer as ref
+from conftest import sample_panorama_files
+from conftest import sample_panorama as sample_panorama_path
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.views import perspective
 from datagen.sources.panorama import read_panorama
 from datagen.views.perspective import PanoramaSampler, e2p
 
-ROOT = Path(__file__).resolve().parents[1]
 SIZE, FOV = 256, 90.0
 
 
 def sample_panorama(name: str = "interior") -> np.ndarray:
-    shared = ROOT.parent / "shared" / "panoramas"
-    folder = shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
-    return read_panorama(folder / f"{name}.jpg")
+    return read_panorama(sample_panorama_path(name))
+
+
+def pixel_centres(width: int):
+    """(lon, lat) grids of an equirectangular panorama's pixel centres, from the stated convention."""
+    lon = (np.arange(width) + 0.5) / width * 360.0 - 180.0
+    lat = 90.0 - (np.arange(width // 2) + 0.5) / (width // 2) * 180.0
+    return np.meshgrid(lon, lat)
 
 
 def marker_panorama(lon: float, lat: float, width: int = 1024, sigma_px: float = 1.2) -> np.ndarray:
@@ -30,9 +42,7 @@ def marker_panorama(lon: float, lat: float, width: int = 1024, sigma_px: float =
     The spot is round on the sphere (its intensity falls with the angle to the centre), so
     near a pole it is wide in the panorama but still round, and centred, in any crop.
     """
-    h = width // 2
-    lons, lats = geo.pixel_to_lonlat(*np.meshgrid(np.arange(width), np.arange(h)), width, h)
-    cos = geo.lonlat_to_direction(lons, lats) @ geo.lonlat_to_direction(lon, lat)
+    cos = ref.direction(*pixel_centres(width)) @ ref.direction(lon, lat)
     ang = np.arccos(np.clip(cos, -1, 1))
     sigma = sigma_px * 2 * np.pi / width
     img = np.round(255 * np.exp(-(ang ** 2) / (2 * sigma ** 2))).astype(np.uint8)
@@ -47,12 +57,17 @@ def centroid(img: np.ndarray):
 
 
 def expected_pixel(lon, lat, yaw, pitch, roll, heading=0.0, pano_pitch=0.0, pano_roll=0.0):
-    """Where the marker must land, from the world-frame conventions (not from camera_to_panorama)."""
-    d_world = geo.panorama_to_world(heading, pano_pitch, pano_roll) @ geo.lonlat_to_direction(lon, lat)
-    d_cam = geo.world_to_camera(heading + yaw, pitch, roll) @ d_world
-    u, v, front = geo.project(d_cam, SIZE, SIZE, FOV)
-    assert front
-    return float(u), float(v)
+    """Where the marker must land (index coordinates), from the reference's independent camera model."""
+    d_cam = ref.camera_to_panorama(yaw, pitch, roll, heading, pano_pitch, pano_roll).T @ ref.direction(lon, lat)
+    assert d_cam[2] > 0
+    u, v = ref.project(d_cam, SIZE, SIZE, FOV)
+    return float(u) - 0.5, float(v) - 0.5  # pixel i spans [i, i + 1): its index is i
+
+
+# The correct renderer measures at most 0.08 px against the conventions (a blob away from the
+# crop centre is stretched, so its centroid is not exactly its centre's image) and 0.025 px
+# against the reference renderer's crop of the same marker (same stretch).
+MARKER_TOL, MARKER_REF_TOL = 0.2, 0.06
 
 
 # (lon, lat) of the marker; yaw, pitch, roll of the view; heading, pano pitch, pano roll
@@ -80,22 +95,27 @@ def test_marker_lands_where_the_conventions_say(marker, view, pano):
                                                         pano_pitch_deg=pp, pano_roll_deg=pr)
     got = centroid(crop)
     want = expected_pixel(*marker, yaw, pitch, roll, heading, pp, pr)
-    assert math.dist(got, want) < 0.5, (got, want)
+    assert math.dist(got, want) < MARKER_TOL, (got, want)
+    oracle = centroid(ref.render(img, yaw, pitch, roll, heading_deg=heading, pano_pitch_deg=pp, pano_roll_deg=pr))
+    assert math.dist(got, oracle) < MARKER_REF_TOL, (got, oracle)
+
+
+CENTRED_TOL = 0.03  # a marker the view looks straight at: measured within 0.011 px of the centre
 
 
 def test_yaw_pitch_roll_move_content_as_the_conventions_say():
     c = (SIZE - 1) / 2
     s = PanoramaSampler(marker_panorama(10, 0), SIZE, SIZE, FOV)
     u, v = centroid(s.render(0, 0))
-    assert u > c + 20 and abs(v - c) < 0.5       # lon +10 is right of centre at yaw 0
+    assert u > c + 20 and abs(v - c) < CENTRED_TOL  # lon +10 is right of centre at yaw 0
     u, v = centroid(s.render(10, 0))
-    assert abs(u - c) < 0.5 and abs(v - c) < 0.5  # yaw + turns right: centred at yaw 10
+    assert abs(u - c) < CENTRED_TOL and abs(v - c) < CENTRED_TOL  # yaw + turns right: centred at yaw 10
 
     s = PanoramaSampler(marker_panorama(0, 10), SIZE, SIZE, FOV)
     u, v = centroid(s.render(0, 0))
-    assert v < c - 20 and abs(u - c) < 0.5       # lat +10 is above centre at pitch 0
+    assert v < c - 20 and abs(u - c) < CENTRED_TOL  # lat +10 is above centre at pitch 0
     u, v = centroid(s.render(0, 10))
-    assert abs(u - c) < 0.5 and abs(v - c) < 0.5  # pitch + looks up
+    assert abs(u - c) < CENTRED_TOL and abs(v - c) < CENTRED_TOL  # pitch + looks up
     u, v = centroid(s.render(0, 0, 30))
     assert u > c + 10 and v < c - 10             # roll +30: 12 o'clock moves towards 1 o'clock (clockwise)
 
@@ -103,9 +123,7 @@ def test_yaw_pitch_roll_move_content_as_the_conventions_say():
 def smooth_panorama(width: int = 1024, seed: int = 0) -> np.ndarray:
     """Random but smooth, continuous across the seam and over the poles (a sum of spherical waves)."""
     rng = np.random.default_rng(seed)
-    h = width // 2
-    lon, lat = geo.pixel_to_lonlat(*np.meshgrid(np.arange(width), np.arange(h)), width, h)
-    d = geo.lonlat_to_direction(lon, lat)
+    d = ref.direction(*pixel_centres(width))
     chans = []
     for _ in range(3):
         k = rng.normal(size=(6, 3)) * 4
@@ -192,7 +210,7 @@ def test_pad_panorama_wraps_and_crosses_the_poles():
 
 def quadrant_panorama(width: int = 512) -> np.ndarray:
     colours = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [255, 255, 255]], np.uint8)  # BGR
-    lon, _ = geo.pixel_to_lonlat(np.arange(width), 0, width, width // 2)
+    lon = (np.arange(width) + 0.5) / width * 360.0 - 180.0
     q = np.clip(((lon + 180) // 90).astype(int), 0, 3)
     return np.broadcast_to(colours[q][None], (width // 2, width, 3)).copy()
 
@@ -233,38 +251,149 @@ def test_fine_checkerboard_does_not_alias(monkeypatch):
     assert naive.std() > 40
 
 
-def _angular_error_px(sampler: PanoramaSampler, r: np.ndarray) -> float:
-    """Largest angle between a map's sampling direction and the exact float64 ray, in level pixels."""
-    mx, my = sampler.sampling_map(r)
-    lh, lw = sampler.level_shape[:2]
-    lon, lat = geo.pixel_to_lonlat(mx.astype(np.float64) - sampler._u0 - 0.5, my.astype(np.float64) - sampler._v0 - 0.5,
-                                   lw, lh)
-    got = geo.lonlat_to_direction(lon, lat)
-    rays = geo.camera_rays(sampler.width, sampler.height, sampler.fov_deg) @ r.T
-    want = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-    ang = np.arccos(np.clip((got * want).sum(-1), -1, 1))
-    return float(ang.max() * lw / (2 * np.pi))
+def direction_panorama(width: int) -> np.ndarray:
+    """A float32 panorama whose pixels hold their own unit direction (x, y, z).
+
+    Bilinear interpolation of these between pixel centres is the direction at the sampled point
+    to ~1e-5 rad, and across a pole the padding's opposite-meridian rows continue it exactly, so a
+    crop of it shows, per pixel, where the renderer really sampled: the map, the padding and the
+    remap together, with no knowledge of the sampler's internal offsets.
+    """
+    return ref.direction(*pixel_centres(width)).astype(np.float32)
 
 
-@pytest.mark.parametrize("width,height,fov,pano_width,coarse", [(256, 256, 90.0, 1024, True),
-                                                                (200, 120, 60.0, 2048, True),
-                                                                (64, 64, 150.0, 512, False)])
-def test_float32_map_matches_float64_reference(width, height, fov, pano_width, coarse, source_mode):
-    s = PanoramaSampler(np.zeros((pano_width // 2, pano_width, 3), np.uint8), width, height, fov)
-    rng = np.random.default_rng(3)
-    worst = 0.0
-    for i in range(40):
+def random_views(n: int, seed: int):
+    """(yaw, pitch, roll), (heading, pano pitch, pano roll): every third near a pole, every other
+    one rolled, every fourth from a turned and tilted panorama."""
+    rng = np.random.default_rng(seed)
+    for i in range(n):
         view = (rng.uniform(-180, 180), rng.uniform(-90, 90) if i % 3 == 0 else rng.uniform(-30, 30),
                 rng.uniform(-180, 180) if i % 2 else 0.0)
-        pano = (rng.uniform(-180, 180), rng.uniform(-20, 20), rng.uniform(-20, 20)) if i % 4 == 1 else (0, 0, 0)
-        r = geo.camera_to_panorama(*view, *pano)
-        assert np.allclose(s.rotation(*view, *pano), r, atol=1e-12)
-        worst = max(worst, _angular_error_px(s, r))
-    assert worst < 0.1, worst
+        pano = (rng.uniform(-180, 180), rng.uniform(-20, 20), rng.uniform(-20, 20)) if i % 4 == 1 else (0.0, 0.0, 0.0)
+        yield view, pano
+
+
+def sampled_direction_error_px(sampler: PanoramaSampler, view, pano) -> float:
+    """Largest angle, in level pixels, between where a crop of `direction_panorama` sampled and
+    the reference renderer's ray through the same pixel."""
+    got = sampler.render(*view, heading_deg=pano[0], pano_pitch_deg=pano[1], pano_roll_deg=pano[2])
+    got = got.astype(np.float64)
+    want = ref.camera_rays(sampler.width, sampler.height, sampler.fov_deg) @ ref.camera_to_panorama(*view, *pano).T
+    ang = np.arctan2(np.linalg.norm(np.cross(got, want), axis=-1), (got * want).sum(-1))  # exact for small angles
+    return float(ang.max() * sampler.level_shape[1] / (2 * np.pi))
+
+
+# worst error measured (wide source with coarse map / one-turn source), in level pixels: cv2.remap
+# quantises positions to 1/32 px, cv2's atan2 errs by ~1e-4 rad, the coarse map by <0.05 px
+@pytest.mark.parametrize("width,height,fov,pano_width,coarse,tol", [(256, 256, 90.0, 1024, True, 0.13),   # 0.052
+                                                                    (200, 120, 60.0, 2048, True, 0.2),    # 0.080
+                                                                    (64, 64, 150.0, 512, False, 0.025)])  # 0.0096
+def test_sampled_directions_match_the_reference_rays(width, height, fov, pano_width, coarse, tol, source_mode):
+    s = PanoramaSampler(direction_panorama(pano_width), width, height, fov)
+    worst = 0.0
+    for view, pano in random_views(40, 3):
+        # the rotation itself, against the reference's camera model built from the stated signs
+        assert np.allclose(s.rotation(*view, *pano), ref.camera_to_panorama(*view, *pano), atol=1e-12)
+        worst = max(worst, sampled_direction_error_px(s, view, pano))
+    assert worst < tol, worst
     if source_mode == "wide" and coarse:
         assert 0 < s.coarse_views < 40  # both map paths were checked
     else:  # a wide fov (or a one-turn source) always takes the per-pixel map
         assert s.coarse_views == 0
+
+
+# --- whole crops against the reference renderer: PSNR and sub-pixel registration ---
+
+def compare_with_reference(pano: np.ndarray, width: int, height: int, fov: float, views):
+    """(PSNR dB, registration shift px) of each view's crop against the reference renderer's."""
+    s = PanoramaSampler(pano, width, height, fov)
+    out = []
+    for view, tilt in views:
+        kw = dict(heading_deg=tilt[0], pano_pitch_deg=tilt[1], pano_roll_deg=tilt[2])
+        ours = s.render(*view, **kw)
+        oracle = ref.render(pano, *view, width=width, height=height, fov_deg=fov, level_width=s.level_shape[1], **kw)
+        out.append((ref.psnr(ours, oracle), math.hypot(*ref.registration(oracle, ours))))
+    return out
+
+
+SAMPLE_VIEWS = [  # (yaw, pitch, roll), (heading, pano pitch, pano roll)
+    ((0, 0, 0), (0, 0, 0)),
+    ((37, 20, 0), (0, 0, 0)),
+    ((-120, -30, 25), (0, 0, 0)),
+    ((179, 10, -60), (0, 0, 0)),        # across the seam, rolled
+    ((60, 80, 10), (0, 0, 0)),          # over the zenith
+    ((-75, 45, 0), (0, 0, 0)),
+    ((10, -85, 30), (0, 0, 0)),         # over the nadir
+    ((150, -10, -170), (0, 0, 0)),      # upside down
+    ((90, 0, 0), (120, 0, 0)),          # heading only
+    ((15, 5, 15), (30, 8, -6)),         # tilted panorama
+    ((-110, -35, 60), (-70, -12, 9)),
+    ((-30, 60, -20), (45, 15, 10)),
+]
+# crop -> (views, min PSNR dB, max shift px); measured on the five shared sample panoramas:
+# 256 px: PSNR >= 53.3 dB, shift <= 0.012 px; 200x120: >= 54.1 dB, <= 0.022 px; 128 px (pyramid
+# level): >= 50.6 dB, <= 0.023 px. A quarter-source-pixel shift gives PSNR 31-50 dB, shifts 0.2-0.3 px.
+SAMPLE_CROPS = {"256px-90deg": ((256, 256, 90.0), SAMPLE_VIEWS, 49.5, 0.03),
+                "200x120-60deg": ((200, 120, 60.0), SAMPLE_VIEWS[::2], 50.0, 0.055),
+                "128px-90deg": ((128, 128, 90.0), SAMPLE_VIEWS[1::2], 46.5, 0.055)}
+
+
+@pytest.mark.parametrize("crop", SAMPLE_CROPS)
+@pytest.mark.parametrize("path", sample_panorama_files(), ids=lambda p: p.stem)
+def test_sample_panorama_crops_match_the_reference(path, crop):
+    (width, height, fov), views, min_psnr, max_shift = SAMPLE_CROPS[crop]
+    got = compare_with_reference(read_panorama(path), width, height, fov, views)
+    for (view, tilt), (value, shift) in zip(views, got):
+        assert value >= min_psnr and shift <= max_shift, (path.name, view, tilt, round(value, 2), round(shift, 4))
+
+
+def textured_panorama(width: int = 1024, seed: int = 0) -> np.ndarray:
+    """Band-limited random texture (24 spherical waves per channel, periods of ~8 to 50 pixels):
+    continuous over the seam and the poles, and detailed enough to register to 1e-3 px."""
+    rng = np.random.default_rng(seed)
+    d = ref.direction(*pixel_centres(width)).astype(np.float32)
+    chans = []
+    for _ in range(3):
+        k = rng.normal(size=(24, 3))
+        k *= rng.uniform(20, 120, (24, 1)) / np.linalg.norm(k, axis=1, keepdims=True)
+        ph = rng.uniform(0, 2 * np.pi, 24)
+        chans.append(np.sin(d @ k.T.astype(np.float32) + ph.astype(np.float32)).sum(-1, dtype=np.float64))
+    img = np.dstack(chans)
+    return np.round((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def textured():
+    return textured_panorama()
+
+
+# crop -> (min PSNR dB, max shift px); measured over both source layouts: 256 px >= 57.9 dB,
+# <= 0.004 px; 128 px >= 54.0 dB, <= 0.010 px; 200x120 >= 57.9 dB, <= 0.011 px; 64 px 150 deg
+# >= 56.9 dB, <= 0.002 px. A quarter-source-pixel shift: <= 48 dB and >= 0.1 px.
+TEXTURED_CROPS = {"256px-90deg": ((256, 256, 90.0), 54.0, 0.01),
+                  "128px-90deg": ((128, 128, 90.0), 50.0, 0.025),
+                  "200x120-60deg": ((200, 120, 60.0), 54.0, 0.03),
+                  "64px-150deg": ((64, 64, 150.0), 53.0, 0.005)}
+
+
+@pytest.mark.parametrize("crop", TEXTURED_CROPS)
+def test_textured_panorama_crops_match_the_reference(crop, textured, source_mode):
+    (width, height, fov), min_psnr, max_shift = TEXTURED_CROPS[crop]
+    views = list(random_views(12, 5))
+    for (view, tilt), (value, shift) in zip(views, compare_with_reference(textured, width, height, fov, views)):
+        assert value >= min_psnr and shift <= max_shift, (view, tilt, round(value, 2), round(shift, 4))
+
+
+def test_registration_reads_a_known_quarter_pixel_shift(textured):
+    """The measure has teeth: the reference crop with its pixel centres moved by +1/4 px (content
+    moves left and up by 1/4 px) is read as (-0.25, -0.25) within 0.01 px (measured: 0.009)."""
+    for view, tilt in list(random_views(8, 7)):
+        kw = dict(heading_deg=tilt[0], pano_pitch_deg=tilt[1], pano_roll_deg=tilt[2])
+        a = ref.render(textured, *view, **kw)
+        b = ref.render(textured, *view, centre=0.75, **kw)
+        dx, dy = ref.registration(a, b)
+        assert abs(dx + 0.25) < 0.02 and abs(dy + 0.25) < 0.02, (view, dx, dy)
+        assert ref.psnr(a, b) < 45.0  # and PSNR alone sees it too
 
 
 def test_real_panorama_crop_is_deterministic_and_shaped():
