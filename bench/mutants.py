@@ -1,0 +1,326 @@
+"""Mutation check: does `make test` catch the mistakes that would quietly make wrong data?
+
+Each mutant is one deliberate mistake (a half-pixel shift, a flipped sign, a bin off by one, ...)
+written as a replacement of a short code string. For every mutant the script copies the working
+tree to a temporary folder, applies the replacement there, runs the test files that own that
+code against the copy (PYTHONPATH = the copy) and reports:
+
+    KILLED            a test failed (the mistake would not pass `make test`)
+    SURVIVED          every test passed: a hole in the tests
+    TARGET NOT FOUND  the code string is not in the package exactly once (the code moved or
+                      changed): update the mutant; nothing was run
+    EQUIVALENT        survived, but another check makes the mistake harmless (the reason is
+                      stated with the mutant; it turns into SURVIVED if that check goes)
+
+    .venv/bin/python bench/mutants.py [NAME ...] [--full] [--all] [--jobs N] [--list]
+
+`--full` runs the whole suite for every mutant instead of the owning files (slow); `--all` runs
+past the first failure and names every test that catches the mutant. The exit status is 0 only
+when every mutant was killed. Not part of `make test` (minutes, not seconds).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "datagen"
+
+RENDER_TESTS = ("tests/test_perspective.py", "tests/test_nona.py")
+LABEL_TESTS = ("tests/test_geometry.py", "tests/test_pair.py")
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    mistake: str
+    edits: tuple[tuple[str, str], ...]  # (code, replacement): each code string once in the package
+    tests: tuple[str, ...]
+    equivalent: str = ""  # why surviving is harmless, for a mutant no test can kill
+
+
+def m(name, mistake, edits, tests, equivalent="") -> Mutant:
+    return Mutant(name, mistake, tuple(edits), tuple(tests), equivalent)
+
+
+MUTANTS = [
+    # --- the renderer: sub-pixel offsets ---
+    m("half-pixel-row", "panorama row centres off by half a pixel (renderer)",
+      [("self._v0 = PAD - 0.5", "self._v0 = PAD - 0.0")], RENDER_TESTS),
+    m("quarter-pixel-column", "panorama column centres off by a quarter pixel (renderer)",
+      [("self._u0 = (lw // 2 if self._wide else 0) + PAD - 0.5",
+        "self._u0 = (lw // 2 if self._wide else 0) + PAD - 0.25")], RENDER_TESTS),
+    m("half-pixel-crop", "crop pixel centres off by half a pixel (principal point at w/2 in index coordinates)",
+      [("xs = (np.asarray(cols, np.float64) - (self.width - 1) / 2.0)",
+        "xs = (np.asarray(cols, np.float64) - self.width / 2.0)")], RENDER_TESTS),
+    m("half-pixel-geometry", "geometry.pixel_to_lonlat without the +0.5 pixel centre",
+      [("lon = (np.asarray(u, float) + 0.5) / width * 360.0 - 180.0",
+        "lon = (np.asarray(u, float) + 0.0) / width * 360.0 - 180.0")], ("tests/test_geometry.py", "tests/test_synth.py")),
+    m("quarter-pixel-geometry", "geometry.lonlat_to_pixel off by a quarter pixel",
+      [("u = (np.asarray(lon_deg, float) + 180.0) / 360.0 * width - 0.5",
+        "u = (np.asarray(lon_deg, float) + 180.0) / 360.0 * width - 0.25")], ("tests/test_geometry.py", "tests/test_stats.py")),
+    m("focal-off-by-one", "focal length from (width - 1) / 2 instead of width / 2",
+      [("return (width / 2.0) / np.tan(np.deg2rad(fov_deg) / 2.0)",
+        "return ((width - 1) / 2.0) / np.tan(np.deg2rad(fov_deg) / 2.0)")], RENDER_TESTS),
+    m("pole-clamped", "padding above the zenith repeats row 0 instead of crossing to the opposite meridian",
+      [("dst[:width - half] = row[half:]", "dst[:width - half] = row[:width - half]"),
+       ("dst[width - half:] = row[width - w:width - w + half]", "dst[width - half:] = row[width - half:]")],
+      RENDER_TESTS),
+    # --- the renderer: signs (the scalar per-view rotation) ---
+    m("yaw-sign-render", "renderer turns left for + yaw",
+      [("cy, sy = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))",
+        "cy, sy = math.cos(math.radians(yaw)), -math.sin(math.radians(yaw))")], RENDER_TESTS),
+    m("pitch-sign-render", "renderer looks down for + pitch",
+      [("cp, sp = math.cos(math.radians(pitch)), math.sin(math.radians(pitch))",
+        "cp, sp = math.cos(math.radians(pitch)), -math.sin(math.radians(pitch))")], RENDER_TESTS),
+    m("roll-sign-render", "renderer turns the content anticlockwise for + roll",
+      [("c, s = math.cos(math.radians(roll)), -math.sin(math.radians(roll))",
+        "c, s = math.cos(math.radians(roll)), math.sin(math.radians(roll))")], RENDER_TESTS),
+    m("heading-sign-render", "renderer adds the heading with the wrong sign (tilted panoramas)",
+      [("r = _scalar_c2w(float(heading_deg) + float(yaw_deg), float(pitch_deg), float(roll_deg))",
+        "r = _scalar_c2w(-float(heading_deg) + float(yaw_deg), float(pitch_deg), float(roll_deg))")], RENDER_TESTS),
+    # --- labels: signs, frames, bins ---
+    m("yaw-sign-label", "camera_to_world turns left for + yaw (the stored rotations)",
+      [("return rot_y(yaw) @ rot_x(pitch) @ rot_z(-roll)", "return rot_y(-yaw) @ rot_x(pitch) @ rot_z(-roll)")],
+      LABEL_TESTS),
+    m("pitch-sign-label", "camera_to_world looks down for + pitch",
+      [("return rot_y(yaw) @ rot_x(pitch) @ rot_z(-roll)", "return rot_y(yaw) @ rot_x(-pitch) @ rot_z(-roll)")],
+      LABEL_TESTS),
+    m("roll-sign-label", "camera_to_world rolls the wrong way",
+      [("return rot_y(yaw) @ rot_x(pitch) @ rot_z(-roll)", "return rot_y(yaw) @ rot_x(pitch) @ rot_z(roll)")],
+      LABEL_TESTS),
+    m("heading-sign-geometry", "geometry.camera_to_panorama subtracts the heading",
+      [("r_c2w = camera_to_world(np.asarray(heading_deg, float) + yaw_deg, pitch_deg, roll_deg)",
+        "r_c2w = camera_to_world(-np.asarray(heading_deg, float) + yaw_deg, pitch_deg, roll_deg)")],
+      ("tests/test_geometry.py", "tests/test_perspective.py")),
+    m("heading-sign-views", "render stores world yaw = yaw - heading",
+      [("world_yaw = wrap_deg(p.heading_deg + yaw)", "world_yaw = wrap_deg(yaw - p.heading_deg)")],
+      ("tests/test_render.py", "tests/test_pair.py")),
+    m("translation-sign", "pair translation from camera 2 to camera 1",
+      [("d = enu[i2] - enu[i1]", "d = enu[i1] - enu[i2]")], ("tests/test_pair.py",)),
+    m("translation-up-sign", "ENU up mapped to world up instead of down (y down)",
+      [("return np.stack([enu[..., 0], -enu[..., 2], enu[..., 1]], axis=-1)",
+        "return np.stack([enu[..., 0], enu[..., 2], enu[..., 1]], axis=-1)")], LABEL_TESTS),
+    m("bin-off-by-one", "angle_to_bin one bin up",
+      [("k = np.floor(wrap_deg(a) + 180.0).astype(np.int64)", "k = np.floor(wrap_deg(a) + 181.0).astype(np.int64)")],
+      LABEL_TESTS),
+    m("bin-centre", "bin_to_angle gives the bin's lower edge, not its centre",
+      [("return -180.0 + np.asarray(k, float) + 0.5", "return -180.0 + np.asarray(k, float)")],
+      ("tests/test_geometry.py", "tests/test_evaluate.py")),
+    m("relative-rotation-transposed", "relative rotation R1 R2^T (camera 2 to camera 1)",
+      [("return r2_w2c @ np.swapaxes(r1_w2c, -1, -2)", "return r1_w2c @ np.swapaxes(r2_w2c, -1, -2)")],
+      LABEL_TESTS),
+    # --- images against their labels ---
+    m("loader-swaps-images", "the loader's decode_pair reads img1 from img2.jpg and img2 from img1.jpg",
+      [('"img1": decode_image(parts["img1.jpg"]', '"img1": decode_image(parts["img2.jpg"]'),
+       ('"img2": decode_image(parts["img2.jpg"]', '"img2": decode_image(parts["img1.jpg"]')], ("tests/test_loader.py",)),
+    m("collate-swaps-images", "the loader's collate puts img2 in the img1 planes",
+      [('for i, k in enumerate(("img1", "img2")):', 'for i, k in enumerate(("img2", "img1")):')],
+      ("tests/test_loader.py",)),
+    m("pair-shard-swaps-images", "pair shards store view 2's JPEG as img1",
+      [('{"img1.jpg": img[0], "img2.jpg": img[1], "json": js}', '{"img1.jpg": img[1], "img2.jpg": img[0], "json": js}')],
+      ("tests/test_pair.py",)),
+    # --- resume keeps stale data ---
+    m("resume-ignores-fingerprint", "render resume keeps a unit whatever its inputs were",
+      [('or info.get("fingerprint") != unit.fingerprint):', "or False):")], ("tests/test_render.py", "tests/test_resume.py")),
+    m("resume-ignores-panorama-file", "render resume fingerprint ignores the panorama file",
+      [("file_size=_file_size(p.path)", "file_size=None")], ("tests/test_render.py", "tests/test_resume.py")),
+    m("resume-ignores-params", "render resume fingerprint ignores the data parameters",
+      [('doc = {"params": params, "format_version": FORMAT_VERSION,', 'doc = {"params": {}, "format_version": FORMAT_VERSION,')],
+      ("tests/test_render.py", "tests/test_resume.py"),
+      equivalent="render refuses an output folder stamped with other data parameters before any unit is "
+                 "resumed (dataset.json, or each part's datagen_dataset stamp), so a unit's params never differ"),
+    m("resume-trusts-shard", "render resume keeps a unit whose shard changed on disk",
+      [('if _file_size(str(shard)) != info["size"] or sha256_file(shard) != info["sha256"]:', "if False:")],
+      ("tests/test_render.py", "tests/test_resume.py")),
+]
+
+
+# --- the working tree, copied ---
+
+def tree_files(root: Path) -> list[str]:
+    """The checkout's files (tracked and untracked, not ignored), relative to `root`."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=root,
+                             capture_output=True, check=True).stdout
+        return [f for f in out.decode().split("\0") if f and (root / f).is_file()]
+    except (OSError, subprocess.CalledProcessError):
+        skip = re.compile(r"(^|/)(\.git|\.venv|__pycache__|\.pytest_cache|demo-out[^/]*)(/|$)")
+        return [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and not skip.search(str(p.relative_to(root)))]
+
+
+def copy_tree(root: Path, dest: Path, files: list[str]) -> None:
+    for f in files:
+        (dest / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(root / f, dest / f)
+
+
+def locate(root: Path, files: list[str], code: str) -> tuple[str | None, int]:
+    """(file, total count) of `code` in the package's Python files."""
+    where, count = None, 0
+    for f in files:
+        if f.startswith(PACKAGE + "/") and f.endswith(".py"):
+            n = (root / f).read_text().count(code)
+            if n:
+                where, count = f, count + n
+    return where, count
+
+
+def apply(root: Path, files: list[str], mutant: Mutant) -> str | None:
+    """Apply the mutant's edits under `root`; the problem as a line, or None."""
+    for code, new in mutant.edits:
+        where, count = locate(root, files, code)
+        if count != 1:
+            return f"TARGET NOT FOUND: {code!r} occurs {count} times in {PACKAGE}/"
+        p = root / where
+        p.write_text(p.read_text().replace(code, new))
+    return None
+
+
+# --- running ---
+
+@dataclass
+class Outcome:
+    mutant: Mutant
+    verdict: str
+    detail: str
+    seconds: float
+    where: str = ""
+
+
+def pytest_cmd(tests: list[str], every: bool = False) -> list[str]:
+    return [sys.executable, "-m", "pytest", *([] if every else ["-x"]), "-q", "-rf", "-p", "no:cacheprovider", *tests]
+
+
+def run_tests(copy: Path, tests: list[str], timeout: float, every: bool = False) -> tuple[int | None, str]:
+    env = dict(os.environ, PYTHONPATH=str(copy), PYTHONDONTWRITEBYTECODE="1")
+    try:
+        r = subprocess.run(pytest_cmd(tests, every), cwd=copy, env=env, capture_output=True, text=True,
+                           timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None, f"timed out after {timeout:.0f} s"
+    return r.returncode, r.stdout + r.stderr
+
+
+def failures(output: str) -> list[str]:
+    """The failed tests' ids, in the order pytest's summary lists them."""
+    return [line.split(" - ")[0].split(" ", 1)[1] for line in output.splitlines()
+            if line.startswith(("FAILED ", "ERROR "))]
+
+
+def first_failure(output: str) -> str:
+    failed = failures(output)
+    if failed:
+        return failed[0]
+    lines = [ln for ln in output.splitlines() if ln.strip()]
+    return lines[-1] if lines else "(no output)"
+
+
+def caught_by(output: str) -> str:
+    """'N failed: test_a (x3), test_b' over test functions (parameters folded)."""
+    failed = failures(output)
+    counts: dict[str, int] = {}
+    for t in failed:
+        name = t.split("::")[-1].split("[")[0]
+        counts[name] = counts.get(name, 0) + 1
+    return f"{len(failed)} failed: " + ", ".join(f"{k} (x{v})" if v > 1 else k for k, v in counts.items())
+
+
+def selected_tests(copy: Path, mutant: Mutant, full: bool) -> list[str]:
+    if full:
+        return ["tests"]
+    present = [t for t in mutant.tests if (copy / t).is_file()]
+    return present or ["tests"]  # the owning files moved: the whole suite
+
+
+def check_import(copy: Path) -> None:
+    """The copy's datagen is the one imported (not an installed one)."""
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    r = subprocess.run([sys.executable, "-c", f"import {PACKAGE}; print({PACKAGE}.__file__)"], cwd=copy, env=env,
+                       capture_output=True, text=True)
+    got = Path(r.stdout.strip()).resolve() if r.returncode == 0 else None
+    if got is None or copy.resolve() not in got.parents:
+        sys.exit(f"mutants: the copy's {PACKAGE} is not the one imported ({r.stdout.strip() or r.stderr.strip()})")
+
+
+def run_mutant(mutant: Mutant, files: list[str], full: bool, timeout: float, every: bool = False) -> Outcome:
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix=f"mutant-{mutant.name}-") as tmp:
+        copy = Path(tmp) / "repo"
+        copy_tree(ROOT, copy, files)
+        problem = apply(copy, files, mutant)
+        if problem:
+            return Outcome(mutant, "TARGET NOT FOUND", problem, time.perf_counter() - t0)
+        tests = selected_tests(copy, mutant, full)
+        rc, out = run_tests(copy, tests, timeout, every)
+        where = ", ".join(Path(t).name for t in tests)
+    dt = time.perf_counter() - t0
+    if rc is None:
+        return Outcome(mutant, "KILLED", out, dt, where)
+    if rc == 0 and mutant.equivalent:
+        return Outcome(mutant, "EQUIVALENT", mutant.equivalent, dt, where)
+    if rc == 0:
+        return Outcome(mutant, "SURVIVED", "every test passed", dt, where)
+    if rc == 1:
+        return Outcome(mutant, "KILLED", caught_by(out) if every else first_failure(out), dt, where)
+    return Outcome(mutant, "ERROR", f"pytest exit {rc}: {first_failure(out)}", dt, where)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help="mutants to run (default: all)")
+    ap.add_argument("--full", action="store_true", help="run the whole suite per mutant, not the owning files")
+    ap.add_argument("--all", action="store_true", help="run past the first failure; name every test that fails")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
+    ap.add_argument("--list", action="store_true")
+    args = ap.parse_args()
+    chosen = [mu for mu in MUTANTS if not args.names or mu.name in args.names]
+    unknown = set(args.names) - {mu.name for mu in MUTANTS}
+    if unknown:
+        sys.exit(f"mutants: no mutant named {', '.join(sorted(unknown))} (see --list)")
+    if args.list:
+        for mu in MUTANTS:
+            print(f"{mu.name:30s} {mu.mistake}")
+        return 0
+    files = tree_files(ROOT)
+    with tempfile.TemporaryDirectory(prefix="mutant-baseline-") as tmp:
+        copy = Path(tmp) / "repo"
+        copy_tree(ROOT, copy, files)
+        check_import(copy)
+        if not args.no_baseline:
+            tests = sorted({t for mu in chosen for t in selected_tests(copy, mu, args.full)})
+            rc, out = run_tests(copy, tests, args.timeout * 2)
+            if rc != 0:
+                print(out[-3000:])
+                sys.exit(f"mutants: the unmutated tree fails its own tests ({first_failure(out or '')}); "
+                         "fix that first")
+            print(f"baseline: {len(tests)} test file(s) pass unmutated")
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        outcomes = []
+        for o in pool.map(lambda mu: run_mutant(mu, files, args.full, args.timeout, args.all), chosen):
+            print(f"{o.verdict:16s} {o.mutant.name:30s} {o.seconds:6.1f} s  {o.detail}", flush=True)
+            outcomes.append(o)
+    print("\n| mutant | mistake | verdict | tests run | caught by |")
+    print("|---|---|---|---|---|")
+    for o in outcomes:
+        print(f"| {o.mutant.name} | {o.mutant.mistake} | {o.verdict} | {o.where} | {o.detail} |")
+    bad = [o for o in outcomes if o.verdict not in ("KILLED", "EQUIVALENT")]
+    n_eq = sum(o.verdict == "EQUIVALENT" for o in outcomes)
+    print(f"\n{len(outcomes) - len(bad) - n_eq} of {len(outcomes)} mutants killed, {n_eq} equivalent" +
+          (": " + ", ".join(f"{o.mutant.name} ({o.verdict})" for o in bad) if bad else ""))
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
