@@ -12,7 +12,7 @@ code against the copy (PYTHONPATH = the copy) and reports:
     EQUIVALENT        survived, but another check makes the mistake harmless (the reason is
                       stated with the mutant; it turns into SURVIVED if that check goes)
 
-    .venv/bin/python bench/mutants.py [NAME ...] [--full] [--all] [--jobs N] [--list]
+    .venv/bin/python bench/mutants.py [NAME ...] [--full] [--all] [--jobs N] [--tree DIR] [--list]
 
 `--full` runs the whole suite for every mutant instead of the owning files (slow); `--all` runs
 past the first failure and names every test that catches the mutant. The exit status is 0 only
@@ -46,10 +46,13 @@ class Mutant:
     edits: tuple[tuple[str, str], ...]  # (code, replacement): each code string once in the package
     tests: tuple[str, ...]
     equivalent: str = ""  # why surviving is harmless, for a mutant no test can kill
+    # the same mistake in other versions of the code: the first variant whose code strings are
+    # all found is applied
+    variants: tuple[tuple[tuple[str, str], ...], ...] = ()
 
 
-def m(name, mistake, edits, tests, equivalent="") -> Mutant:
-    return Mutant(name, mistake, tuple(edits), tuple(tests), equivalent)
+def m(name, mistake, edits, tests, equivalent="", variants=()) -> Mutant:
+    return Mutant(name, mistake, tuple(edits), tuple(tests), equivalent, tuple(tuple(v) for v in variants))
 
 
 MUTANTS = [
@@ -131,9 +134,10 @@ MUTANTS = [
       ("tests/test_pair.py",)),
     # --- resume keeps stale data ---
     m("resume-ignores-fingerprint", "render resume keeps a unit whatever its inputs were",
-      [('or info.get("fingerprint") != unit.fingerprint):', "or False):")], ("tests/test_render.py", "tests/test_resume.py")),
-    m("resume-ignores-panorama-file", "render resume fingerprint ignores the panorama file",
-      [("file_size=_file_size(p.path)", "file_size=None")], ("tests/test_render.py", "tests/test_resume.py")),
+      [('info.get("fingerprint") != unit.fingerprint', "False")], ("tests/test_render.py", "tests/test_resume.py")),
+    m("resume-ignores-panorama-file", "render resume does not notice a changed panorama file",
+      [("file_size=_file_size(p.path)", "file_size=None")], ("tests/test_render.py", "tests/test_resume.py"),
+      variants=[[('if now != info["pano_sha256"].get(p.pano_id):', "if False:")]]),  # content hashes
     m("resume-ignores-params", "render resume fingerprint ignores the data parameters",
       [('doc = {"params": params, "format_version": FORMAT_VERSION,', 'doc = {"params": {}, "format_version": FORMAT_VERSION,')],
       ("tests/test_render.py", "tests/test_resume.py"),
@@ -176,14 +180,19 @@ def locate(root: Path, files: list[str], code: str) -> tuple[str | None, int]:
 
 
 def apply(root: Path, files: list[str], mutant: Mutant) -> str | None:
-    """Apply the mutant's edits under `root`; the problem as a line, or None."""
-    for code, new in mutant.edits:
-        where, count = locate(root, files, code)
-        if count != 1:
-            return f"TARGET NOT FOUND: {code!r} occurs {count} times in {PACKAGE}/"
-        p = root / where
-        p.write_text(p.read_text().replace(code, new))
-    return None
+    """Apply the mutant's edits (or its first variant found) under `root`; the problem as a line, or None."""
+    problem = None
+    for edits in (mutant.edits, *mutant.variants):
+        found = [locate(root, files, code) for code, _ in edits]
+        bad = [(code, n) for (code, _), (_, n) in zip(edits, found) if n != 1]
+        if bad:
+            problem = problem or f"TARGET NOT FOUND: {bad[0][0]!r} occurs {bad[0][1]} times in {PACKAGE}/"
+            continue
+        for (code, new), (where, _) in zip(edits, found):
+            p = root / where
+            p.write_text(p.read_text().replace(code, new))
+        return None
+    return problem
 
 
 # --- running ---
@@ -252,11 +261,12 @@ def check_import(copy: Path) -> None:
         sys.exit(f"mutants: the copy's {PACKAGE} is not the one imported ({r.stdout.strip() or r.stderr.strip()})")
 
 
-def run_mutant(mutant: Mutant, files: list[str], full: bool, timeout: float, every: bool = False) -> Outcome:
+def run_mutant(mutant: Mutant, tree: Path, files: list[str], full: bool, timeout: float,
+               every: bool = False) -> Outcome:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix=f"mutant-{mutant.name}-") as tmp:
         copy = Path(tmp) / "repo"
-        copy_tree(ROOT, copy, files)
+        copy_tree(tree, copy, files)
         problem = apply(copy, files, mutant)
         if problem:
             return Outcome(mutant, "TARGET NOT FOUND", problem, time.perf_counter() - t0)
@@ -283,6 +293,7 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant")
     ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
+    ap.add_argument("--tree", type=Path, default=ROOT, help="the checkout to mutate (default: this one)")
     ap.add_argument("--list", action="store_true")
     args = ap.parse_args()
     chosen = [mu for mu in MUTANTS if not args.names or mu.name in args.names]
@@ -293,10 +304,11 @@ def main() -> int:
         for mu in MUTANTS:
             print(f"{mu.name:30s} {mu.mistake}")
         return 0
-    files = tree_files(ROOT)
+    tree = args.tree.resolve()
+    files = tree_files(tree)
     with tempfile.TemporaryDirectory(prefix="mutant-baseline-") as tmp:
         copy = Path(tmp) / "repo"
-        copy_tree(ROOT, copy, files)
+        copy_tree(tree, copy, files)
         check_import(copy)
         if not args.no_baseline:
             tests = sorted({t for mu in chosen for t in selected_tests(copy, mu, args.full)})
@@ -308,7 +320,7 @@ def main() -> int:
             print(f"baseline: {len(tests)} test file(s) pass unmutated")
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         outcomes = []
-        for o in pool.map(lambda mu: run_mutant(mu, files, args.full, args.timeout, args.all), chosen):
+        for o in pool.map(lambda mu: run_mutant(mu, tree, files, args.full, args.timeout, args.all), chosen):
             print(f"{o.verdict:16s} {o.mutant.name:30s} {o.seconds:6.1f} s  {o.detail}", flush=True)
             outcomes.append(o)
     print("\n| mutant | mistake | verdict | tests run | caught by |")

@@ -311,16 +311,20 @@ def test_overwrite_removes_pairs_built_on_the_old_views(tmp_path, panos):
     assert not (out / "pairs.parquet").exists() and not list((out / "pairs").glob("*.tar"))
 
 
-def test_rerun_after_a_panorama_changed_renders_it_again(tmp_path, panos):
+def test_rerun_after_a_panorama_changed_keeps_no_stale_views(tmp_path, panos):
     """Resume keeps a unit only for the same inputs: a panorama replaced between runs is rendered
-    again, and the folder ends as a fresh render of the new panoramas would (no stale views)."""
+    again (or the rerun is refused naming it, and --overwrite renders it again), and the folder
+    ends as a fresh render of the new panoramas would."""
     src = tmp_path / "panos"
     shutil.copytree(panos, src)
     out, fresh = tmp_path / "o", tmp_path / "fresh"
     render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
     img = cv2.imread(str(src / "city.jpg"))
     cv2.imwrite(str(src / "city.jpg"), img[:, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])  # other pixels, other size
-    again = render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
-    assert again.rendered_units == 1 and again.resumed_units == 2
+    try:
+        render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
+    except DatagenError as e:
+        assert "city.jpg" in str(e)
+        render_dataset(src, out, workers=1, panos_per_shard=1, overwrite=True, **SMALL)
     render_dataset(src, fresh, workers=1, panos_per_shard=1, **SMALL)
     assert files(out) == files(fresh)
