@@ -152,6 +152,25 @@ def test_rerun_resumes_completed_units_only(tmp_path, panos):
     assert files(out) == before
 
 
+def test_rerun_after_a_panorama_changed_keeps_no_stale_views(tmp_path, panos):
+    """Resume keeps a unit only for the same inputs: a panorama replaced between runs is rendered
+    again (or the rerun is refused naming it, and --overwrite renders it again), and the folder
+    ends as a fresh render of the new panoramas would."""
+    src = tmp_path / "panos"
+    shutil.copytree(panos, src)
+    out, fresh = tmp_path / "o", tmp_path / "fresh"
+    render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
+    img = cv2.imread(str(src / "city.jpg"))
+    cv2.imwrite(str(src / "city.jpg"), img[:, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])  # other pixels, other size
+    try:
+        render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
+    except DatagenError as e:
+        assert "city.jpg" in str(e)
+        render_dataset(src, out, workers=1, panos_per_shard=1, overwrite=True, **SMALL)
+    render_dataset(src, fresh, workers=1, panos_per_shard=1, **SMALL)
+    assert files(out) == files(fresh)
+
+
 def test_different_parameters_are_refused_unless_overwrite(tmp_path, panos):
     out = tmp_path / "o"
     render_dataset(panos, out, workers=1, **SMALL)
@@ -310,21 +329,3 @@ def test_overwrite_removes_pairs_built_on_the_old_views(tmp_path, panos):
     render_dataset(panos, out, workers=1, overwrite=True, **{**SMALL, "size": 32})
     assert not (out / "pairs.parquet").exists() and not list((out / "pairs").glob("*.tar"))
 
-
-def test_rerun_after_a_panorama_changed_keeps_no_stale_views(tmp_path, panos):
-    """Resume keeps a unit only for the same inputs: a panorama replaced between runs is rendered
-    again (or the rerun is refused naming it, and --overwrite renders it again), and the folder
-    ends as a fresh render of the new panoramas would."""
-    src = tmp_path / "panos"
-    shutil.copytree(panos, src)
-    out, fresh = tmp_path / "o", tmp_path / "fresh"
-    render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
-    img = cv2.imread(str(src / "city.jpg"))
-    cv2.imwrite(str(src / "city.jpg"), img[:, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])  # other pixels, other size
-    try:
-        render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
-    except DatagenError as e:
-        assert "city.jpg" in str(e)
-        render_dataset(src, out, workers=1, panos_per_shard=1, overwrite=True, **SMALL)
-    render_dataset(src, fresh, workers=1, panos_per_shard=1, **SMALL)
-    assert files(out) == files(fresh)
