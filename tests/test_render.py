@@ -328,4 +328,3 @@ def test_overwrite_removes_pairs_built_on_the_old_views(tmp_path, panos):
     assert (out / "pairs.parquet").exists() and list((out / "pairs").glob("*.tar"))
     render_dataset(panos, out, workers=1, overwrite=True, **{**SMALL, "size": 32})
     assert not (out / "pairs.parquet").exists() and not list((out / "pairs").glob("*.tar"))
-
