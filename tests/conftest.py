@@ -21,6 +21,11 @@ def _sample_folder() -> Path:
 SAMPLE_PANORAMAS = _sample_folder()
 
 
+def sample_dir() -> Path:
+    """The folder of sample panoramas."""
+    return SAMPLE_PANORAMAS
+
+
 def sample_panorama(name: str = "interior") -> Path:
     """The path of one sample panorama by name (city, courtyard and interior are always there)."""
     return SAMPLE_PANORAMAS / f"{name}.jpg"

@@ -13,6 +13,8 @@ import pytest
 from datagen import DatagenError
 from datagen.sources.catalog import embedded_dir, load_catalog, pano_key
 
+from conftest import sample_dir  # noqa: F401  (the sample folder, for tests that need real files)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

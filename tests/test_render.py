@@ -22,7 +22,7 @@ from datagen.views.render import JSON_FIELDS, VIEW_SCHEMA, draw_views, render_da
 from datagen.shards.tar import read_shard, sha256_file
 from datagen.storage import read_range
 
-from conftest import SAMPLE_PANORAMAS
+from conftest import sample_dir
 
 SMALL = dict(views_per_pano=4, size=64, progress=False)
 
@@ -32,7 +32,7 @@ def panos(tmp_path_factory) -> Path:
     """Three small (256x128) real panoramas: enough for 64-pixel crops, fast to decode."""
     d = tmp_path_factory.mktemp("panos")
     for name in ("interior", "city", "courtyard"):
-        img = cv2.imread(str(SAMPLE_PANORAMAS / f"{name}.jpg"))
+        img = cv2.imread(str(sample_dir() / f"{name}.jpg"))
         cv2.imwrite(str(d / f"{name}.jpg"), cv2.resize(img, (256, 128), interpolation=cv2.INTER_AREA))
     return d
 
