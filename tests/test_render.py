@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import cv2
@@ -170,6 +171,17 @@ def test_rerun_after_a_panorama_changed_keeps_no_stale_views(tmp_path, panos):
     render_dataset(src, fresh, workers=1, panos_per_shard=1, **SMALL)
     assert files(out) == files(fresh)
 
+
+def test_rerun_with_another_datagen_version_renders_again(tmp_path, panos, monkeypatch):
+    """Views written by another datagen version are not resumed (its renderer may differ, and a
+    folder must not mix the two): every unit is rendered again."""
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    for name, module in list(sys.modules.items()):  # wherever the version is read (workers=1: in-process)
+        if (name == "datagen" or name.startswith("datagen.")) and hasattr(module, "__version__"):
+            monkeypatch.setattr(module, "__version__", "0.0.0+other")
+    again = render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    assert again.resumed_units == 0 and again.rendered_units == 3
 
 def test_different_parameters_are_refused_unless_overwrite(tmp_path, panos):
     out = tmp_path / "o"
