@@ -1,7 +1,7 @@
 """Shared test fixtures and helpers.
 
-The sample panoramas: the checkout's sibling `shared/panoramas` when there is one (more and
-larger samples), else the copies the package ships in datagen/data/panoramas. Test modules
+The sample panoramas: the checkout's sibling `shared/panoramas` when there is one (more
+samples), else the copies the package ships in datagen/data/panoramas. Test modules
 that need the folder at import time (parametrisation) import it: `from conftest import ...`.
 """
 from __future__ import annotations
