@@ -13,12 +13,9 @@ import pytest
 from datagen import DatagenError
 from datagen.sources.catalog import embedded_dir, load_catalog, pano_key
 
+from conftest import sample_dir  # noqa: F401  (the sample folder, for tests that need real files)
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def sample_dir() -> Path:
-    shared = ROOT.parent / "shared" / "panoramas"
-    return shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
 
 
 def write_csv(path: Path, header: list[str], rows: list[list]) -> Path:

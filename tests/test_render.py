@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sys
 from pathlib import Path
 
 import cv2
@@ -25,13 +26,9 @@ from datagen.views.samples import draw_views
 from datagen.shards.tar import read_shard, sha256_file
 from datagen.storage import read_range
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import sample_dir
+
 SMALL = dict(views_per_pano=4, size=64, progress=False)
-
-
-def sample_dir() -> Path:
-    shared = ROOT.parent / "shared" / "panoramas"
-    return shared if shared.is_dir() else ROOT / "datagen" / "data" / "panoramas"
 
 
 @pytest.fixture(scope="module")
@@ -158,6 +155,36 @@ def test_rerun_resumes_completed_units_only(tmp_path, panos):
     assert third.resumed_units == 1 and third.rendered_units == 2
     assert files(out) == before
 
+
+def test_rerun_after_a_panorama_changed_keeps_no_stale_views(tmp_path, panos):
+    """Resume keeps a unit only for the same inputs: a panorama replaced between runs is rendered
+    again (or the rerun is refused naming it, and --overwrite renders it again), and the folder
+    ends as a fresh render of the new panoramas would."""
+    src = tmp_path / "panos"
+    shutil.copytree(panos, src)
+    out, fresh = tmp_path / "o", tmp_path / "fresh"
+    render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
+    img = cv2.imread(str(src / "city.jpg"))
+    cv2.imwrite(str(src / "city.jpg"), img[:, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])  # other pixels, other size
+    try:
+        render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
+    except DatagenError as e:
+        assert "city.jpg" in str(e)
+        render_dataset(src, out, workers=1, panos_per_shard=1, overwrite=True, **SMALL)
+    render_dataset(src, fresh, workers=1, panos_per_shard=1, **SMALL)
+    assert files(out) == files(fresh)
+
+
+def test_rerun_with_another_datagen_version_renders_again(tmp_path, panos, monkeypatch):
+    """Views written by another datagen version are not resumed (its renderer may differ, and a
+    folder must not mix the two): every unit is rendered again."""
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    for name, module in list(sys.modules.items()):  # wherever the version is read (workers=1: in-process)
+        if (name == "datagen" or name.startswith("datagen.")) and hasattr(module, "__version__"):
+            monkeypatch.setattr(module, "__version__", "0.0.0+other")
+    again = render_dataset(panos, out, workers=1, panos_per_shard=1, **SMALL)
+    assert again.resumed_units == 0 and again.rendered_units == 3
 
 def test_different_parameters_are_refused_unless_overwrite(tmp_path, panos):
     out = tmp_path / "o"
