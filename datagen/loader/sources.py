@@ -49,7 +49,7 @@ def folder_shards(folder: str, split: str) -> list[Shard]:
     path = storage.join(folder, PAIRS_PARQUET)
     try:
         with storage.open_stream(path) as f:
-            table = pq.read_table(io.BytesIO(f.read()), columns=["split", "shard", "index"])
+            table = pq.read_table(io.BytesIO(f.read()), columns=["split", "shard", "index"], use_threads=False)
     except (OSError, DatagenError, pa.ArrowException, KeyError) as e:
         raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
     check_table_version(path, table, kind="pairs")

@@ -55,7 +55,9 @@ def read_table(path: str | os.PathLike, *, kind: str | None = None,
     if not exists(path):
         raise DatagenError(f"{path}: does not exist")
     try:
-        table = pq.ParquetFile(io.BytesIO(read_bytes(path)) if is_url(path) else path).read(columns=columns)  # (pq.read_table imports pyarrow.dataset: slow)
+        table = pq.ParquetFile(io.BytesIO(read_bytes(path)) if is_url(path) else path).read(columns=columns, use_threads=False)
+        # (pq.read_table imports pyarrow.dataset: slow; pyarrow 26's reader threads can abort the
+        # process at exit, 'terminate called without an active exception', ~2% of runs)
     except (pa.ArrowException, OSError) as e:
         raise DatagenError(f"{path}: unreadable Parquet: {e}") from e
     check_table_version(path, table, kind=kind)

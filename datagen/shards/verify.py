@@ -59,7 +59,7 @@ class Report:
 
 def _table(path: str, kind: str) -> pa.Table:
     try:
-        table = pq.read_table(io.BytesIO(storage.read_bytes(path)))
+        table = pq.read_table(io.BytesIO(storage.read_bytes(path)), use_threads=False)
     except pa.ArrowException as e:
         raise DatagenError(f"{path}: unreadable Parquet: {e}") from e
     check_table_version(path, table, kind=kind)
@@ -237,7 +237,7 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: se
     if want and hashlib.sha256(raw).hexdigest() != want:
         report.bad(PAIRS_PARQUET, "corrupt: sha256 differs from the one recorded in dataset.json")
     try:
-        table = pq.read_table(io.BytesIO(raw))
+        table = pq.read_table(io.BytesIO(raw), use_threads=False)
     except pa.ArrowException as e:
         report.bad(PAIRS_PARQUET, f"unreadable Parquet: {e}")
         return

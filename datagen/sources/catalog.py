@@ -179,7 +179,7 @@ def _parquet_table(src: str, source) -> tuple[list[str], list[dict], None]:
     try:
         pf = pq.ParquetFile(source)
         _check_header(src, pf.schema_arrow.names, "schema")
-        table = pf.read()
+        table = pf.read(use_threads=False)  # see shards/manifest.read_table
     except (pa.ArrowException, OSError) as e:
         detail = " ".join(str(e).split())  # arrow messages span lines; errors are one line
         raise DatagenError(f"{src}: unreadable Parquet: {detail}") from e
