@@ -252,7 +252,8 @@ def test_overlap_mix_shares(mix):
         assert counts.max() - counts.min() <= 1
     nat = select_pairs(views, pairs_per_pano=60, test_pairs=0)
     nat_lab = pair_labels(views, nat.view1, nat.view2)
-    assert (nat_lab["overlap"] == "large").mean() < 0.2  # so the mix really changed the shares
+    # the natural share of large is ~0.2 here (all pairs: 0.198), the mixes ask 1/3 or more
+    assert (nat_lab["overlap"] == "large").mean() < 0.27  # so the mix really changed the shares
 
 
 def test_overlap_mix_parse_errors():

@@ -1,8 +1,11 @@
 """Choosing view pairs: which views go together, and in which split. Pure functions on arrays.
 
 A views table here is a mapping of column name -> numpy array (one row per view), with the
-views.parquet columns. Selection sorts rows by (pano_id, view_id) first, so the result never
-depends on the order rows arrive in, and returns indices into the table as given.
+views.parquet columns. `unit_candidates` draws one unit's candidates (datagen.pairs.draw),
+`select_pairs` runs the whole table as one unit and applies the cuts (datagen.pairs.cuts): the
+pair stage runs the same functions over many units and gets the same pairs. Results never
+depend on the order rows arrive in (every draw is keyed by ids), and are indices into the
+table as given.
 
 Pairs come in two kinds: within one panorama (pure rotation) and across two panoramas whose
 positions lie within [min_translation, max_translation] metres (rotation plus translation).
@@ -17,11 +20,13 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from datagen import DatagenError, seeding
 from datagen import geometry as geo
-from datagen.pairs.labels import encode, overlap_codes, pair_angles, scene_ids, view_rotations
+from datagen.pairs import keys as K
+from datagen.pairs.cuts import apply_cuts, plan_cuts
+from datagen.pairs.draw import CROSS, SAME, cross_pairs, panoramas, same_pairs
+from datagen.pairs.labels import overlap_codes, pair_angles, scene_ids, view_rotations
 
 DEFAULT_TEST_SCENE_FRACTION = 0.1
 CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural
@@ -87,150 +92,6 @@ def parse_test_scenes(test_scenes) -> float | list[str] | None:
     return f
 
 
-@dataclass
-class Selection:
-    """Chosen pairs: row indices into the views table as given, and their split (0 train, 1 test)."""
-    view1: np.ndarray
-    view2: np.ndarray
-    split: np.ndarray
-    test_scenes: list[str]
-    notes: list[str] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.view1)
-
-
-def _rank_in_group(groups: np.ndarray) -> np.ndarray:
-    """Position of each element among the earlier elements of its group (order kept)."""
-    order = np.argsort(groups, kind="stable")
-    g = groups[order]
-    first = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1] if len(g) else np.zeros(0, np.int64)
-    starts = np.repeat(first, np.diff(np.r_[first, len(g)]))
-    rank = np.empty(len(g), np.int64)
-    rank[order] = np.arange(len(g)) - starts
-    return rank
-
-
-def _unique_pairs(g, a, b, need, n_views):
-    """Drop pairs already seen (either order) and keep at most need[g] per group, order kept."""
-    key = np.minimum(a, b).astype(np.int64) * n_views + np.maximum(a, b)
-    _, first = np.unique(key, return_index=True)
-    keep = np.sort(first)
-    g, a, b = g[keep], a[keep], b[keep]
-    keep = _rank_in_group(g) < need[g]
-    return g[keep], a[keep], b[keep]
-
-
-def _draw_until(need: np.ndarray, draw, n_views: int, rng, rounds: int = 12):
-    """Repeatedly draw candidate pairs per group until each group has need[g] distinct pairs.
-
-    A pair (either order) can only come from one group (groups are panoramas or panorama pairs),
-    so groups that are complete are set aside and later rounds only re-check the short ones.
-    """
-    G = len(need)
-    finished = need <= 0
-    done: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    g = a = b = np.zeros(0, np.int64)
-    for _ in range(rounds):
-        short = np.where(finished, 0, need - np.bincount(g, minlength=G))
-        if not (short > 0).any():
-            break
-        extra = np.where(short > 0, np.ceil(short * 1.3).astype(np.int64) + 2, 0)
-        gn = np.repeat(np.arange(G), extra)
-        an, bn = draw(gn, rng)
-        g, a, b = _unique_pairs(np.r_[g, gn], np.r_[a, an], np.r_[b, bn], need, n_views)
-        full = np.bincount(g, minlength=G) >= need
-        finished |= full
-        move = full[g]
-        done.append((g[move], a[move], b[move]))
-        g, a, b = g[~move], a[~move], b[~move]
-    done.append((g, a, b))
-    g, a, b = (np.concatenate(x) for x in zip(*done))
-    order = np.argsort(g, kind="stable")
-    return g[order], a[order], b[order]
-
-
-def _within_pano(start: np.ndarray, size: np.ndarray, target: np.ndarray, n_views: int, rng):
-    """`target[p]` distinct pairs of two distinct views of panorama p (views start[p]..+size[p])."""
-    combos = size * (size - 1) // 2
-    target = np.minimum(target, combos)
-    dense = target * 2 >= combos  # near-exhaustive: enumerate and permute instead of rejection
-    out_g, out_a, out_b = [], [], []
-    for k in np.unique(size[dense & (target > 0)]):
-        panos = np.flatnonzero(dense & (size == k) & (target > 0))
-        ia, ib = np.triu_indices(int(k), 1)
-        perm = np.argsort(rng.random((len(panos), len(ia))), axis=1)  # each row: combos in random order
-        take = np.arange(len(ia))[None, :] < target[panos][:, None]
-        pp = np.nonzero(take)[0]
-        cc = perm[take]
-        swap = rng.random(len(pp)) < 0.5
-        a = start[panos][pp] + np.where(swap, ib[cc], ia[cc])
-        b = start[panos][pp] + np.where(swap, ia[cc], ib[cc])
-        out_g.append(panos[pp]); out_a.append(a); out_b.append(b)
-
-    def draw(g, rng):
-        k = size[g]
-        a = np.floor(rng.random(len(g)) * k).astype(np.int64)
-        b = np.floor(rng.random(len(g)) * (k - 1)).astype(np.int64)
-        b += b >= a
-        return start[g] + a, start[g] + b
-
-    sparse_need = np.where(dense, 0, target)
-    g, a, b = _draw_until(sparse_need, draw, n_views, rng)
-    out_g.append(g); out_a.append(a); out_b.append(b)
-    g, a, b = (np.concatenate(x) for x in (out_g, out_a, out_b))
-    order = np.argsort(g, kind="stable")
-    return a[order], b[order]
-
-
-@dataclass
-class CrossPlan:
-    """What the cross-panorama draw could do: neighbour count and its shortfall against the ask."""
-    edges: int        # panorama pairs within range (same split)
-    short_edges: int  # those with fewer distinct view pairs than their share
-    asked: float      # view pairs asked for over all edges (before rounding), per candidate factor 1
-    possible: float   # the same, capped at each edge's distinct view pairs
-
-
-def _cross_pano(pos: np.ndarray, group_split: np.ndarray, start, size, per_pano, max_t, min_t, n_views, rng,
-                factor: int = 1):
-    """Pairs of views from two panoramas within [min_t, max_t] metres of each other, same split.
-
-    Each neighbouring panorama pair (p, q) gets per_pano/2 * (1/deg p + 1/deg q) view pairs
-    (stochastically rounded), so a panorama takes part in ~per_pano cross pairs however many
-    neighbours it has; view 1 comes from p or q at random. `per_pano` already holds the candidate
-    `factor`; the CrossPlan reports the ask without it.
-    """
-    tree = cKDTree(pos)
-    e = tree.query_pairs(r=float(max_t), output_type="ndarray").astype(np.int64)
-    if len(e):
-        e = np.sort(e, axis=1)
-        e = e[np.lexsort((e[:, 1], e[:, 0]))]  # canonical order: never depends on the tree's
-        d = np.linalg.norm(pos[e[:, 1]] - pos[e[:, 0]], axis=1)
-        ok = (group_split[e[:, 0]] == group_split[e[:, 1]]) & (d <= max_t)
-        if min_t:
-            ok &= d >= min_t
-        e = e[ok]
-    P = len(pos)
-    deg = np.bincount(e.ravel(), minlength=P).astype(np.float64)
-    p, q = e[:, 0], e[:, 1]
-    want = 0.5 * (per_pano[p] / np.maximum(deg[p], 1) + per_pano[q] / np.maximum(deg[q], 1))
-    need = np.floor(want + rng.random(len(e))).astype(np.int64)
-    cap = size[p] * size[q]
-    need = np.minimum(need, cap)
-    base = want / factor
-    plan = CrossPlan(int(len(e)), int(np.sum(base > cap)), float(base.sum()), float(np.minimum(base, cap).sum()))
-
-    def draw(g, rng):
-        a = start[p[g]] + np.floor(rng.random(len(g)) * size[p[g]]).astype(np.int64)
-        b = start[q[g]] + np.floor(rng.random(len(g)) * size[q[g]]).astype(np.int64)
-        swap = rng.random(len(g)) < 0.5
-        return np.where(swap, b, a), np.where(swap, a, b)
-
-    _, a, b = _draw_until(need, draw, n_views, rng, rounds=6)
-    return a, b, plan
-
-
 def mix_text(overlap_mix) -> str:
     """The overlap mix as the user gave it, for messages."""
     if isinstance(overlap_mix, str):
@@ -238,69 +99,29 @@ def mix_text(overlap_mix) -> str:
     return ",".join(f"{k}={v:g}" for k, v in dict(overlap_mix).items())
 
 
-def _apply_mix(a, b, R, weights, total, rng, *, kind: str, mix: str, notes: list[str]):
-    """Keep pairs so that the overlap classes come out in the shares `weights` (uniform within class).
+@dataclass(frozen=True)
+class PairParams:
+    """The options that fix which pairs are drawn (checked by `pair_params`)."""
+    max_translation: float | None = None
+    min_translation: float | None = None
+    pairs_per_pano: int | None = None
+    cross_pairs_per_pano: int | None = None
+    weights: tuple | None = None   # overlap-mix weights in OVERLAP_CLASSES order, None for natural
+    mix: str = "natural"
+    test_pairs: int = 1000
+    seed: int = 0
 
-    A weighted class with no candidate at all is an error (the mix cannot hold, and scaling every
-    class down to its zero would keep nothing); a class with too few scales all classes down, noted.
-    """
-    cls = overlap_codes(pair_angles(R, a, b))
-    w = np.array([weights[c] for c in geo.OVERLAP_CLASSES])
-    avail = np.bincount(cls, minlength=3)
-    empty = [k for k in range(3) if w[k] > 0 and avail[k] == 0]
-    if total > 0 and empty:
-        drawn = ", ".join(f"{c} {n}" for c, n in zip(geo.OVERLAP_CLASSES, avail.tolist()))
-        c = geo.OVERLAP_CLASSES[empty[0]]
-        raise DatagenError(f"--overlap-mix {mix}: no {kind} candidate pair is in the {c!r} class "
-                           f"(candidates: {drawn}); give {c} weight 0 (e.g. {c}=0) or render other views")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = min(1.0, float(np.min(np.where(w > 0, avail / (total * w), np.inf))))
-    quota = np.floor(total * w * scale + 1e-9).astype(np.int64)
-    if weights and np.allclose(w[w > 0], w[w > 0][0]):
-        quota[w > 0] = quota[w > 0].min()  # equal weights: exactly equal shares
-    if scale < 1.0:
-        k = int(np.argmin(np.where(w > 0, avail / np.maximum(w, 1e-300), np.inf)))
-        notes.append(f"--overlap-mix {mix}: {int(quota.sum())} {kind} pairs of {total} asked: only "
-                     f"{int(avail[k])} {kind} candidates are {geo.OVERLAP_CLASSES[k]!r}, so every class "
-                     "is scaled down to keep the shares")
-    keys = rng.random(len(a))
-    keep = np.zeros(len(a), bool)
-    for c in range(3):
-        idx = np.flatnonzero(cls == c)
-        keep[idx[np.argsort(keys[idx], kind="stable")[:quota[c]]]] = True
-    return a[keep], b[keep]
+    @property
+    def factor(self) -> int:
+        return 1 if self.weights is None else CANDIDATE_FACTOR
+
+    @property
+    def weight_map(self) -> dict | None:
+        return None if self.weights is None else dict(zip(geo.OVERLAP_CLASSES, self.weights))
 
 
-def _choose_test_scenes(scenes: np.ndarray, test_scenes, test_pairs: int, seed: int, notes: list[str]) -> list[str]:
-    uniq = encode(scenes)[0]
-    spec = parse_test_scenes(test_scenes)
-    if isinstance(spec, list):
-        unknown = sorted(set(spec) - set(uniq.tolist()))
-        if unknown:
-            raise DatagenError(f"--test-scenes: unknown scene ids {unknown[:5]}")
-        if len(spec) == len(uniq):
-            raise DatagenError("--test-scenes: every scene is held out; none is left for training")
-        return spec
-    if test_pairs <= 0:
-        return []
-    if len(uniq) < 2:
-        notes.append("only one scene: no test split (a scene cannot be in both splits)")
-        return []
-    frac = DEFAULT_TEST_SCENE_FRACTION if spec is None else spec
-    n = min(len(uniq) - 1, max(1, int(round(frac * len(uniq)))))
-    perm = stream(seed, "test-scenes").permutation(len(uniq))
-    return sorted(uniq[perm[:n]].tolist())
-
-
-def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_translation=None,
-                 pairs_per_pano=None, cross_pairs_per_pano=None, overlap_mix="natural",
-                 test_pairs: int = 1000, test_scenes=None, seed: int = 0) -> Selection:
-    """Choose same- and cross-panorama pairs and their split; deterministic from `seed`.
-
-    Defaults: pairs_per_pano = 5 x the panorama's view count (each view in ~10 pairs), at most
-    every distinct pair; cross_pairs_per_pano = 10 x its view count: the cross pairs a panorama
-    takes part in, spread evenly over its neighbours (so each view is in ~10 cross pairs too).
-    """
+def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=None, cross_pairs_per_pano=None,
+                overlap_mix="natural", test_pairs=1000, seed=0) -> PairParams:
     weights = parse_overlap_mix(overlap_mix)
     if max_translation is not None and not (math.isfinite(max_translation) and max_translation > 0):
         raise DatagenError(f"--max-translation must be > 0 (got {max_translation})")
@@ -313,82 +134,204 @@ def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_t
                     ("--test-pairs", test_pairs)):
         if v is not None and int(v) < 0:
             raise DatagenError(f"{name} must be >= 0 (got {v})")
-    notes: list[str] = []
-    n = len(views["view_id"])
-    view_id = np.asarray(views["view_id"]).astype(str)
+    return PairParams(None if max_translation is None else float(max_translation),
+                      None if min_translation is None else float(min_translation),
+                      None if pairs_per_pano is None else int(pairs_per_pano),
+                      None if cross_pairs_per_pano is None else int(cross_pairs_per_pano),
+                      None if weights is None else tuple(weights[c] for c in geo.OVERLAP_CLASSES),
+                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed))
+
+
+# --- the split: which scenes are held out ---
+
+def scene_rank_keys(scene_keys: np.ndarray, seed: int) -> np.ndarray:
+    """Seeded rank of each scene (by its key): the held-out scenes are the n lowest."""
+    return K.combine(K.purpose(seed, "test-scenes"), scene_keys)
+
+
+def test_rule(scene_keys: np.ndarray, test_scenes, params: PairParams, notes: list[str]):
+    """From every distinct scene key: ("none",), ("list", names) or ("rank", highest held-out rank)."""
+    spec = parse_test_scenes(test_scenes)
+    if isinstance(spec, list):
+        known = np.isin(K.string_keys(spec), scene_keys)
+        if not known.all():
+            raise DatagenError(f"--test-scenes: unknown scene ids {[s for s, k in zip(spec, known) if not k][:5]}")
+        if len(spec) == len(scene_keys):
+            raise DatagenError("--test-scenes: every scene is held out; none is left for training")
+        return ("list", spec)
+    if params.test_pairs <= 0:
+        return ("none",)
+    if len(scene_keys) < 2:
+        notes.append("only one scene: no test split (a scene cannot be in both splits)")
+        return ("none",)
+    frac = DEFAULT_TEST_SCENE_FRACTION if spec is None else spec
+    n = min(len(scene_keys) - 1, max(1, int(round(frac * len(scene_keys)))))
+    return ("rank", int(np.sort(scene_rank_keys(scene_keys, params.seed))[n - 1]))
+
+
+def held_out(scenes: np.ndarray, rule, seed: int) -> np.ndarray:
+    if rule[0] == "list":
+        return np.isin(scenes, np.asarray(rule[1], dtype=str))
+    if rule[0] == "rank":
+        return scene_rank_keys(K.string_keys(scenes), seed) <= np.uint64(rule[1])
+    return np.zeros(len(scenes), bool)
+
+
+# --- one unit ---
+
+@dataclass
+class Candidates:
+    """One unit's candidate pairs: rows into its views table, order key, split, kind, overlap class."""
+    view1: np.ndarray
+    view2: np.ndarray
+    key: np.ndarray
+    split: np.ndarray
+    kind: np.ndarray
+    cls: np.ndarray
+    stats: dict = field(default_factory=dict)
+    test_scenes: list = field(default_factory=list)   # held-out scenes of the core panoramas
+
+
+def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: PairParams, rule) -> Candidates:
+    """The candidates of the core panoramas (views with core True) and the cross pairs they own."""
     pano_raw = np.asarray(views["pano_id"]).astype(str)
-    view_u, view_code = encode(view_id)
-    if len(view_u) != n:
+    view_id = np.asarray(views["view_id"]).astype(str)
+    p = panoramas(pano_raw, view_id)
+    order = p.order
+    if len(np.unique(view_id)) != len(view_id):
         raise DatagenError("views: duplicate view_id")
-    # canonical order: by pano, then view id
-    pano_u, pano_code = encode(pano_raw)
-    order = np.lexsort((view_code, pano_code))
-    inv_code = pano_code[order]
-    P = len(pano_u)
-    size = np.bincount(inv_code, minlength=P).astype(np.int64)
-    start = np.r_[0, np.cumsum(size)[:-1]].astype(np.int64)
-    first_row = order[start]
-
     scenes = scene_ids(views)
-    pano_scene = scenes[first_row]
-    test_list = _choose_test_scenes(pano_scene, test_scenes, int(test_pairs), seed, notes)
-    pano_split = np.isin(pano_scene, np.asarray(test_list, dtype=str)).astype(np.int8)
-    # a panorama whose views disagree on the scene would straddle: refuse
-    if (scenes[order] != np.repeat(pano_scene, size)).any():
+    pano_scene = scenes[p.first_row]
+    if (scenes[order] != np.repeat(pano_scene, p.size)).any():
         raise DatagenError("views: a panorama's views carry different scene ids")
+    pano_split = held_out(pano_scene, rule, params.seed).astype(np.int8)
+    pano_core = np.asarray(core, bool)[p.first_row]
+    stats: dict = {"panos": int(pano_core.sum())}
 
-    def col(name):
-        return np.asarray(views[name], dtype=np.float64)[order]
+    seed, f = params.seed, params.factor
+    order_tag = K.purpose(seed, "order")
+    per_pano = 5 * p.size if params.pairs_per_pano is None else np.full(len(p.size), params.pairs_per_pano)
+    per_pano = np.where(pano_core, per_pano, 0).astype(np.int64)
+    combos = p.size * (p.size - 1) // 2
+    same = same_pairs(p, per_pano * f, K.purpose(seed, "same"), order_tag)
+    short = pano_core & (per_pano > combos)
+    stats.update(same_short=int(short.sum()), same_asked=int(per_pano.sum()),
+                 same_possible=int(np.minimum(per_pano, combos).sum()),
+                 same_lo=int(combos[short].min()) if short.any() else None,
+                 same_hi=int(combos[short].max()) if short.any() else None)
+    want = np.zeros((2, 2), np.int64)
+    for s in range(2):
+        want[s, SAME] = int(np.minimum(per_pano, combos)[pano_split == s].sum())
+    drawn = [(same, SAME)]
+    if params.max_translation is not None:
+        pos = np.stack([np.asarray(views[c], np.float64)[p.first_row] for c in ("east_m", "north_m", "up_m")],
+                       axis=1)
+        per_x = 10 * p.size if params.cross_pairs_per_pano is None else np.full(len(p.size),
+                                                                                 params.cross_pairs_per_pano)
+        cross = cross_pairs(p, pos, pano_split, pano_core, per_x.astype(np.int64) * f, params.max_translation,
+                            params.min_translation, K.purpose(seed, "cross"), order_tag, f)
+        stats.update(cross.stats)
+        drawn.append((cross, CROSS))
+    a = np.concatenate([d.a for d, _ in drawn]).astype(np.int64)
+    b = np.concatenate([d.b for d, _ in drawn]).astype(np.int64)
+    kind = np.concatenate([np.full(len(d.a), k, np.int8) for d, k in drawn])
+    key = np.concatenate([d.ident for d, _ in drawn]).astype(np.uint64)
+    pano_of = np.repeat(np.arange(len(p.size)), p.size)
+    split = pano_split[pano_of[a]]
+    for s in range(2):
+        want[s, CROSS] = int(np.sum((kind == CROSS) & (split == s))) // f
+    stats["want"] = want.tolist()
+    R = view_rotations(views)
+    v1, v2 = order[a], order[b]
+    cls = overlap_codes(pair_angles(R, v1, v2)).astype(np.int8)
+    test = sorted(set(pano_scene[pano_core & (pano_split == 1)].tolist()))
+    return Candidates(v1, v2, key, split, kind, cls, stats, test)
 
-    R = view_rotations(views)[order]
 
-    rng_same = stream(seed, "same")
-    rng_cross = stream(seed, "cross")
-    rng_mix = stream(seed, "mix")
-    per_pano = 5 * size if pairs_per_pano is None else np.full(P, int(pairs_per_pano), np.int64)
-    combos = size * (size - 1) // 2  # distinct pairs of two views of one panorama
-    factor = 1 if weights is None else CANDIDATE_FACTOR
-    mix = mix_text(overlap_mix)
-    a, b = _within_pano(start, size, per_pano * factor, n, rng_same)
-    if weights is not None:
-        want = int(np.minimum(per_pano, combos).sum())
-        a, b = _apply_mix(a, b, R, weights, want, rng_mix, kind="same-panorama", mix=mix, notes=notes)
-    short = per_pano > combos
-    if pairs_per_pano is not None and short.any():  # asked for more than there are: say so
-        lo, hi = int(combos[short].min()), int(combos[short].max())
-        notes.append(f"--pairs-per-pano {int(pairs_per_pano)}: {int(short.sum())} of {P} panorama(s) have "
-                     f"fewer distinct view pairs (k views: k(k-1)/2 = {lo}{f'..{hi}' if hi > lo else ''}): "
-                     f"{int(np.minimum(per_pano, combos).sum())} same-panorama pairs possible of "
-                     f"{int(per_pano.sum())} asked, {len(a)} drawn")
-    kinds = [(a, b)]
+def cell_counts(c: Candidates, bits: int) -> np.ndarray:
+    """Candidates per (bucket, split, kind, class)."""
+    from datagen.pairs.cuts import bucket_of
+    flat = ((bucket_of(c.key, bits) * 2 + c.split) * 2 + c.kind) * 3 + c.cls
+    return np.bincount(flat, minlength=(1 << bits) * 12).reshape(1 << bits, 2, 2, 3)
 
-    if max_translation is not None:
-        pos = np.stack([col("east_m"), col("north_m"), col("up_m")], axis=1)[start]
-        per_pano_x = 10 * size if cross_pairs_per_pano is None else np.full(P, int(cross_pairs_per_pano), np.int64)
-        ca, cb, plan = _cross_pano(pos, pano_split, start, size, per_pano_x * factor,
-                                   float(max_translation), min_translation, n, rng_cross, factor)
-        if weights is not None and len(ca):
-            want = int(len(ca) // factor)
-            ca, cb = _apply_mix(ca, cb, R, weights, want, rng_mix, kind="cross-panorama", mix=mix, notes=notes)
-        if cross_pairs_per_pano is not None and plan.short_edges:
-            notes.append(f"--cross-pairs-per-pano {int(cross_pairs_per_pano)}: {plan.short_edges} of "
-                         f"{plan.edges} neighbouring panorama pair(s) have fewer distinct view pairs than "
-                         f"their share: about {plan.possible:.0f} cross pairs possible of {plan.asked:.0f} "
-                         f"asked, {len(ca)} drawn")
-        if plan.edges == 0:
-            notes.append(f"no two panoramas lie within {max_translation} m of each other: no cross pairs")
-        kinds.append((ca, cb))
-    a = np.concatenate([k[0] for k in kinds])
-    b = np.concatenate([k[1] for k in kinds])
-    split = pano_split[inv_code[a]]
 
-    # test split: a random subset of the held-out scenes' pairs
-    test_idx = np.flatnonzero(split == 1)
-    if test_list and len(test_idx) < test_pairs:
-        notes.append(f"held-out scenes give only {len(test_idx)} test pairs (asked for {test_pairs})")
-    keep = split == 0
-    if len(test_idx):
-        pick = stream(seed, "test-subset").permutation(len(test_idx))[: int(test_pairs)]
-        keep[test_idx[np.sort(pick)]] = True
-    a, b, split = a[keep], b[keep], split[keep]
-    return Selection(order[a], order[b], split.astype(np.int8), test_list, notes)
+def merge_stats(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        if k not in out or out[k] is None:
+            out[k] = v
+        elif v is None:
+            continue
+        elif k == "same_lo":
+            out[k] = min(out[k], v)
+        elif k == "same_hi":
+            out[k] = max(out[k], v)
+        elif k == "want":
+            out[k] = (np.asarray(out[k]) + np.asarray(v)).tolist()
+        else:
+            out[k] = out[k] + v
+    return out
+
+
+def selection_notes(stats: dict, keep: np.ndarray, cap: np.ndarray, params: PairParams, rule) -> list[str]:
+    notes = []
+    kept = keep.sum(axis=(0, 3))  # split, kind
+    if params.pairs_per_pano is not None and stats.get("same_short"):
+        lo, hi = stats["same_lo"], stats["same_hi"]
+        notes.append(f"--pairs-per-pano {params.pairs_per_pano}: {stats['same_short']} of {stats['panos']} "
+                     f"panorama(s) have fewer distinct view pairs (k views: k(k-1)/2 = {lo}"
+                     f"{f'..{hi}' if hi > lo else ''}): {stats['same_possible']} same-panorama pairs possible "
+                     f"of {stats['same_asked']} asked, {int(kept[:, SAME].sum())} drawn")
+    if params.max_translation is not None:
+        if params.cross_pairs_per_pano is not None and stats.get("short_edges"):
+            notes.append(f"--cross-pairs-per-pano {params.cross_pairs_per_pano}: {stats['short_edges']} of "
+                         f"{stats['edges']} neighbouring panorama pair(s) have fewer distinct view pairs than "
+                         f"their share: about {stats['cross_possible']:.0f} cross pairs possible of "
+                         f"{stats['cross_asked']:.0f} asked, {int(kept[:, CROSS].sum())} drawn")
+        if not stats.get("edges"):
+            notes.append(f"no two panoramas lie within {params.max_translation:g} m of each other: no cross pairs")
+    n_test = int(keep[:, 1].sum())
+    if rule[0] != "none" and n_test < params.test_pairs:
+        notes.append(f"held-out scenes give only {n_test} test pairs (asked for {params.test_pairs})")
+    return notes
+
+
+@dataclass
+class Selection:
+    """Chosen pairs: row indices into the views table as given, split (0 train, 1 test), order key.
+
+    Rows are in their final order: train then test, each by order key.
+    """
+    view1: np.ndarray
+    view2: np.ndarray
+    split: np.ndarray
+    test_scenes: list[str]
+    notes: list[str] = field(default_factory=list)
+    key: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.view1)
+
+
+def select_pairs(views: Mapping[str, np.ndarray], *, max_translation=None, min_translation=None,
+                 pairs_per_pano=None, cross_pairs_per_pano=None, overlap_mix="natural",
+                 test_pairs: int = 1000, test_scenes=None, seed: int = 0) -> Selection:
+    """Choose same- and cross-panorama pairs and their split, in memory; deterministic from `seed`.
+
+    Defaults: pairs_per_pano = 5 x the panorama's view count (each view in ~10 pairs), at most
+    every distinct pair; cross_pairs_per_pano = 10 x its view count: the cross pairs a panorama
+    takes part in, spread evenly over its neighbours (so each view is in ~10 cross pairs too).
+    """
+    params = pair_params(max_translation=max_translation, min_translation=min_translation,
+                         pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
+                         overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)
+    notes: list[str] = []
+    scenes = np.unique(scene_ids(views))
+    rule = test_rule(K.string_keys(scenes), test_scenes, params, notes)
+    c = unit_candidates(views, np.ones(len(views["view_id"]), bool), params, rule)
+    keep, cap = plan_cuts(cell_counts(c, 0), np.asarray(c.stats["want"]), params.weight_map, params.test_pairs,
+                          params.mix, notes)
+    idx = apply_cuts(c.key, c.split, c.kind, c.cls, keep[0], int(cap[0]))
+    idx = idx[np.argsort(c.split[idx], kind="stable")]  # train then test, each in key order
+    notes = notes + selection_notes(c.stats, keep, cap, params, rule)
+    return Selection(c.view1[idx], c.view2[idx], c.split[idx].astype(np.int8), c.test_scenes, notes, c.key[idx])

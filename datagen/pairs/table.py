@@ -16,7 +16,7 @@ import pyarrow as pa
 from datagen import geometry as geo
 from datagen import storage
 from datagen.pairs.labels import LABEL_COLUMNS, pair_labels
-from datagen.pairs.select import Selection, stream
+from datagen.pairs.select import Selection
 from datagen.shards.layout import PAIRS_DIR, SPLITS
 from datagen.shards.tar import shard_name, write_shard
 
@@ -24,12 +24,9 @@ TABLE_COLUMNS = (*LABEL_COLUMNS, "shard", "index")
 
 
 def build_pairs(views, sel: Selection, *, shard_size: int, seed: int) -> dict[str, np.ndarray]:
-    """Label rows in final order: train then test, each globally shuffled, with pair_id/shard/index."""
-    parts = []
-    for code, split in enumerate(SPLITS):
-        idx = np.flatnonzero(sel.split == code)
-        idx = idx[stream(seed, f"shuffle-{split}").permutation(len(idx))]
-        parts.append((split, idx))
+    """Label rows in final order (the selection's: train then test, each by order key), with
+    pair_id/shard/index."""
+    parts = [(split, np.flatnonzero(sel.split == code)) for code, split in enumerate(SPLITS)]
     order = np.concatenate([p[1] for p in parts]).astype(np.int64)
     rows = pair_labels(views, sel.view1[order], sel.view2[order])
     split_col, pid, shard, index = [], [], [], []

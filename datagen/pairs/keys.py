@@ -1,0 +1,53 @@
+"""Counter-based randomness for pairing: 64-bit hashes of (seed, purpose, id, counter).
+
+Every random choice of the pair stage is a hash of what it is about (a panorama's key and a
+draw counter, a pair of panoramas, a pair's identity) rather than a draw from a shared stream,
+so a unit that sees a panorama or a neighbouring pair computes the same choice for it as any
+other unit would: the partition into units never changes the result. splitmix64 is used for
+mixing (fast, vectorised in numpy, good avalanche); ids become keys by blake2b.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from datagen import seeding
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+TOP = float(2 ** 64)
+
+
+def mix64(x) -> np.ndarray:
+    """The splitmix64 finaliser, elementwise on uint64 (wrapping arithmetic)."""
+    x = np.asarray(x, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * _M1
+        x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def combine(*parts) -> np.ndarray:
+    """One 64-bit hash of several uint64 parts (arrays broadcast)."""
+    h = np.zeros((), np.uint64)
+    with np.errstate(over="ignore"):
+        for p in parts:
+            h = mix64(h ^ (np.asarray(p, dtype=np.uint64) + _GOLDEN))
+    return h
+
+
+def purpose(seed: int, tag: str) -> np.uint64:
+    """The key of one purpose under one seed ("same", "cross", "order", "scene", ...)."""
+    return np.uint64(int(combine(np.uint64(seed & (2 ** 64 - 1)), np.uint64(seeding.tag_key(tag)))))
+
+
+def string_keys(strings) -> np.ndarray:
+    """64-bit keys of ids (blake2b): the same id gets the same key in every unit and run."""
+    return np.fromiter((int.from_bytes(hashlib.blake2b(str(s).encode("utf-8"), digest_size=8).digest(), "little")
+                        for s in strings), dtype=np.uint64, count=len(strings))
+
+
+def uniform(h) -> np.ndarray:
+    """Floats in [0, 1) from hashes (53 high bits)."""
+    return (np.asarray(h, np.uint64) >> np.uint64(11)).astype(np.float64) * (1.0 / 2 ** 53)
