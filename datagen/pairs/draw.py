@@ -53,10 +53,13 @@ class Drawn:
 
 
 def _first_distinct(g, ctr, a, b, need):
-    """Per group g (arrays sorted by (g, ctr)): the first need[g] pairs distinct in either order."""
+    """Per group g (arrays sorted by (g, ctr)): the first need[g] pairs distinct in either order.
+
+    Two view positions fix the group (a panorama, or a pair of panoramas), so (lo, hi) is the key.
+    """
     lo, hi = np.minimum(a, b).astype(np.int64), np.maximum(a, b).astype(np.int64)
-    key = np.stack([g, lo, hi], axis=1)
-    _, first = np.unique(key, axis=0, return_index=True)
+    n = int(hi.max()) + 1 if len(hi) else 1
+    _, first = np.unique(lo * n + hi, return_index=True)
     keep = np.sort(first)
     g, ctr, a, b = g[keep], ctr[keep], a[keep], b[keep]
     starts = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1] if len(g) else np.zeros(0, np.int64)

@@ -80,9 +80,12 @@ def overlap_codes(angle_deg: np.ndarray) -> np.ndarray:
     return codes
 
 
-def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
-                rotations: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Label columns (without pair_id/split/shard/index) for pairs of rows (view1[k], view2[k])."""
+STRING_COLUMNS = ("view1", "view2", "pano1", "pano2", "scene1", "scene2", "overlap")
+
+
+def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
+                   rotations: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The numeric label columns (no ids, no overlap class name) for pairs of rows (view1[k], view2[k])."""
     def col(name, rows):
         return np.asarray(views[name], dtype=np.float64)[rows]
 
@@ -92,7 +95,6 @@ def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.nd
     rel_yaw = geo.wrap_deg(wy2 - wy1)
     pano_id = np.asarray(views["pano_id"]).astype(str)
     _, pano_code = encode(pano_id)
-    scenes = scene_ids(views)
     same = pano_code[view1] == pano_code[view2]
     if all(c in views for c in ("east_m", "north_m", "up_m")):
         enu = np.stack([np.asarray(views[c], np.float64) for c in ("east_m", "north_m", "up_m")], axis=1)
@@ -111,17 +113,25 @@ def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.nd
         t[s0:s0 + CHUNK] = np.matmul(R1, geo.enu_to_world(d)[..., None])[..., 0]
         dist[s0:s0 + CHUNK] = np.linalg.norm(d, axis=1)
     angle = geo.geodesic_deg(rot)
-    view_id = np.asarray(views["view_id"]).astype(str)
     return {
-        "view1": view_id[view1], "view2": view_id[view2],
-        "pano1": pano_id[view1], "pano2": pano_id[view2],
-        "scene1": scenes[view1], "scene2": scenes[view2],
         "yaw1_deg": col("yaw_deg", view1), "yaw2_deg": col("yaw_deg", view2),
         "world_yaw1_deg": wy1, "world_yaw2_deg": wy2,
         "pitch1_deg": p1, "pitch2_deg": p2,
         "rel_yaw_deg": rel_yaw, "rel_yaw_bin": geo.angle_to_bin(rel_yaw),
         "pitch1_bin": geo.angle_to_bin(p1), "pitch2_bin": geo.angle_to_bin(p2),
         "rotation": rot.reshape(-1, 9), "angle_deg": angle,
-        "overlap": np.asarray(geo.overlap_class(angle)).reshape(-1).astype(str),
         "translation": t, "translation_m": dist,
     }
+
+
+def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
+                rotations: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Label columns (without pair_id/split/shard/index) for pairs of rows (view1[k], view2[k])."""
+    out = numeric_labels(views, view1, view2, rotations)
+    pano_id = np.asarray(views["pano_id"]).astype(str)
+    scenes = scene_ids(views)
+    view_id = np.asarray(views["view_id"]).astype(str)
+    out.update({"view1": view_id[view1], "view2": view_id[view2], "pano1": pano_id[view1],
+                "pano2": pano_id[view2], "scene1": scenes[view1], "scene2": scenes[view2],
+                "overlap": np.asarray(geo.overlap_class(out["angle_deg"])).reshape(-1).astype(str)})
+    return out

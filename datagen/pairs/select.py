@@ -191,6 +191,10 @@ class Candidates:
     stats: dict = field(default_factory=dict)
     test_scenes: list = field(default_factory=list)   # held-out scenes of the core panoramas
 
+    def take(self, idx: np.ndarray) -> "Candidates":
+        return Candidates(*(getattr(self, f)[idx] for f in ("view1", "view2", "key", "split", "kind", "cls")),
+                          self.stats, self.test_scenes)
+
 
 def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: PairParams, rule) -> Candidates:
     """The candidates of the core panoramas (views with core True) and the cross pairs they own."""
@@ -241,9 +245,8 @@ def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: P
     for s in range(2):
         want[s, CROSS] = int(np.sum((kind == CROSS) & (split == s))) // f
     stats["want"] = want.tolist()
-    R = view_rotations(views)
     v1, v2 = order[a], order[b]
-    cls = overlap_codes(pair_angles(R, v1, v2)).astype(np.int8)
+    cls = overlap_codes(pair_angles(view_rotations(views), v1, v2)).astype(np.int8)
     test = sorted(set(pano_scene[pano_core & (pano_split == 1)].tolist()))
     return Candidates(v1, v2, key, split, kind, cls, stats, test)
 

@@ -3,29 +3,41 @@
 Outputs under DIR: `pairs/{train,test}-NNNNNN.tar` (samples `<pair_id>.img1.jpg`, `.img2.jpg`,
 `.json`), `pairs.parquet` (labels + shard + index), and a `pair` section in dataset.json
 (parameters, counts, notes, per-shard sha256/size/count). Image bytes are never decoded.
+With store="index" no tar is written: pairs.parquet also carries where each view's JPEG lies.
+
+The stage runs out of core as waves of units on the executor (datagen.pairs.units): scan and
+partition views.parquet by row group, draw each spatial unit's pairs into key-range buckets,
+shuffle each bucket, write each shard; the driver holds counts, never pairs or views.
 
 Pairing reads only a finished render, and every view shard a pair shard copies from is checked
 against the size and sha256 the render recorded, once per run, before anything is written.
 """
 from __future__ import annotations
 
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from datagen import DatagenError
 from datagen import executor as ex
 from datagen import storage
-from datagen.pairs.select import parse_overlap_mix, parse_test_scenes, select_pairs
-from datagen.pairs.table import (build_pairs, count_pairs, pairs_table, shard_columns, shard_ranges,
-                                 write_pair_shard)
+from datagen.pairs import units as U
+from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
+from datagen.pairs.cuts import plan_cuts
+from datagen.pairs.select import merge_stats, pair_params, parse_test_scenes, selection_notes, test_rule
+from datagen.pairs.table import count_pairs
 from datagen.progress import Bar
 from datagen.shards import manifest
-from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, VIEWS_PARQUET
-from datagen.shards.manifest import read_views
-from datagen.shards.tar import sha256_file
+from datagen.shards.layout import (PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEW_COLUMNS, VIEWS_KIND,
+                                   VIEWS_PARQUET)
+from datagen.shards.tar import sha256_file, shard_name
 from datagen.storage import listdir, remove, remove_temporaries
 
 
@@ -101,37 +113,183 @@ def check_view_shards(data_dir, shards: list[str], render: dict, workers: int = 
                                "rerun datagen render")
 
 
+UNIT_VIEWS = 40_000       # views per pairing unit (core), ~0.5M candidate pairs at the defaults
+BUCKET_PAIRS = 500_000    # candidate pairs per shuffle bucket
+STORES = ("shards", "index")
+INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
+
+
+def _remove_tree(folder) -> None:
+    for name in listdir(folder, temporary=True):
+        p = storage.join(folder, name)
+        if storage.is_url(p) or not Path(p).is_dir():
+            remove(p)
+        else:
+            _remove_tree(p)
+    if not storage.is_url(folder) and Path(folder).is_dir():
+        Path(folder).rmdir()
+
+
+def _map(fn, units, n_workers, executor, ray_address, label, progress):
+    with Bar(label, len(units), enabled=progress and bool(units), transient=True) as bar:
+        return list(ex.map_units(fn, units, n_workers, on_done=lambda r: bar.advance(), executor=executor,
+                                 ray_address=ray_address))
+
+
+def _plan_views(views_path):
+    pf = U.views_file(views_path)
+    manifest.check_table_version(views_path, pf.schema_arrow.empty_table(), kind=VIEWS_KIND)
+    missing = [c for c in VIEW_COLUMNS if c not in pf.schema_arrow.names]
+    if missing:
+        raise DatagenError(f"{views_path}: missing column(s) {', '.join(missing)}")
+    sizes = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
+    return sizes, np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
+
+
+def _check_scan(scans, views_path) -> None:
+    bad = sum(s["bad_views"] for s in scans)
+    if bad and bad == sum(s["views"] for s in scans):
+        raise DatagenError(f"{views_path}: no panorama has a position (east_m/north_m/up_m are NaN); "
+                           "--max-translation needs positions in the catalog")
+    if bad:
+        first = next(s["bad_first"] for s in scans if s["bad_first"] is not None)
+        raise DatagenError(f"{views_path}: panorama {first!r} has no position (NaN), "
+                           f"{sum(s['bad_panos'] for s in scans)} panorama(s) in all; "
+                           "--max-translation needs a position for every panorama")
+
+
+def _shard_plan(n_split: dict, runs_n: list, data_dir, shard_size: int):
+    """Each pair shard: (relpath, split, first position, [(run path, lo, hi)])."""
+    plan = []
+    for s, split in enumerate(SPLITS):
+        spans, pos = [], 0  # (run path, row offset of this split in the run, first pos, n)
+        for b, n in enumerate(runs_n):
+            off = 0 if s == 0 else n["train"]
+            spans.append((U.work_path(data_dir, "runs", b), off, pos, n[split]))
+            pos += n[split]
+        for i in range(-(-n_split[split] // shard_size)):
+            lo, hi = i * shard_size, min((i + 1) * shard_size, n_split[split])
+            slices = [(p, off + max(lo, p0) - p0, off + min(hi, p0 + m) - p0)
+                      for p, off, p0, m in spans if m and p0 < hi and p0 + m > lo]
+            plan.append((f"{PAIRS_DIR}/{shard_name(split, i)}", split, lo, slices))
+    return plan
+
+
+def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) -> dict:
+    """Stream the runs into one pairs.parquet (train then test), a few thousand rows at a time."""
+    from datagen import FORMAT_VERSION
+    counts = None
+    schema = None
+    with storage.atomic_write(path) as f:
+        writer = None
+        for s, split in enumerate(SPLITS):
+            pos = 0
+            for b, n in enumerate(runs_n):
+                if not n[split]:
+                    continue
+                off = 0 if s == 0 else n["train"]
+                run = U.work_path(data_dir, "runs", b)
+                for lo in range(0, n[split], 65536):
+                    hi = min(lo + 65536, n[split])
+                    rows = U.read_rows([(run, off + lo, off + hi)])
+                    t = U.final_columns(rows, split, pos + lo, shard_size, PAIRS_DIR)
+                    if store == "index":
+                        for j in "12":
+                            t = t.append_column(f"view{j}_shard", rows.column(f"_src{j}"))
+                            t = t.append_column(f"view{j}_offset", rows.column(f"_off{j}"))
+                            t = t.append_column(f"view{j}_size", rows.column(f"_size{j}"))
+                    c = count_pairs({k: t.column(k).to_numpy(zero_copy_only=False)
+                                     for k in ("split", "pano1", "pano2", "overlap")})
+                    counts = c if counts is None else _add_counts(counts, c)
+                    if writer is None:
+                        meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
+                        schema = t.schema.with_metadata(meta)
+                        writer = pq.ParquetWriter(f, schema, compression="zstd")
+                    writer.write_table(t.cast(schema))
+                pos += n[split]
+        if writer is None:  # no pair at all: an empty table of the same columns
+            empty = U.final_columns(_empty_labels(), "train", 0, shard_size, PAIRS_DIR)
+            meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
+            writer = pq.ParquetWriter(f, empty.schema.with_metadata(meta), compression="zstd")
+            writer.write_table(empty)
+        writer.close()
+    return counts or count_pairs({k: np.zeros(0, str) for k in ("split", "pano1", "pano2", "overlap")})
+
+
+def _empty_labels() -> pa.Table:
+    from datagen.pairs.labels import LABEL_COLUMNS
+    cols = {}
+    for n in LABEL_COLUMNS:
+        if n in ("rotation", "translation"):
+            cols[n] = pa.array([], pa.list_(pa.float64()))
+        elif n.endswith("_bin"):
+            cols[n] = pa.array([], pa.int64())
+        elif n.endswith(("_deg", "_m")):
+            cols[n] = pa.array([], pa.float64())
+        else:
+            cols[n] = pa.array([], pa.string())
+    return pa.table(cols)
+
+
+def _add_counts(a: dict, b: dict) -> dict:
+    return {s: {k: {c: a[s][k][c] + b[s][k][c] for c in a[s][k]} for k in a[s]} for s in a}
+
+
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
                  cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
                  shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
-                 progress=True) -> PairSummary:
+                 progress=True, store="shards", unit_views=UNIT_VIEWS, bucket_pairs=BUCKET_PAIRS) -> PairSummary:
     """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
     t0 = time.perf_counter()
     data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://...
     views_path = data_dir / VIEWS_PARQUET
     if int(shard_size) < 1:
         raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")
-    parse_overlap_mix(overlap_mix)  # fail on bad options before reading anything large
+    if store not in STORES:
+        raise DatagenError(f"--store {store!r}: expected one of {', '.join(STORES)}")
+    pp = pair_params(max_translation=max_translation, min_translation=min_translation,
+                     pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
+                     overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)  # bad options: before reading
     test_spec = parse_test_scenes(test_scenes)
-    views = read_views(data_dir)
+    if not views_path.exists():
+        raise DatagenError(f"{views_path}: does not exist (run `datagen render` first)")
     doc = manifest.read_dataset(data_dir)
+    sizes, row0 = _plan_views(views_path)
     unfinished = manifest.unfinished_stage(doc, "render")
     if unfinished:
         raise DatagenError(f"{manifest.dataset_path(data_dir)}: {unfinished}")
+    n_workers = ex.default_workers() if workers is None else max(1, int(workers))
+    run = dict(n_workers=n_workers, executor=executor, ray_address=ray_address, progress=progress)
+    width = None if max_translation is None else CELL_FACTOR * float(max_translation)
+    halo = 0.0 if max_translation is None else HALO_FACTOR * float(max_translation)
+
+    # 1. scan: cells, scenes, checks
+    scans = _map(U.scan, [(str(views_path), i, width) for i in range(len(sizes))], label="pair scan", **run)
     if max_translation is not None:
-        check_positions(views, str(views_path))
-    sel = select_pairs(views, max_translation=max_translation, min_translation=min_translation,
-                       pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
-                       overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes, seed=seed)
-    rows = build_pairs(views, sel, shard_size=int(shard_size), seed=seed)
+        _check_scan(scans, views_path)
+    notes: list[str] = []
+    scene_keys = np.unique(np.concatenate([s["scenes"] for s in scans] or [np.zeros(0, np.uint64)]))
+    rule = test_rule(scene_keys, test_scenes, pp, notes)
+    cell_ids, inv = np.unique(np.concatenate([s["cells"] for s in scans] or [np.zeros(0, np.uint64)]),
+                              return_inverse=True)
+    cell_n = np.bincount(inv, weights=np.concatenate([s["counts"] for s in scans] or [np.zeros(0)]),
+                         minlength=len(cell_ids)).astype(np.int64)
+    bounds = pack(cell_ids, cell_n, int(unit_views))
+    n_views = sum(s["views"] for s in scans)
+    per_view = (5 if pairs_per_pano is None else pairs_per_pano / max(1, n_views / max(1, sum(
+        s["panos"] for s in scans)))) + (0 if max_translation is None else 5 if cross_pairs_per_pano is None
+                                         else cross_pairs_per_pano / 2)
+    est = n_views * per_view * pp.factor
+    bits = int(max(0, np.ceil(np.log2(max(1.0, est / max(1, int(bucket_pairs)))))))
+    del scans  # the driver keeps counts only
 
     params = {"max_translation": max_translation, "min_translation": min_translation,
               "pairs_per_pano": pairs_per_pano, "cross_pairs_per_pano": cross_pairs_per_pano,
               "overlap_mix": overlap_mix if isinstance(overlap_mix, str) else dict(overlap_mix),
-              "test_pairs": int(test_pairs),
-              "test_scenes": test_spec, "shard_size": int(shard_size), "seed": int(seed),
-              "views_sha256": sha256_file(views_path)}
-    shard_rel = sorted(set(rows["shard"].tolist()))
+              "test_pairs": int(test_pairs), "test_scenes": test_spec, "shard_size": int(shard_size),
+              "seed": int(seed), "views_sha256": sha256_file(views_path)}
+    if store != "shards":
+        params["store"] = store
     old = doc.get("pair")
     existing = [f"{PAIRS_DIR}/{n}" for n in listdir(data_dir / PAIRS_DIR) if n.endswith(".tar")]
     same_plan = isinstance(old, dict) and not manifest.param_differences(old.get("params", {}), params)
@@ -141,12 +299,53 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                     if isinstance(old, dict) else "pair shards of unknown origin")
             raise DatagenError(f"{data_dir}: already holds different pair data ({what}); "
                                "pass --overwrite to replace it")
-    recorded = {s["path"]: s for s in (old or {}).get("shards", [])} if same_plan else {}
 
-    # which shards to write: a shard of this plan that is unchanged since written is kept
-    by_shard = shard_ranges(rows)
+    # the work folder belongs to one plan: another plan's is removed, a killed run's temporaries too
+    work = data_dir / U.WORK_DIR
+    plan_doc = {"params": params, "units": len(bounds), "bits": bits, "groups": len(sizes),
+                "unit_views": int(unit_views), "bucket_pairs": int(bucket_pairs)}
+    plan_path = work / "plan.json"
+    if work.exists() and (not plan_path.exists() or manifest.read_json(plan_path) != json.loads(manifest.json_bytes(plan_doc))):
+        _remove_tree(work)
+    if not plan_path.exists():
+        manifest.write_json(plan_path, plan_doc)
+    for sub in ("cells", "buckets", "runs"):
+        remove_temporaries(work / sub)
+
+    # 2. partition views by unit, 3. draw each unit's candidates into buckets
+    todo = [(str(views_path), i, int(row0[i]), bounds, width, halo, U.work_path(data_dir, "cells", i))
+            for i in range(len(sizes)) if not storage.exists(U.work_path(data_dir, "cells", i))]
+    _map(U.partition, todo, label="pair partition", **run)
+    out = [U.work_path(data_dir, "buckets", u) for u in range(len(bounds))]
+    todo = [(str(data_dir), u, len(sizes), pp, rule, bits, out[u]) for u in range(len(bounds))
+            if not storage.exists(out[u])]
+    _map(U.draw, todo, label="pair units", **run)
+    counts = np.zeros((1 << bits, 2, 2, 3), np.int64)
+    stats: dict = {}
+    test_list: set = set()
+    for path in out:
+        r = U.unit_result(path)
+        counts += np.asarray(r["counts"], np.int64)
+        stats = merge_stats(stats, r["stats"])
+        test_list.update(r["test_scenes"])
+    keep, cap = plan_cuts(counts, np.asarray(stats.get("want", np.zeros((2, 2))), np.int64), pp.weight_map,
+                          pp.test_pairs, pp.mix, notes)
+    notes += selection_notes(stats, keep, cap, pp, rule)
+
+    # 4. shuffle each bucket
+    runs = [U.work_path(data_dir, "runs", b) for b in range(1 << bits)]
+    todo = [(str(data_dir), b, len(bounds), keep[b].tolist(), int(cap[b]), runs[b]) for b in range(1 << bits)
+            if not storage.exists(runs[b])]
+    _map(U.shuffle, todo, label="pair shuffle", **run)
+    runs_n = [{"train": int(keep[b, 0].sum()), "test": int(cap[b])} for b in range(1 << bits)]
+    n_split = {s: sum(n[s] for n in runs_n) for s in SPLITS}
+    plan = _shard_plan(n_split, runs_n, str(data_dir), int(shard_size))
+    shard_rel = [p[0] for p in plan]
+
+    # 5. pair shards: a shard of this plan that is unchanged since written is kept
+    recorded = {s["path"]: s for s in (old or {}).get("shards", [])} if same_plan else {}
     todo, done = [], {}
-    for rel in shard_rel:
+    for rel, split, lo, slices in (plan if store == "shards" else []):
         path = data_dir / rel
         if same_plan and path.exists():
             rec = recorded.get(rel)
@@ -154,38 +353,35 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                 done[rel] = rec  # a damaged one is rewritten
                 continue
             if not rec:
-                done[rel] = {"path": rel, "count": len(by_shard[rel]), "size": path.stat().st_size,
+                done[rel] = {"path": rel, "count": sum(h - l for _, l, h in slices), "size": path.stat().st_size,
                              "sha256": sha256_file(path)}
                 continue
-        todo.append(rel)
-    n_workers = ex.default_workers() if workers is None else max(1, int(workers))
+        todo.append((str(data_dir), rel, split, lo, int(shard_size), PAIRS_DIR, slices))
     # before anything changes: the view shards these pair shards copy from are as rendered
-    used = set()
-    for rel in todo:
-        r = by_shard[rel]
-        used.update(views["shard"][rows["_row1"][r.start:r.stop]].tolist())
-        used.update(views["shard"][rows["_row2"][r.start:r.stop]].tolist())
+    used: set = set()
+    for unit in todo:
+        rows = U.read_rows(unit[-1])
+        for j in "12":
+            used.update(pc.unique(rows.column(f"_src{j}")).to_pylist())
     check_view_shards(data_dir, sorted(used), doc["render"], n_workers)
-
-    for rel in existing:  # stale shards (another plan, or names this plan no longer has)
-        if not same_plan or rel not in shard_rel:
+    for rel in existing:  # stale shards (another plan or store, or names this plan no longer has)
+        if not same_plan or rel not in shard_rel or store != "shards":
             remove(data_dir / rel)
     for folder in (data_dir, data_dir / PAIRS_DIR):  # a killed run's temporaries: never merged
         remove_temporaries(folder)
     # mark the plan before writing, so an interrupted run's complete shards count on rerun
     manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "shards": []})
+    for r in _map(U.write_shard_unit, todo, label="pair shards", **run):
+        done[r["path"]] = r
 
-    units = [(str(data_dir), rel, shard_columns(rows, views, by_shard[rel])) for rel in todo]
-    with Bar("pair shards", len(units), enabled=progress and bool(units), transient=True) as bar:
-        for r in ex.map_units(write_pair_shard, units, n_workers, on_done=lambda r: bar.advance(),
-                              executor=executor, ray_address=ray_address):
-            done[r["path"]] = r
-
-    manifest.write_table(data_dir / PAIRS_PARQUET, pairs_table(rows), kind=PAIRS_KIND)
-    counts = count_pairs(rows)
-    shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel]
-    manifest.update_dataset(data_dir, "pair", {
-        "status": "complete", "params": params, "counts": counts, "test_scenes": sel.test_scenes,
-        "notes": sel.notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards})
-    return PairSummary(str(data_dir), counts, len(rows["pair_id"]), len(units), len(shard_rel) - len(units),
-                       sel.test_scenes, sel.notes, time.perf_counter() - t0)
+    counts_out = _write_pairs_parquet(data_dir / PAIRS_PARQUET, runs_n, str(data_dir), int(shard_size), store)
+    shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel if rel in done]
+    section = {"status": "complete", "params": params, "counts": counts_out, "test_scenes": sorted(test_list),
+               "notes": notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards}
+    if store == "index":
+        section["planned_shards"] = len(shard_rel)
+    manifest.update_dataset(data_dir, "pair", section)
+    _remove_tree(work)
+    total = sum(n_split.values())
+    return PairSummary(str(data_dir), counts_out, total, len(todo), len(shards) - len(todo),
+                       sorted(test_list), notes, time.perf_counter() - t0)
