@@ -175,43 +175,34 @@ def _shard_plan(n_split: dict, runs_n: list, data_dir, shard_size: int):
     return plan
 
 
+PARQUET_ROWS = 65536  # rows per row group of pairs.parquet: fixed, so its bytes never depend on the buckets
+
+
 def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) -> dict:
-    """Stream the runs into one pairs.parquet (train then test), a few thousand rows at a time."""
+    """Stream the runs into one pairs.parquet (train then test), one row group at a time."""
     from datagen import FORMAT_VERSION
-    counts = None
-    schema = None
+    meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
+    n_split = {s: sum(n[s] for n in runs_n) for s in SPLITS}
+    counts, writer = None, None
     with storage.atomic_write(path) as f:
-        writer = None
-        for s, split in enumerate(SPLITS):
-            pos = 0
-            for b, n in enumerate(runs_n):
-                if not n[split]:
-                    continue
-                off = 0 if s == 0 else n["train"]
-                run = U.work_path(data_dir, "runs", b)
-                for lo in range(0, n[split], 65536):
-                    hi = min(lo + 65536, n[split])
-                    rows = U.read_rows([(run, off + lo, off + hi)])
-                    t = U.final_columns(rows, split, pos + lo, shard_size, PAIRS_DIR)
-                    if store == "index":
-                        for j in "12":
-                            t = t.append_column(f"view{j}_shard", rows.column(f"_src{j}"))
-                            t = t.append_column(f"view{j}_offset", rows.column(f"_off{j}"))
-                            t = t.append_column(f"view{j}_size", rows.column(f"_size{j}"))
-                    c = count_pairs({k: t.column(k).to_numpy(zero_copy_only=False)
-                                     for k in ("split", "pano1", "pano2", "overlap")})
-                    counts = c if counts is None else _add_counts(counts, c)
-                    if writer is None:
-                        meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
-                        schema = t.schema.with_metadata(meta)
-                        writer = pq.ParquetWriter(f, schema, compression="zstd")
-                    writer.write_table(t.cast(schema))
-                pos += n[split]
+        for _, split, lo, slices in _shard_plan(n_split, runs_n, data_dir, PARQUET_ROWS):
+            rows = U.read_rows(slices)
+            t = U.final_columns(rows, split, lo, shard_size, PAIRS_DIR)
+            if store == "index":
+                for j in "12":
+                    t = t.append_column(f"view{j}_shard", rows.column(f"_src{j}"))
+                    t = t.append_column(f"view{j}_offset", rows.column(f"_off{j}"))
+                    t = t.append_column(f"view{j}_size", rows.column(f"_size{j}"))
+            c = count_pairs({k: t.column(k).to_numpy(zero_copy_only=False)
+                             for k in ("split", "pano1", "pano2", "overlap")})
+            counts = c if counts is None else _add_counts(counts, c)
+            if writer is None:
+                writer = pq.ParquetWriter(f, t.schema.with_metadata(meta), compression="zstd")
+            writer.write_table(t.replace_schema_metadata(meta), row_group_size=PARQUET_ROWS)
         if writer is None:  # no pair at all: an empty table of the same columns
             empty = U.final_columns(_empty_labels(), "train", 0, shard_size, PAIRS_DIR)
-            meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
             writer = pq.ParquetWriter(f, empty.schema.with_metadata(meta), compression="zstd")
-            writer.write_table(empty)
+            writer.write_table(empty.replace_schema_metadata(meta))
         writer.close()
     return counts or count_pairs({k: np.zeros(0, str) for k in ("split", "pano1", "pano2", "overlap")})
 

@@ -1,0 +1,237 @@
+"""The pair stage out of core: units and buckets never change the pairs; bounded memory.
+
+Views tables here are written straight to views.parquet (no images) and paired with
+store="index"; the shard store's bytes are checked on the rendered fixture of test_pair.
+"""
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from datagen import DatagenError
+from datagen.pairs import units as U
+from datagen.pairs.select import select_pairs
+from datagen.pairs.stage import pair_dataset
+from datagen.shards import manifest
+from datagen.shards.layout import VIEW_SCHEMA
+from scale_support import ray_session  # noqa: F401  (fixture)
+from test_pair import load_pairs, street_dir  # noqa: F401  (fixture)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def street_views(n_panos: int, views: int, *, n_streets: int = 4, seed: int = 0) -> dict:
+    """Panoramas 3-5 m apart along slowly turning random walks that cross; a scene per street."""
+    rng = np.random.default_rng(seed)
+    per = -(-n_panos // n_streets)
+    side = per * 2.0
+    start = rng.uniform(0, side, (n_streets, 2))
+    head = rng.uniform(0, 2 * np.pi, (n_streets, 1)) + np.cumsum(rng.normal(0, 0.1, (n_streets, per)), 1)
+    step = rng.uniform(3.0, 5.0, (n_streets, per))
+    xy = (start[:, None] + np.cumsum(np.stack([np.cos(head), np.sin(head)], -1) * step[..., None], 1))
+    xy = xy.reshape(-1, 2)[:n_panos]
+    scene = np.repeat(np.arange(n_streets), per)[:n_panos]
+    n = n_panos * views
+    heading = np.repeat(rng.uniform(-180, 180, n_panos), views)
+    yaw = rng.uniform(-180, 180, n)
+    return {"view_id": np.array([f"p{i:05d}-{k:02d}" for i in range(n_panos) for k in range(views)]),
+            "pano_id": np.repeat([f"p{i:05d}" for i in range(n_panos)], views),
+            "scene_id": np.repeat([f"s{s}" for s in scene], views),
+            "yaw_deg": yaw, "pitch_deg": rng.uniform(-40, 40, n), "roll_deg": np.zeros(n),
+            "fov_deg": np.full(n, 90.0), "width": np.full(n, 64, np.int32), "height": np.full(n, 64, np.int32),
+            "shard": np.array([f"views/views-{i // 500:06d}.tar" for i in range(n)]),
+            "offset": np.arange(n, dtype=np.int64) % 500 * 1024, "size": np.full(n, 1000, np.int64),
+            "heading_deg": heading, "pano_pitch_deg": np.zeros(n), "pano_roll_deg": np.zeros(n),
+            "world_yaw_deg": (heading + yaw + 180) % 360 - 180,
+            "east_m": np.repeat(xy[:, 0], views), "north_m": np.repeat(xy[:, 1], views),
+            "up_m": np.repeat(rng.normal(0, 0.2, n_panos), views)}
+
+
+def write_views_dir(d: Path, views: dict, row_group: int | None = None) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    n = len(views["view_id"])
+    cols = {f.name: pa.array(views[f.name], f.type) if f.name in views else pa.nulls(n, f.type)
+            for f in VIEW_SCHEMA}
+    table = pa.table(cols, schema=VIEW_SCHEMA)
+    manifest.write_table(d / "views.parquet", table, kind="views")
+    if row_group:  # several row groups: several scan/partition units
+        meta = pq.read_schema(d / "views.parquet").metadata
+        pq.write_table(table.replace_schema_metadata(meta), d / "views.parquet", row_group_size=row_group)
+    manifest.update_dataset(d, "render", {"status": "complete", "shards": []})
+    return d
+
+
+KW = dict(max_translation=10.0, min_translation=2.0, pairs_per_pano=8, cross_pairs_per_pano=24, test_pairs=150,
+          shard_size=100, store="index", progress=False, seed=3)
+SMALL = dict(unit_views=400, bucket_pairs=1500)  # ~10 pairing units, 16 buckets
+
+
+@pytest.fixture(scope="module")
+def streets_dir(tmp_path_factory):
+    return write_views_dir(tmp_path_factory.mktemp("streets"), street_views(600, 6), row_group=1000)
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _count_calls(monkeypatch, name):
+    calls = []
+    real = getattr(U, name)
+    monkeypatch.setattr(U, name, lambda unit: calls.append(1) or real(unit))
+    return calls
+
+
+def test_units_and_buckets_never_change_the_pairs(tmp_path, streets_dir, monkeypatch):
+    one = _copy(streets_dir, tmp_path / "one")
+    pair_dataset(one, workers=1, unit_views=10 ** 9, bucket_pairs=10 ** 9, **KW)
+    many = _copy(streets_dir, tmp_path / "many")
+    draws, shuffles = _count_calls(monkeypatch, "draw"), _count_calls(monkeypatch, "shuffle")
+    pair_dataset(many, workers=1, **SMALL, **KW)
+    assert len(draws) >= 8 and len(shuffles) >= 8  # really split up
+    monkeypatch.undo()
+    two = _copy(streets_dir, tmp_path / "two")
+    pair_dataset(two, workers=2, **SMALL, **KW)
+    assert (many / "pairs.parquet").read_bytes() == (two / "pairs.parquet").read_bytes()
+    a, b = pq.read_table(one / "pairs.parquet"), pq.read_table(many / "pairs.parquet")
+    assert a.num_rows > 5000 and a.equals(b)
+    assert not (many / U.WORK_DIR).exists()
+    # the same pairs as the in-memory selection, in the same order
+    views = {k: np.asarray(v) for k, v in pq.read_table(one / "views.parquet").to_pydict().items() if k != "rotation"}
+    sel = select_pairs(views, **{k: v for k, v in KW.items() if k not in ("shard_size", "store", "progress")})
+    ids = views["view_id"]
+    assert ids[sel.view1].tolist() == a.column("view1").to_pylist()
+    assert ids[sel.view2].tolist() == a.column("view2").to_pylist()
+    # index store: each view's JPEG location, no tars
+    row = a.slice(0, 1).to_pylist()[0]
+    v = {r["view_id"]: r for r in pq.read_table(one / "views.parquet").to_pylist()}[row["view1"]]
+    assert (row["view1_shard"], row["view1_offset"], row["view1_size"]) == (v["shard"], v["offset"], v["size"])
+    assert not (one / "pairs").exists()
+
+
+def _neighbours(pos, split, lo, hi):
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    i, j = np.nonzero(np.triu((d >= lo) & (d <= hi) & (split[:, None] == split[None]), 1))
+    return {frozenset(p) for p in zip(i.tolist(), j.tolist())}
+
+
+def test_statistics_across_cells(tmp_path, streets_dir):
+    d = _copy(streets_dir, tmp_path / "d")
+    s = pair_dataset(d, workers=1, **SMALL, **KW)
+    t = pq.read_table(d / "pairs.parquet").to_pydict()
+    views = pq.read_table(d / "views.parquet").to_pydict()
+    pano_of = dict(zip(views["view_id"], views["pano_id"]))
+    panos = sorted(set(views["pano_id"]))
+    idx = {p: i for i, p in enumerate(panos)}
+    pos = np.zeros((len(panos), 3))
+    for p, e, n, u in zip(views["pano_id"], views["east_m"], views["north_m"], views["up_m"]):
+        pos[idx[p]] = (e, n, u)
+    keys = [frozenset(x) for x in zip(t["view1"], t["view2"])]
+    assert len(set(keys)) == len(keys)  # no pair twice, in either order, across cells and buckets
+    # the split: exact --test-pairs, no scene and no panorama on both sides
+    assert sum(x == "test" for x in t["split"]) == KW["test_pairs"]
+    split_of = {}
+    for sc1, sc2, p1, p2, sp in zip(t["scene1"], t["scene2"], t["pano1"], t["pano2"], t["split"]):
+        for k in (sc1, sc2, p1, p2):
+            assert split_of.setdefault(k, sp) == sp
+    # same-panorama pairs: exactly pairs_per_pano per training panorama
+    scene_of = dict(zip(views["pano_id"], views["scene_id"]))
+    assert s.test_scenes and set(s.test_scenes) < set(scene_of.values())
+    held = np.array([scene_of[p] in s.test_scenes for p in panos])
+    train = [p for p, h in zip(panos, held) if not h]
+    same = {}
+    for p1, p2, sp in zip(t["pano1"], t["pano2"], t["split"]):
+        if p1 == p2 and sp == "train":
+            same[p1] = same.get(p1, 0) + 1
+    assert set(same.values()) == {KW["pairs_per_pano"]} and len(same) == len(train)
+    # cross pairs: every neighbour pair of training panoramas in range gets some, none out of range
+    cross = [(idx[p1], idx[p2]) for p1, p2 in zip(t["pano1"], t["pano2"]) if p1 != p2]
+    cross_split = [sp for p1, p2, sp in zip(t["pano1"], t["pano2"], t["split"]) if p1 != p2]
+    dist = np.array([np.linalg.norm(pos[i] - pos[j]) for i, j in cross])
+    assert dist.min() >= KW["min_translation"] - 1e-9 and dist.max() <= KW["max_translation"] + 1e-9
+    split_arr = held
+    oracle = {e for e in _neighbours(pos, split_arr, KW["min_translation"], KW["max_translation"])
+              if not split_arr[next(iter(e))]}
+    got = {frozenset(c) for c, sp in zip(cross, cross_split) if sp == "train"}
+    assert got == oracle and len(oracle) > 500
+    # each training panorama takes part in ~cross_pairs_per_pano cross pairs (quotas spread over neighbours)
+    part = np.zeros(len(panos))
+    for (i, j), sp in zip(cross, cross_split):
+        if sp == "train":
+            part[i] += 1
+            part[j] += 1
+    has = np.array([any(i in e for e in oracle) for i in range(len(panos))]) & ~split_arr
+    assert abs(part[has].mean() / KW["cross_pairs_per_pano"] - 1) < 0.05
+    assert s.pairs == len(keys)
+    assert all(pano_of[v] == p for v, p in zip(t["view1"], t["pano1"]))
+
+
+def test_resume_skips_complete_units_and_drops_temporaries(tmp_path, streets_dir, monkeypatch):
+    ref = _copy(streets_dir, tmp_path / "ref")
+    pair_dataset(ref, workers=1, **SMALL, **KW)
+    d = _copy(streets_dir, tmp_path / "d")
+    real = U.shuffle
+    done = []
+
+    def killed(unit):
+        if len(done) == 3:
+            raise KeyboardInterrupt  # as if killed in the fourth bucket
+        done.append(1)
+        return real(unit)
+
+    monkeypatch.setattr(U, "shuffle", killed)
+    with pytest.raises(KeyboardInterrupt):
+        pair_dataset(d, workers=1, **SMALL, **KW)
+    monkeypatch.undo()
+    work = d / U.WORK_DIR
+    assert len(list((work / "runs").glob("*.arrow"))) == 3
+    stale = work / "buckets" / "unit-000000.arrow.tmp-killed"
+    stale.write_bytes(b"half")
+    draws, shuffles = _count_calls(monkeypatch, "draw"), _count_calls(monkeypatch, "shuffle")
+    pair_dataset(d, workers=1, **SMALL, **KW)
+    assert draws == [] and len(shuffles) >= 5  # the complete units were skipped
+    assert (d / "pairs.parquet").read_bytes() == (ref / "pairs.parquet").read_bytes()
+    assert not work.exists()
+    # another plan's work folder is never reused
+    monkeypatch.undo()
+    (work / "runs").mkdir(parents=True)
+    manifest.write_json(work / "plan.json", {"params": "another"})
+    (work / "runs" / "bucket-000000.arrow").write_bytes(b"not this plan")
+    pair_dataset(d, workers=1, overwrite=True, **SMALL, **dict(KW, seed=4))
+    assert not work.exists()
+
+
+def test_shard_store_bytes_do_not_depend_on_units(tmp_path, street_dir):
+    kw = dict(max_translation=10, pairs_per_pano=8, cross_pairs_per_pano=8, test_pairs=30, shard_size=40,
+              progress=False, seed=5)
+    a, b = _copy(street_dir, tmp_path / "a"), _copy(street_dir, tmp_path / "b")
+    pair_dataset(a, workers=1, **kw)
+    pair_dataset(b, workers=2, unit_views=30, bucket_pairs=100, **kw)
+    files = sorted(p.relative_to(a) for p in (a / "pairs").iterdir())
+    assert len(files) > 3 and files == sorted(p.relative_to(b) for p in (b / "pairs").iterdir())
+    for f in files + [Path("pairs.parquet")]:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    assert load_pairs(a) == load_pairs(b)
+
+
+def test_ray_gives_the_same_bytes(tmp_path, streets_dir, ray_session):
+    a, b = _copy(streets_dir, tmp_path / "a"), _copy(streets_dir, tmp_path / "b")
+    pair_dataset(a, workers=1, **SMALL, **KW)
+    pair_dataset(b, workers=2, executor="ray", **SMALL, **KW)
+    assert (a / "pairs.parquet").read_bytes() == (b / "pairs.parquet").read_bytes()
+
+
+def test_bad_store_is_refused(tmp_path, streets_dir):
+    with pytest.raises(DatagenError, match="--store 'tars'"):
+        pair_dataset(_copy(streets_dir, tmp_path / "d"), **dict(KW, store="tars"))
