@@ -102,6 +102,8 @@ def child(args) -> None:
     me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
     print(json.dumps({"pairs": s.pairs, "seconds": dt, "driver_rss": me, "unit_rss": kids,
+                      "candidates": s.candidates, "select_s": s.unit_seconds["select"],
+                      "labels_s": s.unit_seconds["labels"],
                       "same": sum(v for sp in s.counts.values() for v in sp["same"].values()),
                       "cross": sum(v for sp in s.counts.values() for v in sp["cross"].values())}))
 
@@ -152,6 +154,10 @@ def main() -> None:
                   f"({r['pairs'] / r['seconds'] / 1e6 / args.workers:.2f} per worker); peak RSS driver "
                   f"{r['driver_rss'] / 2**20:.0f} MiB, largest unit process {r['unit_rss'] / 2**20:.0f} MiB; "
                   f"{peak / max(1, r['pairs']):.0f} B of peak RSS per pair")
+            sl = r["select_s"] + r["labels_s"]
+            print(f"            selection + labels inside the units: {r['candidates']} candidates in {sl:.1f} "
+                  f"CPU-s (select {r['select_s']:.1f}, labels {r['labels_s']:.1f}) = "
+                  f"{r['candidates'] / sl / 1e6:.2f} M pairs/s per core (goal >= 0.5)")
             shutil.rmtree(d / "pairs.work", ignore_errors=True)
             (d / "pairs.parquet").unlink(missing_ok=True)
             (d / "dataset.json").unlink(missing_ok=True)

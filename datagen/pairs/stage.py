@@ -30,9 +30,9 @@ from datagen import executor as ex
 from datagen import storage
 from datagen.pairs import units as U
 from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
-from datagen.pairs.cuts import plan_cuts
+from datagen.geometry import OVERLAP_CLASSES
+from datagen.pairs.cuts import KINDS, plan_cuts
 from datagen.pairs.select import merge_stats, pair_params, parse_test_scenes, selection_notes, test_rule
-from datagen.pairs.table import count_pairs
 from datagen.progress import Bar
 from datagen.shards import manifest
 from datagen.shards.layout import (PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEW_COLUMNS, VIEWS_KIND,
@@ -51,6 +51,8 @@ class PairSummary:
     test_scenes: list = field(default_factory=list)
     notes: list = field(default_factory=list)
     seconds: float = 0.0
+    unit_seconds: dict = field(default_factory=dict)  # summed over the pairing units: select, labels
+    candidates: int = 0
 
     def total(self, split: str) -> int:
         return sum(sum(d.values()) for d in self.counts.get(split, {}).values())
@@ -183,7 +185,7 @@ def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) ->
     from datagen import FORMAT_VERSION
     meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
     n_split = {s: sum(n[s] for n in runs_n) for s in SPLITS}
-    counts, writer = None, None
+    counts, writer = np.zeros((2, 2, 3), np.int64), None
     with storage.atomic_write(path) as f:
         for _, split, lo, slices in _shard_plan(n_split, runs_n, data_dir, PARQUET_ROWS):
             rows = U.read_rows(slices)
@@ -193,9 +195,8 @@ def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) ->
                     t = t.append_column(f"view{j}_shard", rows.column(f"_src{j}"))
                     t = t.append_column(f"view{j}_offset", rows.column(f"_off{j}"))
                     t = t.append_column(f"view{j}_size", rows.column(f"_size{j}"))
-            c = count_pairs({k: t.column(k).to_numpy(zero_copy_only=False)
-                             for k in ("split", "pano1", "pano2", "overlap")})
-            counts = c if counts is None else _add_counts(counts, c)
+            code = [rows.column(k).to_numpy().astype(np.int64) for k in ("_split", "_kind", "_cls")]
+            counts += np.bincount((code[0] * 2 + code[1]) * 3 + code[2], minlength=12).reshape(2, 2, 3)
             if writer is None:
                 writer = pq.ParquetWriter(f, t.schema.with_metadata(meta), compression="zstd")
             writer.write_table(t.replace_schema_metadata(meta), row_group_size=PARQUET_ROWS)
@@ -204,7 +205,8 @@ def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) ->
             writer = pq.ParquetWriter(f, empty.schema.with_metadata(meta), compression="zstd")
             writer.write_table(empty.replace_schema_metadata(meta))
         writer.close()
-    return counts or count_pairs({k: np.zeros(0, str) for k in ("split", "pano1", "pano2", "overlap")})
+    return {split: {kind: dict(zip(OVERLAP_CLASSES, counts[s, k].tolist())) for k, kind in enumerate(KINDS)}
+            for s, split in enumerate(SPLITS)}
 
 
 def _empty_labels() -> pa.Table:
@@ -220,10 +222,6 @@ def _empty_labels() -> pa.Table:
         else:
             cols[n] = pa.array([], pa.string())
     return pa.table(cols)
-
-
-def _add_counts(a: dict, b: dict) -> dict:
-    return {s: {k: {c: a[s][k][c] + b[s][k][c] for c in a[s][k]} for k in a[s]} for s in a}
 
 
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
@@ -314,8 +312,13 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     counts = np.zeros((1 << bits, 2, 2, 3), np.int64)
     stats: dict = {}
     test_list: set = set()
+    unit_seconds = {"select": 0.0, "labels": 0.0}
+    n_candidates = 0
     for path in out:
         r = U.unit_result(path)
+        n_candidates += r["candidates"]
+        for k in unit_seconds:
+            unit_seconds[k] += r["seconds"][k]
         counts += np.asarray(r["counts"], np.int64)
         stats = merge_stats(stats, r["stats"])
         test_list.update(r["test_scenes"])
@@ -375,4 +378,4 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     _remove_tree(work)
     total = sum(n_split.values())
     return PairSummary(str(data_dir), counts_out, total, len(todo), len(shards) - len(todo),
-                       sorted(test_list), notes, time.perf_counter() - t0)
+                       sorted(test_list), notes, time.perf_counter() - t0, unit_seconds, n_candidates)

@@ -14,6 +14,7 @@ exists is complete and a resumed run skips its unit.
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pyarrow as pa
@@ -201,12 +202,16 @@ def draw(unit: tuple) -> dict:
     parts = [open_batches(work_path(data_dir, "cells", i)).get_batch(u) for i in range(n_parts)]
     table = pa.Table.from_batches(parts)
     views = numpy_columns(table.drop_columns([n for n in ("shard", "offset", "size") if n in table.column_names]))
+    t0 = time.process_time()  # CPU time: what a core costs, on a busy machine too
     c = unit_candidates(views, views["_core"].astype(bool), params, rule)
     c = c.take(np.argsort(c.key, kind="stable"))
+    t1 = time.process_time()
     batch = label_table(table, views, c)
+    t2 = time.process_time()
     cuts = np.searchsorted(bucket_of(c.key, bits), np.arange((1 << bits) + 1))
     result = {"counts": cell_counts(c, bits).tolist(), "stats": c.stats, "test_scenes": c.test_scenes,
-              "views": int(table.num_rows), "candidates": int(len(c.key))}
+              "views": int(table.num_rows), "candidates": int(len(c.key)),
+              "seconds": {"select": t1 - t0, "labels": t2 - t1}}  # for benchmarks; never in an output
     write_batches(out, batch.schema, split_batches(batch, cuts), result)
     return result
 
