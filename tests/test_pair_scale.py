@@ -72,12 +72,12 @@ def write_views_dir(d: Path, views: dict, row_group: int | None = None) -> Path:
 
 KW = dict(max_translation=10.0, min_translation=2.0, pairs_per_pano=8, cross_pairs_per_pano=24, test_pairs=150,
           shard_size=100, store="index", progress=False, seed=3)
-SMALL = dict(unit_views=400, bucket_pairs=1500)  # ~10 pairing units, 16 buckets
+SMALL = dict(unit_views=250, bucket_pairs=1000)  # ~10 pairing units, 16 buckets
 
 
 @pytest.fixture(scope="module")
 def streets_dir(tmp_path_factory):
-    return write_views_dir(tmp_path_factory.mktemp("streets"), street_views(600, 6), row_group=1000)
+    return write_views_dir(tmp_path_factory.mktemp("streets"), street_views(400, 6), row_group=1000)
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -235,3 +235,31 @@ def test_ray_gives_the_same_bytes(tmp_path, streets_dir, ray_session):
 def test_bad_store_is_refused(tmp_path, streets_dir):
     with pytest.raises(DatagenError, match="--store 'tars'"):
         pair_dataset(_copy(streets_dir, tmp_path / "d"), **dict(KW, store="tars"))
+
+
+MEMORY_SCRIPT = """
+import resource, sys
+limit = int(sys.argv[2])
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+from datagen.pairs.stage import pair_dataset
+s = pair_dataset(sys.argv[1], max_translation=10.0, store="index", workers=1, progress=False,
+                 unit_views=int(sys.argv[3]), bucket_pairs=50_000)
+print(s.pairs, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+AS_LIMIT = int(0.8 * 2 ** 30)
+
+
+def test_pair_stage_runs_under_a_memory_limit(tmp_path):
+    """8,000 panoramas x 10 views, ~690K pairs, under RLIMIT_AS 0.8 GiB.
+
+    The in-memory stage this replaced (select_pairs + build_pairs + pairs_table on the whole
+    table) peaked at ~800 MiB RSS on this catalog and dies of MemoryError under this limit
+    (measured); units of 5,000 views peak at ~260 MiB whatever the catalog size.
+    """
+    d = write_views_dir(tmp_path / "big", street_views(8000, 10, n_streets=40))
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(d), str(AS_LIMIT), "5000"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    pairs, rss_kib = map(int, out.stdout.split())
+    assert pairs > 500_000 and rss_kib * 1024 < AS_LIMIT
