@@ -103,7 +103,7 @@ def child(args) -> None:
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
     print(json.dumps({"pairs": s.pairs, "seconds": dt, "driver_rss": me, "unit_rss": kids,
                       "candidates": s.candidates, "select_s": s.unit_seconds["select"],
-                      "labels_s": s.unit_seconds["labels"],
+                      "labels_s": s.unit_seconds["labels"], "waves": s.waves,
                       "same": sum(v for sp in s.counts.values() for v in sp["same"].values()),
                       "cross": sum(v for sp in s.counts.values() for v in sp["cross"].values())}))
 
@@ -158,6 +158,7 @@ def main() -> None:
             print(f"            selection + labels inside the units: {r['candidates']} candidates in {sl:.1f} "
                   f"CPU-s (select {r['select_s']:.1f}, labels {r['labels_s']:.1f}) = "
                   f"{r['candidates'] / sl / 1e6:.2f} M pairs/s per core (goal >= 0.5)")
+            print("            waves (units, wall s): " + ", ".join(f"{k} {u} {t:.1f}" for k, (u, t) in r["waves"].items()))
             shutil.rmtree(d / "pairs.work", ignore_errors=True)
             (d / "pairs.parquet").unlink(missing_ok=True)
             (d / "dataset.json").unlink(missing_ok=True)

@@ -53,6 +53,7 @@ class PairSummary:
     seconds: float = 0.0
     unit_seconds: dict = field(default_factory=dict)  # summed over the pairing units: select, labels
     candidates: int = 0
+    waves: dict = field(default_factory=dict)  # wave -> (units run, wall seconds)
 
     def total(self, split: str) -> int:
         return sum(sum(d.values()) for d in self.counts.get(split, {}).values())
@@ -132,10 +133,13 @@ def _remove_tree(folder) -> None:
         Path(folder).rmdir()
 
 
-def _map(fn, units, n_workers, executor, ray_address, label, progress):
+def _map(fn, units, n_workers, executor, ray_address, label, progress, waves):
+    t0 = time.perf_counter()
     with Bar(label, len(units), enabled=progress and bool(units), transient=True) as bar:
-        return list(ex.map_units(fn, units, n_workers, on_done=lambda r: bar.advance(), executor=executor,
-                                 ray_address=ray_address))
+        out = list(ex.map_units(fn, units, n_workers, on_done=lambda r: bar.advance(), executor=executor,
+                                ray_address=ray_address))
+    waves[label.split()[-1]] = (len(units), time.perf_counter() - t0)
+    return out
 
 
 def _plan_views(views_path):
@@ -248,7 +252,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     if unfinished:
         raise DatagenError(f"{manifest.dataset_path(data_dir)}: {unfinished}")
     n_workers = ex.default_workers() if workers is None else max(1, int(workers))
-    run = dict(n_workers=n_workers, executor=executor, ray_address=ray_address, progress=progress)
+    waves: dict = {}  # wave -> (units run, wall seconds)
+    run = dict(n_workers=n_workers, executor=executor, ray_address=ray_address, progress=progress, waves=waves)
     width = None if max_translation is None else CELL_FACTOR * float(max_translation)
     halo = 0.0 if max_translation is None else HALO_FACTOR * float(max_translation)
 
@@ -265,9 +270,9 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                          minlength=len(cell_ids)).astype(np.int64)
     bounds = pack(cell_ids, cell_n, int(unit_views))
     n_views = sum(s["views"] for s in scans)
-    per_view = (5 if pairs_per_pano is None else pairs_per_pano / max(1, n_views / max(1, sum(
-        s["panos"] for s in scans)))) + (0 if max_translation is None else 5 if cross_pairs_per_pano is None
-                                         else cross_pairs_per_pano / 2)
+    k = n_views / max(1, sum(s["panos"] for s in scans))  # views per panorama
+    per_view = (5 if pairs_per_pano is None else pairs_per_pano / k) + (
+        0 if max_translation is None else 5 if cross_pairs_per_pano is None else cross_pairs_per_pano / (2 * k))
     est = n_views * per_view * pp.factor
     bits = int(max(0, np.ceil(np.log2(max(1.0, est / max(1, int(bucket_pairs)))))))
     del scans  # the driver keeps counts only
@@ -368,7 +373,9 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     for r in _map(U.write_shard_unit, todo, label="pair shards", **run):
         done[r["path"]] = r
 
+    t1 = time.perf_counter()
     counts_out = _write_pairs_parquet(data_dir / PAIRS_PARQUET, runs_n, str(data_dir), int(shard_size), store)
+    waves["parquet"] = (1, time.perf_counter() - t1)
     shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel if rel in done]
     section = {"status": "complete", "params": params, "counts": counts_out, "test_scenes": sorted(test_list),
                "notes": notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards}
@@ -378,4 +385,4 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     _remove_tree(work)
     total = sum(n_split.values())
     return PairSummary(str(data_dir), counts_out, total, len(todo), len(shards) - len(todo),
-                       sorted(test_list), notes, time.perf_counter() - t0, unit_seconds, n_candidates)
+                       sorted(test_list), notes, time.perf_counter() - t0, unit_seconds, n_candidates, waves)
