@@ -123,12 +123,13 @@ INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "vi
 
 
 def _remove_tree(folder) -> None:
+    """Delete a folder and everything under it (on disk or object storage)."""
     for name in listdir(folder, temporary=True):
         p = storage.join(folder, name)
-        if storage.is_url(p) or not Path(p).is_dir():
-            remove(p)
-        else:
+        if storage.path(p).is_dir():
             _remove_tree(p)
+        else:
+            remove(p)
     if not storage.is_url(folder) and Path(folder).is_dir():
         Path(folder).rmdir()
 
