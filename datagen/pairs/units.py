@@ -72,7 +72,10 @@ def batch_of(table: pa.Table) -> pa.RecordBatch:
 
 
 def split_batches(batch: pa.RecordBatch, cuts: np.ndarray) -> list[pa.RecordBatch]:
-    return [batch.slice(int(a), int(b - a)) for a, b in zip(cuts[:-1], cuts[1:])]
+    """Consecutive slices; an empty one is made afresh (an empty slice is written with the whole
+    buffers of its parent: 200 of them made a 30 MB part 400 MB)."""
+    empty = pa.RecordBatch.from_arrays([pa.array([], f.type) for f in batch.schema], schema=batch.schema)
+    return [batch.slice(int(a), int(b - a)) if b > a else empty for a, b in zip(cuts[:-1], cuts[1:])]
 
 
 def numpy_columns(table: pa.Table) -> dict[str, np.ndarray]:
