@@ -33,8 +33,17 @@ class Panoramas:
         return self.order[self.start]
 
 
+def run_keys(ids: np.ndarray) -> np.ndarray:
+    """string_keys of each element, hashing each run of equal neighbours once (views of a
+    panorama usually come together)."""
+    ids = np.asarray(ids)
+    head = np.r_[True, ids[1:] != ids[:-1]] if len(ids) else np.zeros(0, bool)
+    starts = np.flatnonzero(head)
+    return np.repeat(K.string_keys(ids[starts]), np.diff(np.r_[starts, len(ids)]))
+
+
 def panoramas(pano_id: np.ndarray, view_id: np.ndarray, pano_key: np.ndarray | None = None) -> Panoramas:
-    key = K.string_keys(pano_id) if pano_key is None else np.asarray(pano_key, np.uint64)
+    key = run_keys(pano_id) if pano_key is None else np.asarray(pano_key, np.uint64)
     order = np.lexsort((np.asarray(view_id), key))
     ks = key[order]
     new = np.r_[True, ks[1:] != ks[:-1]] if len(ks) else np.zeros(0, bool)
