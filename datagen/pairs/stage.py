@@ -359,7 +359,10 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         todo.append((str(data_dir), rel, split, lo, int(shard_size), PAIRS_DIR, slices))
     # before anything changes: the view shards these pair shards copy from are as rendered
     used: set = set()
-    for unit in todo:
+    if todo and len(todo) == len(plan):  # every shard to write: the view shards of every run
+        for path in runs:
+            used.update(U.unit_result(path)["view_shards"])
+    for unit in (todo if len(todo) < len(plan) else []):  # a resume: only what the rest copies from
         rows = U.read_rows(unit[-1])
         for j in "12":
             used.update(pc.unique(rows.column(f"_src{j}")).to_pylist())

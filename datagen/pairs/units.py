@@ -126,7 +126,7 @@ def scan(unit: tuple) -> dict:
     path, group, width = unit
     cols = numpy_columns(read_group(path, group, ("view_id", "pano_id", "scene_id", "heading_deg", "yaw_deg",
                                                    "pitch_deg", "roll_deg", "world_yaw_deg", "east_m",
-                                                   "north_m", "up_m", "shard")))
+                                                   "north_m", "up_m")))
     check_view_columns(path, cols)
     keys = cells.cell_keys(cols, width)
     uniq, counts = np.unique(keys, return_counts=True)
@@ -135,7 +135,7 @@ def scan(unit: tuple) -> dict:
     return {"cells": uniq, "counts": counts, "scenes": np.unique(string_keys(np.unique(scene_ids(cols)))),
             "views": len(keys), "panos": int(len(np.unique(cols["pano_id"]))), "bad_views": int(bad.sum()),
             "bad_first": str(cols["pano_id"][np.flatnonzero(bad)[0]]) if bad.any() else None,
-            "bad_panos": int(len(np.unique(cols["pano_id"][bad]))), "shards": sorted(set(cols["shard"].tolist()))}
+            "bad_panos": int(len(np.unique(cols["pano_id"][bad])))}
 
 
 def partition(unit: tuple) -> int:
@@ -228,9 +228,11 @@ def shuffle(unit: tuple) -> dict:
     idx = apply_cuts(cols["_key"], cols["_split"], cols["_kind"], cols["_cls"], np.asarray(keep), int(cap))
     idx = idx[np.argsort(cols["_split"][idx], kind="stable")]  # train then test, each by key
     kept = table.take(pa.array(idx)).combine_chunks()
-    write_batches(out, kept.schema, kept.to_batches(max_chunksize=RUN_BATCH))
     split = cols["_split"][idx]
-    return {"train": int(np.sum(split == 0)), "test": int(np.sum(split == 1))}
+    shards = sorted(set(pc.unique(kept.column("_src1")).to_pylist()) | set(pc.unique(kept.column("_src2")).to_pylist()))
+    result = {"train": int(np.sum(split == 0)), "test": int(np.sum(split == 1)), "view_shards": shards}
+    write_batches(out, kept.schema, kept.to_batches(max_chunksize=RUN_BATCH), result)
+    return result
 
 
 def read_rows(slices) -> pa.Table:
