@@ -7,7 +7,7 @@ DEMO ?= demo-out
 # torch is pinned here: a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install demo demo-train test bench clean
+.PHONY: install demo demo-train test bench mutants clean
 
 install: $(VENV)/.installed
 
@@ -30,6 +30,10 @@ bench: install
 	$(PY) bench/pair.py
 	$(PY) bench/loader.py
 	$(PY) bench/scale.py
+	$(PY) bench/pair_scale.py
+
+mutants: install
+	$(PY) bench/mutants.py --all
 
 clean:
 	rm -rf $(DEMO) $(DEMO)-train .pytest_cache
