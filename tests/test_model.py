@@ -80,3 +80,46 @@ def test_bad_image_size_is_refused():
     import pytest
     with pytest.raises(ValueError, match="multiple of 64"):
         RotationModel(96)
+
+
+def _bn_model(encoder_pass, seed=0):
+    torch.manual_seed(seed)
+    return RotationModel(64, encoder_pass=encoder_pass)
+
+
+def test_separate_encoder_pass_equals_two_encoder_calls_and_differs_from_joint_in_training():
+    g = torch.Generator().manual_seed(1)
+    img1, img2 = torch.randn(3, 3, 64, 64, generator=g), torch.randn(3, 3, 64, 64, generator=g) * 2 + 1
+    sep, joint = _bn_model("separate").train(), _bn_model("joint").train()
+    joint.load_state_dict(sep.state_dict())
+    seen = {}
+    sep.heads["rel_yaw"].register_forward_pre_hook(lambda m, a: seen.__setitem__("sep", a[0]))
+    joint.heads["rel_yaw"].register_forward_pre_hook(lambda m, a: seen.__setitem__("joint", a[0]))
+    # The oracle: the reference trainer's two calls on a copy of the encoder, volume by einsum.
+    ref = _bn_model("separate").train()
+    ref.load_state_dict(sep.state_dict())
+    with torch.no_grad():
+        sep(img1, img2)
+        joint(img1, img2)
+        f1, f2 = ref.encoder(img1), ref.encoder(img2)
+    expect = torch.einsum("bcij,bckl->bijkl", f1, f2).reshape(3, 16 * 16, 16, 16) / 32 ** 0.5
+    torch.testing.assert_close(seen["sep"], expect)
+    assert (seen["joint"] - expect).abs().max() > 1e-2  # shared batch statistics change the features
+    # Two encoder calls update the BatchNorm running statistics twice, as the reference does.
+    for a, b in ((sep, ref), (sep, joint)):
+        same = torch.equal(a.encoder.stem[1].running_mean, b.encoder.stem[1].running_mean)
+        assert same == (b is ref)
+    # In eval mode (running statistics) both passes give the same logits.
+    sep.eval(), joint.eval()
+    joint.load_state_dict(sep.state_dict())
+    with torch.no_grad():
+        a, b = sep(img1, img2), joint(img1, img2)
+    for k in HEADS:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-4)
+
+
+def test_default_encoder_pass_is_the_reference_and_bad_values_are_refused():
+    import pytest
+    assert RotationModel(64).config["encoder_pass"] == "separate"
+    with pytest.raises(ValueError, match="encoder_pass"):
+        RotationModel(64, encoder_pass="both")

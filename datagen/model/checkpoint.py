@@ -27,9 +27,11 @@ _PLAIN = (bool, int, float, str, bytes, type(None), torch.Tensor)
 
 
 def build_model(config: dict) -> RotationModel:
-    """The model of a run's configuration (image_size; feat_channels, skips, zdim with their defaults)."""
+    """The model of a run's configuration (image_size; feat_channels, skips, zdim, encoder_pass with
+    their defaults; the weights do not depend on encoder_pass)."""
     return RotationModel(image_size=config["image_size"], feat_channels=config.get("feat_channels", 32),
-                         skips=config.get("skips", False), zdim=config.get("zdim", 512))
+                         skips=config.get("skips", False), zdim=config.get("zdim", 512),
+                         encoder_pass=config.get("encoder_pass", "separate"))
 
 
 def plain_state(obj: Any, where: str = "state") -> Any:

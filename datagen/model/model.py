@@ -14,6 +14,7 @@ from datagen.model.corr import correlation_volume
 from datagen.model.extractor import PreActBottleneck, ResUNetEncoder, make_stage
 
 HEADS = ("rel_yaw", "pitch1", "pitch2")
+ENCODER_PASSES = ("separate", "joint")
 
 
 class AngleHead(nn.Module):
@@ -43,24 +44,33 @@ class RotationModel(nn.Module):
     """forward(img1, img2) -> {"rel_yaw": (B, 360), "pitch1": (B, 360), "pitch2": (B, 360)}.
 
     image_size must be a multiple of 64 (the heads pool the H/4 map by 16).
+    encoder_pass: "separate" (the reference: the encoder runs on img1, then on img2, so in training
+    each image set is normalised by its own BatchNorm batch statistics and the running statistics
+    are updated twice per step) or "joint" (one pass over both, concatenated: statistics shared by
+    the 2B images, one running-statistics update, one larger kernel launch). In eval mode both give
+    the same result.
     """
 
     def __init__(self, image_size: int = 128, feat_channels: int = 32, skips: bool = False,
-                 zdim: int = 512):
+                 zdim: int = 512, encoder_pass: str = "separate"):
         super().__init__()
         if image_size % 64:
             raise ValueError(f"image_size {image_size} must be a multiple of 64")
+        if encoder_pass not in ENCODER_PASSES:
+            raise ValueError(f"encoder_pass {encoder_pass!r}: expected one of {', '.join(ENCODER_PASSES)}")
+        self.encoder_pass = encoder_pass
         self.config = {"image_size": image_size, "feat_channels": feat_channels, "skips": skips,
-                       "zdim": zdim}
+                       "zdim": zdim, "encoder_pass": encoder_pass}
         self.encoder = ResUNetEncoder(feat_channels, skips=skips)
         self.heads = nn.ModuleDict({k: AngleHead(image_size // 4, zdim) for k in HEADS})
 
     def forward(self, img1: torch.Tensor, img2: torch.Tensor) -> dict[str, torch.Tensor]:
-        # One encoder pass over both images keeps the batch statistics shared (Siamese).
-        f = self.encoder(torch.cat([img1, img2], 0))
-        f1, f2 = f.chunk(2, 0)
+        if self.encoder_pass == "separate":  # trainers/rotation_trainer.py: two encoder calls
+            f1, f2 = self.encoder(img1), self.encoder(img2)
+        else:
+            f1, f2 = self.encoder(torch.cat([img1, img2], 0)).chunk(2, 0)
         # The volume's dot products are summed over channels: keep them in fp32 under autocast.
-        with torch.autocast(f.device.type, enabled=False):
+        with torch.autocast(f1.device.type, enabled=False):
             corr = correlation_volume(f1.float(), f2.float())
         return {k: head(corr) for k, head in self.heads.items()}
 
