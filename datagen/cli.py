@@ -230,8 +230,8 @@ def train_cmd(
     steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps in all."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Pairs per batch, per GPU under "
                                              "torchrun (default 20; on --resume: the run's)."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default 5e-4); held for half "
-                                       "the steps, then linear to 5e-6."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default 5e-4; decays to 1 % "
+                                       "of it, see --lr-schedule)."),
     image_size: Optional[int] = typer.Option(None, "--image-size", help="Input side in pixels, a multiple of "
                                              "64 (default 128)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Loader worker processes (default 2)."),
@@ -241,6 +241,12 @@ def train_cmd(
     checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Steps between checkpoints "
                                                    "(default 500; also at each epoch end; 0: only at the end)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:1 (default: CUDA if present)."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="A reference configuration's hyper-parameters: "
+                                         "sun360, interiornet or streetlearn (options given override it)."),
+    lr_schedule: Optional[str] = typer.Option(None, "--lr-schedule", help="reference (default: the reference's "
+                                              "epoch-wise linear decay) or half (held half the steps, then linear)."),
+    encoder_pass: Optional[str] = typer.Option(None, "--encoder-pass", help="separate (default, the reference: "
+                                               "BatchNorm statistics per image set) or joint (one pass over both)."),
 ) -> None:
     """Train the dense-correlation-volume rotation model (multi-GPU: torchrun --nproc-per-node N)."""
     import os
@@ -249,7 +255,8 @@ def train_cmd(
     with _user_errors(resume="rerun with --resume to continue from the last checkpoint"):
         s = train(data, out, epochs=epochs, steps=steps, batch_size=batch_size, lr=lr, image_size=image_size,
                   workers=workers, seed=seed, resume=resume, overwrite=overwrite,
-                  checkpoint_every=checkpoint_every, device=device, progress=sys.stderr.isatty())
+                  checkpoint_every=checkpoint_every, device=device, progress=sys.stderr.isatty(),
+                  preset=preset, lr_schedule=lr_schedule, encoder_pass=encoder_pass)
     if int(os.environ.get("RANK", 0)) == 0:
         typer.echo(f"trained {s['steps']}/{s['total_steps']} steps ({s['parameters']:,} parameters, {s['device']}, "
                    f"{s['amp']}) at {s['pairs_per_s']:.1f} pairs/s; last loss {s['loss']:.3f} -> {s['run']}")

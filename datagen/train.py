@@ -1,9 +1,9 @@
 """Training the reference rotation model on pair shards.
 
 `train(data, out, ...)` streams batches from `datagen.loader.PairLoader` (or any iterable of the
-same batch dicts), optimises the sum of the three heads' cross-entropies with Adam
-(betas 0.5, 0.9), lr 5e-4 held for the first half of the steps then decayed linearly to 5e-6, and
-writes into the run folder:
+same batch dicts), optimises the sum of the three heads' cross-entropies with Adam (betas 0.9,
+0.999, no weight decay) and the reference's epoch-wise 'linear' schedule (`reference_lr_factor`),
+and writes into the run folder:
 
     checkpoint.pt   model, optimiser, scheduler, grad scaler, loader state, step/epoch (atomic)
     config.json     the options and the model configuration (what `evaluate` rebuilds)
@@ -30,6 +30,7 @@ from datagen import DatagenError, storage
 from datagen.model import HEADS, count_parameters, rotation_loss
 from datagen.model.checkpoint import CHECKPOINT, CONFIG, MODEL_KEYS, build_model, load_checkpoint, save_checkpoint
 from datagen.model.device import amp_dtype, pick_device
+from datagen.model.presets import preset_options
 from datagen.progress import Bar
 from datagen.seeding import check_seed
 
@@ -39,12 +40,32 @@ RESUME_KEYS = (*MODEL_KEYS, "optimizer", "scheduler", "scaler", "epoch", "rng")
 DEFAULTS: dict[str, Any] = dict(
     epochs=None, steps=None, batch_size=20, lr=5e-4, lr_min=5e-6, image_size=128, workers=2,
     seed=0, shuffle_buffer=1000, skips=False, log_every=10, checkpoint_every=500, threads=2,
+    beta1=0.9, beta2=0.999, weight_decay=0.0, lr_schedule="reference", step_epoch=10,
+    encoder_pass="separate", feat_channels=32, zdim=512,
 )
-DEFAULT_EPOCHS = 20  # the reference's SUN360 schedule
+DEFAULT_EPOCHS = 20  # the reference's schedule (all its configurations)
+LR_SCHEDULES = ("reference", "half")
+# Architecture and data shape: fixed for a run once it has a checkpoint.
+FIXED_ON_RESUME = ("image_size", "skips", "feat_channels", "zdim")
+
+
+def reference_lr_factor(step: int, total: int, lr: float, lr_min: float, epochs: int, step_epoch: int) -> float:
+    """The reference's 'linear' schedule (trainers/utils/loss_utils.py get_opt) at optimiser step `step`
+    (0-based) of `total`, laid out on `epochs` epochs of total / epochs steps each.
+
+    lambda(e) = 1 - min(1, max(0, e - step_epoch / 2) / (0.45 step_epoch)) * (1 - lr_min / lr); the
+    reference steps its scheduler at the end of epoch e with `step(epoch=e)`, so epoch e >= 1 trains
+    at lambda(e - 1) and epoch 0 at lambda(0). With 20 epochs and step_epoch 10: 5e-4 for epochs
+    0-6, then 78 %, 56 %, 34 %, 12 %, and 1 % (5e-6) from epoch 11 on."""
+    epoch = step * epochs // max(1, total)
+    e = max(0, epoch - 1)
+    t = min(1.0, max(0.0, e - 0.5 * step_epoch) / (0.45 * step_epoch))
+    return 1.0 - t * (1.0 - lr_min / lr)
 
 
 def lr_factor(step: int, total: int, lr: float, lr_min: float) -> float:
-    """1 for the first half of the steps, then linear down to lr_min / lr at the last step."""
+    """The 'half' schedule: 1 for the first half of the steps, then linear down to lr_min / lr at the
+    last step (datagen's default before it followed the reference)."""
     half = total / 2.0
     if step <= half or total <= 1:
         return 1.0
@@ -118,8 +139,10 @@ class Run:
         return self.out / METRICS
 
 
-def _options(out: Path, opts: dict, resume: bool, overwrite: bool) -> tuple[dict, dict | None]:
-    """The run's options (a resumed run's own, overridden by those given) and the checkpoint to resume."""
+def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
+             preset: str | None = None) -> tuple[dict, dict | None]:
+    """The run's options (a resumed run's own, overridden by those given; a new run's from DEFAULTS,
+    then the preset, then those given) and the checkpoint to resume."""
     unknown = set(opts) - set(DEFAULTS)
     if unknown:
         raise TypeError(f"unknown train options: {sorted(unknown)}")
@@ -128,19 +151,34 @@ def _options(out: Path, opts: dict, resume: bool, overwrite: bool) -> tuple[dict
     state = None
     if resume:
         state = load_checkpoint(ckpt_path, keys=RESUME_KEYS)
-        cfg = {**state["config"], **given}
-        # Architecture and data shape cannot change under a checkpoint.
-        for k in ("image_size", "skips"):
-            if cfg[k] != state["config"][k]:
+        if preset:
+            raise DatagenError(f"{out}: --preset sets up a new run; a resumed run keeps its own options")
+        # DEFAULTS first: an option added since the run was saved takes its default.
+        cfg = {**DEFAULTS, **state["config"], **given}
+        for k in FIXED_ON_RESUME:
+            if k in state["config"] and cfg[k] != state["config"][k]:
                 raise DatagenError(f"{ckpt_path}: trained with {k}={state['config'][k]}, asked for {cfg[k]}")
     else:
         if ckpt_path.exists() and not overwrite:
             raise DatagenError(f"{out}: holds a run already (checkpoint.pt); pass --resume or --overwrite")
-        cfg = {**DEFAULTS, **given}
+        cfg = {**DEFAULTS, **preset_options(preset), **given}
+        if preset:
+            cfg["preset"] = preset
     if cfg["image_size"] % 64:
         raise DatagenError(f"image size {cfg['image_size']} must be a multiple of 64")
+    if cfg["lr_schedule"] not in LR_SCHEDULES:
+        raise DatagenError(f"lr_schedule {cfg['lr_schedule']!r}: expected one of {', '.join(LR_SCHEDULES)}")
     cfg["seed"] = check_seed(cfg["seed"])
     return cfg, state
+
+
+def schedule(cfg: dict, total: int):
+    """The LambdaLR factor of the run's lr_schedule, per optimiser step."""
+    lr, lr_min = cfg["lr"], cfg["lr_min"]
+    if cfg["lr_schedule"] == "half":
+        return lambda s: lr_factor(s, total, lr, lr_min)
+    epochs, step_epoch = int(cfg["epochs"] or DEFAULT_EPOCHS), int(cfg["step_epoch"])
+    return lambda s: reference_lr_factor(s, total, lr, lr_min, epochs, step_epoch)
 
 
 def _total_steps(cfg: dict, loader, data) -> int:
@@ -183,6 +221,7 @@ def _set_up(data, out: Path, loader, cfg: dict, state: dict | None, device: str 
         torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
+        torch.backends.cudnn.benchmark = True  # as the reference's train.py
     elif cfg["threads"]:
         torch.set_num_threads(int(cfg["threads"]))
 
@@ -196,8 +235,11 @@ def _set_up(data, out: Path, loader, cfg: dict, state: dict | None, device: str 
     cfg["total_steps"] = total
 
     model = build_model(cfg).to(dev)
-    optim = torch.optim.Adam(model.parameters(), lr=cfg["lr"], betas=(0.5, 0.9))
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: lr_factor(s, total, cfg["lr"], cfg["lr_min"]))
+    # One Adam over encoder and heads: the reference's two (opt_enc, opt_dn) share every setting,
+    # and Adam's update is per parameter, so the steps are the same.
+    optim = torch.optim.Adam(model.parameters(), lr=cfg["lr"], betas=(cfg["beta1"], cfg["beta2"]),
+                             weight_decay=cfg["weight_decay"])
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, schedule(cfg, total))
     dtype = amp_dtype(dev)
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     run = Run(data=data, out=out, cfg=cfg, rank=rank, world=world, dev=dev, dtype=dtype, loader=loader,
@@ -298,18 +340,22 @@ def _loop(run: Run, stop_after: int | None, bar: Bar, log) -> tuple[int, float, 
 
 def train(data, out, *, loader: Iterable | None = None, resume: bool = False, overwrite: bool = False,
           device: str | None = None, progress: bool = False, stop_after: int | None = None,
-          **opts) -> dict:
+          preset: str | None = None, **opts) -> dict:
     """Train the model on DATA's train split into the run folder OUT; returns a summary dict.
 
     opts (defaults in DEFAULTS): epochs or steps (steps wins; neither: 20 epochs), batch_size, lr,
-    lr_min, image_size, workers, seed, shuffle_buffer, skips, log_every, checkpoint_every, threads.
+    lr_min, beta1, beta2, weight_decay, lr_schedule ("reference": the reference's epoch-wise linear
+    decay laid out on `epochs` (default 20) with step_epoch; "half": held for half the steps, then
+    linear to lr_min), image_size, encoder_pass, feat_channels, zdim, workers, seed, shuffle_buffer,
+    skips, log_every, checkpoint_every, threads. `preset` (a key of datagen.model.presets.PRESETS)
+    sets a reference configuration's options first; those given override it.
     `loader` replaces the PairLoader (any iterable of batch dicts; set_epoch / state_dict /
     load_state_dict / len are used when present). Checkpoints: every `checkpoint_every` steps and at
     each epoch's end (0: only when this invocation ends). `stop_after` ends this invocation after that many
     steps with a checkpoint (a pre-emptible job; `resume=True` continues exactly).
     """
     out = Path(out)
-    cfg, state = _options(out, opts, resume, overwrite)
+    cfg, state = _options(out, opts, resume, overwrite, preset)
     run, own_group = _set_up(data, out, loader, cfg, state, device)
     _start_files(run)
     log = open(run.metrics_path, "a") if run.is_main else None

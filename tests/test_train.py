@@ -69,8 +69,9 @@ def test_lr_schedule_holds_then_decays_linearly_to_min():
 
 
 def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
+    # "half": the reference schedule laid out on 6 steps would decay from the third one.
     summary = train(None, tmp_path / "run", loader=FixedBatch(batch_size=4), steps=6, image_size=64, log_every=1,
-                    checkpoint_every=0, progress=True)  # the bar (datagen.progress) on stderr
+                    checkpoint_every=0, progress=True, lr_schedule="half")  # the bar (datagen.progress) on stderr
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == list(range(1, 7))
     assert lines[-1]["loss"] < 0.5 * lines[0]["loss"]
@@ -290,3 +291,77 @@ def test_seed_follows_the_one_seed_rule(tmp_path):
     for cmd in (["train", str(tmp_path / "data"), "--out", str(tmp_path / "r")], ["demo-train", "--out", str(tmp_path / "d")]):
         r = CliRunner().invoke(app, cmd + ["--seed", "-1"])
         assert r.exit_code == 2 and "seed" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
+# --- the reference's configurations (RuojinCai/ExtremeRotation_code), read by hand: value, file:line ---
+# The three configs share every line number; they differ only in data paths.
+CONFIGS = ("configs/sun360/sun360_cv_distribution.yaml", "configs/interiornet/interiornet_cv_distribution.yaml",
+           "configs/streetlearn/streetlearn_cv_distribution.yaml")
+REF_BATCH = 20        # :6   data.train.batch_size: 20
+REF_HEIGHT = 128      # :4   data.height: 128
+REF_EPOCHS = 20       # :30  trainer.epochs: 20
+REF_SEED = 100        # :31  trainer.seed: 100
+REF_LR = 5e-4         # :36  trainer.opt.lr: 5e-4
+REF_BETA1 = 0.9       # :37  trainer.opt.beta1: 0.9
+REF_BETA2 = 0.999     # :38  trainer.opt.beta2: 0.999
+REF_WD = 0.0          # :40  trainer.opt.weight_decay: 0.
+REF_STEP_EPOCH = 10   # :42  trainer.opt.step_epoch: 10 (:41 scheduler: 'linear')
+REF_NOT_CONCAT = True  # :49 models.encoder.not_concat: True
+REF_OUT_LAYERS = 32   # :50  models.encoder.num_out_layers: 32
+REF_ZDIM = 512        # :55  models.rotationnet.zdim: 512
+REF_FLOOR = 0.01      # trainers/utils/loss_utils.py:33  lr_l = 1 - min(1, ...) * (1 - 0.01)
+
+
+def reference_lambda(ep, step_size=REF_STEP_EPOCH):
+    """trainers/utils/loss_utils.py:32-34, retyped."""
+    return 1.0 - min(1, max(0, ep - 0.5 * step_size) / float(0.45 * step_size)) * (1 - 0.01)
+
+
+@pytest.mark.parametrize("name", ["sun360", "interiornet", "streetlearn"])
+def test_each_preset_is_its_reference_configuration(name):
+    from datagen.model.presets import PRESETS
+    p = PRESETS[name]
+    assert (p["batch_size"], p["image_size"], p["epochs"], p["seed"]) == (REF_BATCH, REF_HEIGHT, REF_EPOCHS, REF_SEED)
+    assert (p["lr"], p["beta1"], p["beta2"], p["weight_decay"]) == (REF_LR, REF_BETA1, REF_BETA2, REF_WD)
+    assert (p["lr_schedule"], p["step_epoch"]) == ("reference", REF_STEP_EPOCH)
+    assert p["lr_min"] == pytest.approx(REF_FLOOR * REF_LR, rel=1e-12)
+    assert p["skips"] is (not REF_NOT_CONCAT) and p["feat_channels"] == REF_OUT_LAYERS and p["zdim"] == REF_ZDIM
+    assert p["encoder_pass"] == "separate"  # trainers/rotation_trainer.py:105-106
+
+
+def test_reference_schedule_steps_like_the_reference_scheduler():
+    """The oracle is the reference's own mechanism: a LambdaLR with its lambda, stepped with
+    step(epoch=e) at the end of each epoch e (train.py:134 -> rotation_trainer.py:73)."""
+    import warnings
+
+    from datagen.train import reference_lr_factor
+    per_epoch = 3
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=REF_LR)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, reference_lambda)
+    expect = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # step(epoch) is deprecated in torch
+        for epoch in range(REF_EPOCHS):
+            expect += [opt.param_groups[0]["lr"]] * per_epoch
+            sched.step(epoch=epoch)
+    total = REF_EPOCHS * per_epoch
+    got = [REF_LR * reference_lr_factor(s, total, REF_LR, REF_FLOOR * REF_LR, REF_EPOCHS, REF_STEP_EPOCH)
+           for s in range(total)]
+    assert got == pytest.approx(expect, rel=1e-9)
+    assert got[0] == got[7 * per_epoch - 1] == REF_LR and got[11 * per_epoch] == pytest.approx(5e-6)
+
+
+def test_train_uses_the_preset_betas_and_schedule(tmp_path):
+    from datagen.train import reference_lr_factor
+    train(None, tmp_path / "run", loader=FixedBatch(batch_size=2), steps=6, preset="sun360", image_size=64,
+          log_every=1, checkpoint_every=0)
+    state = load_checkpoint(tmp_path / "run" / "checkpoint.pt", keys=("optimizer", "config"))
+    group = state["optimizer"]["param_groups"][0]
+    assert group["betas"] == (REF_BETA1, REF_BETA2) and group["weight_decay"] == REF_WD
+    cfg = state["config"]
+    assert cfg["preset"] == "sun360" and cfg["batch_size"] == REF_BATCH and cfg["image_size"] == 64
+    lrs = [json.loads(x)["lr"] for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    # logged after step s (1-based): the lr of step s, laid out on 20 epochs of 6/20 steps
+    assert lrs == pytest.approx([REF_LR * reference_lr_factor(s, 6, REF_LR, 5e-6, 20, 10) for s in range(1, 7)])
+    with pytest.raises(DatagenError, match="--preset 'sun361'"):
+        train(None, tmp_path / "r2", loader=FixedBatch(), steps=1, preset="sun361", image_size=64)
