@@ -7,7 +7,7 @@ DEMO ?= demo-out
 # torch is pinned here: a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install demo demo-train test bench clean
+.PHONY: install demo demo-train test bench gpu clean
 
 install: $(VENV)/.installed
 
@@ -30,6 +30,10 @@ bench: install
 	$(PY) bench/pair.py
 	$(PY) bench/loader.py
 	$(PY) bench/scale.py
+
+# On a CUDA machine: data, 200 steps at 128 px (bf16), a resume, an evaluation, the figures (< 8 min).
+gpu: install
+	PY=$(PY) sh bench/gpu.sh
 
 clean:
 	rm -rf $(DEMO) $(DEMO)-train .pytest_cache
