@@ -19,7 +19,7 @@ import numpy as np
 
 from datagen import DatagenError, storage
 from datagen import geometry as geo
-from datagen.evaluate import GROUPS, metrics_table
+from datagen.evaluate import GROUPS, metrics_table, pair_errors
 from datagen.shards.layout import PAIR_MEMBERS, PAIRS_PARQUET
 from datagen.shards.manifest import read_table
 from datagen.shards.tar import read_shard
@@ -155,11 +155,12 @@ def _decode(b: bytes, where: str) -> np.ndarray:
 
 def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio: float = RATIO,
                   min_inliers: int = MIN_INLIERS, threshold_px: float = THRESHOLD_PX, seed: int = 0,
-                  json_path=None, progress: bool = False) -> dict:
+                  json_path=None, progress: bool = False, per_pair: dict | None = None) -> dict:
     """`datagen baseline sift DATA`: the SIFT baseline over DATA's test pairs; returns the table with
-    `counts` {class: {success, failure}} and writes it as JSON to json_path when given."""
+    `counts` {class: {success, failure}} and writes it as JSON to json_path when given. `per_pair`,
+    a dict, receives evaluate.pair_errors of the successful pairs (and their pair_id)."""
     fovs = _view_fov(data)
-    pred, true, ov, pa, ta = [], [], [], [], []
+    pred, true, ov, pa, ta, ids = [], [], [], [], [], []
     counts = {g: {"success": 0, "failure": 0} for g in GROUPS}
     n = 0
     for meta, b1, b2 in read_pairs(data, split):
@@ -180,6 +181,7 @@ def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio:
             pred.append(r["R"])
             true.append(np.asarray(meta["rotation"], float).reshape(3, 3))
             ov.append(cls)
+            ids.append(meta.get("pair_id"))
             y, p1, p2 = _angles_of(r["R"])
             pa.append((y, p1, p2))
             ta.append((meta["rel_yaw_deg"], meta["pitch1_deg"], meta["pitch2_deg"]))
@@ -192,6 +194,9 @@ def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio:
         table = {"n": 0, "rotation": {g: {"n": 0, "mean": None, "median": None, "within_10": None} for g in GROUPS}}
     table["counts"] = counts
     table["pairs"] = n
+    if per_pair is not None:
+        per_pair.update(pair_errors(np.array(pred).reshape(-1, 3, 3), np.array(true).reshape(-1, 3, 3)),
+                        pair_id=ids)
     if json_path:
         storage.write_text(json_path, json.dumps(table, indent=2) + "\n")
     return table

@@ -271,15 +271,38 @@ def eval_cmd(
     workers: int = typer.Option(2, "--workers", help="Loader worker processes."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the table here (default RUN/eval.json)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: CUDA if present)."),
+    baseline: Optional[str] = typer.Option(None, "--baseline", help="Also run this baseline on the same pairs "
+                                           "(sift) for --table / --plot."),
+    table_out: Optional[Path] = typer.Option(None, "--table", help="Write model (and baseline) side by side: "
+                                             "markdown here, JSON beside it (.json)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Draw median error against the true angle (PNG)."),
 ) -> None:
     """Geodesic error per overlap class (mean, median, share <= 10 deg), top-2 and per-angle errors."""
     from rich.console import Console
 
-    from datagen.evaluate import evaluate, render_table
+    from datagen.evaluate import evaluate, plot_error_curves, render_table, write_comparison
     with _user_errors():
+        if baseline not in (None, "sift"):
+            raise DatagenError(f"--baseline {baseline!r}: the only baseline is sift")
+        model_pairs: dict = {}
         t = evaluate(run, data, split=split, batch_size=batch_size, workers=workers, device=device,
-                     json_path=json_out)
+                     json_path=json_out, per_pair=model_pairs)
+        tables, curves = {"model": t}, {"model": model_pairs}
+        if baseline == "sift":
+            from datagen.baseline import sift_baseline
+            sift_pairs: dict = {}
+            tables["sift"] = sift_baseline(data, split=split, per_pair=sift_pairs)
+            curves["sift"] = sift_pairs
+        if table_out:
+            write_comparison(tables, table_out)
+        if plot:
+            plot_error_curves(curves, plot)
     Console().print(render_table(t, title=f"{run} on {data} ({split}, {t['n']} pairs)"))
+    if "sift" in tables:
+        Console().print(render_table(tables["sift"], title=f"SIFT on {data} ({split}; successful pairs only)"))
+    for p in (table_out, plot):
+        if p:
+            typer.echo(f"wrote {p}")
 
 
 baseline_app = typer.Typer(no_args_is_help=True, help="Classical baselines, evaluated like the model.")
@@ -294,14 +317,24 @@ def baseline_sift_cmd(
     ratio: float = typer.Option(0.75, "--ratio", help="Lowe's ratio test threshold."),
     min_inliers: int = typer.Option(10, "--min-inliers", help="Fewer RANSAC inliers count as a failure."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the table as JSON here."),
+    table_out: Optional[Path] = typer.Option(None, "--table", help="Markdown table here, JSON beside it; with "
+                                             "--run, the model side by side."),
+    run: Optional[Path] = typer.Option(None, "--run", help="A run folder to evaluate on the same pairs for --table."),
 ) -> None:
     """SIFT + ratio test + RANSAC (rotation-only for same-panorama pairs, essential matrix otherwise)."""
     from rich.console import Console
 
     from datagen.baseline import sift_baseline
-    from datagen.evaluate import GROUPS, render_table
+    from datagen.evaluate import GROUPS, evaluate, render_table, write_comparison
     with _user_errors():
+        if run is not None and limit is not None:
+            raise DatagenError("--run with --limit: the model would see other pairs than SIFT; drop --limit")
         t = sift_baseline(data, split=split, limit=limit, ratio=ratio, min_inliers=min_inliers, json_path=json_out)
+        if table_out:
+            tables = {"sift": t}
+            if run is not None:
+                tables = {"model": evaluate(run, data, split=split), **tables}
+            write_comparison(tables, table_out)
     Console().print(render_table(t, title=f"SIFT on {data} ({split}; successful pairs only)"))
     typer.echo("success/failure: " + "  ".join(f"{g} {t['counts'][g]['success']}/{t['counts'][g]['failure']}"
                                                for g in GROUPS))

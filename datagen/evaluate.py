@@ -185,32 +185,45 @@ def true_angles_for(data, pair_ids: list[str], bins: np.ndarray) -> np.ndarray:
     return geo.bin_to_angle(bins)
 
 
+def pair_errors(pred_R, true_R) -> dict:
+    """Per pair: the true relative rotation angle and the geodesic error of the prediction (degrees),
+    what `plot_error_curves` draws."""
+    true_R = np.asarray(true_R, float)
+    return {"angle_deg": geo.rotation_error_deg(np.broadcast_to(np.eye(3), true_R.shape), true_R),
+            "error_deg": geo.rotation_error_deg(np.asarray(pred_R, float), true_R)}
+
+
 def evaluate_model(model: torch.nn.Module, data, *, loader=None, split: str = "test", batch_size: int = 50,
                    image_size: int = 128, workers: int = 2, device: str | None = None,
-                   baselines: bool = False) -> dict:
-    """The table of an in-memory model on DATA's split (optionally with the constant predictor's)."""
+                   baselines: bool = False, per_pair: dict | None = None) -> dict:
+    """The table of an in-memory model on DATA's split (optionally with the constant predictor's);
+    `per_pair`, a dict, receives pair_errors (and pair_id) of the model's predictions."""
     dev = pick_device(device)
     if loader is None:
         loader = eval_loader(data, split=split, batch_size=batch_size, image_size=image_size, workers=workers)
     p = predict(model.to(dev), loader, dev)
     angles = true_angles_for(data, p["pair_id"], p["bins"])
-    table = table_from_logits({k: p[k] for k in HEADS}, p["rotation"], p["overlap"], true_angles=angles)
+    logits = {k: p[k] for k in HEADS}
+    table = table_from_logits(logits, p["rotation"], p["overlap"], true_angles=angles)
+    if per_pair is not None:
+        per_pair.update(pair_errors(decode_logits(logits)["R"], p["rotation"]), pair_id=p["pair_id"])
     if baselines:
         table["constant"] = constant_table(p["rotation"], p["overlap"], angles)
     return table
 
 
 def evaluate(run, data, *, split: str = "test", batch_size: int = 50, workers: int = 2,
-             device: str | None = None, json_path=None, loader=None) -> dict:
+             device: str | None = None, json_path=None, loader=None, per_pair: dict | None = None) -> dict:
     """`datagen eval RUN DATA`: the trained model of RUN on DATA's test split; writes RUN/eval.json
-    (or json_path) and returns the table."""
+    (or json_path) and returns the table (per_pair: see evaluate_model)."""
     path = Path(run) / CHECKPOINT
     state = load_checkpoint(path)
     model = model_from_checkpoint(path, state)
     if device is None and not torch.cuda.is_available():
         torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     table = evaluate_model(model, data, loader=loader, split=split, batch_size=batch_size,
-                           image_size=state["config"]["image_size"], workers=workers, device=device)
+                           image_size=state["config"]["image_size"], workers=workers, device=device,
+                           per_pair=per_pair)
     table["run"], table["data"], table["split"], table["step"] = str(run), str(data), split, state["step"]
     storage.write_text(json_path or Path(run) / EVAL_JSON, json.dumps(table, indent=2) + "\n")
     return table
@@ -238,3 +251,108 @@ def render_table(table: dict, title: str = "rotation error (degrees)"):
             t.add_row(m if stat == "mean" else "", {"within_10": "<=10°"}.get(stat, stat),
                       *(_fmt(table[m][g][stat], stat == "within_10") for g in GROUPS))
     return t
+
+
+# --- several methods side by side (the paper's table) and error-vs-angle curves ---
+
+STATS = ("mean", "median", "within_10")
+
+
+def comparison_table(tables: Mapping[str, dict], metric: str = "rotation") -> dict:
+    """Methods side by side: {"metric", "methods", "groups": {group: {method: {n, mean, median,
+    within_10}}}}, from each method's table (metrics_table / evaluate / sift_baseline). A method
+    with `counts` (SIFT) also gets each group's `attempted` pairs: its statistics cover the
+    successful ones only."""
+    out = {"metric": metric, "methods": list(tables), "groups": {}}
+    for g in GROUPS:
+        row = {}
+        for name, t in tables.items():
+            if metric not in t:
+                raise DatagenError(f"comparison: the {name} table has no {metric!r} rows")
+            cell = {k: t[metric][g][k] for k in ("n", *STATS)}
+            if "counts" in t:
+                cell["attempted"] = t["counts"][g]["success"] + t["counts"][g]["failure"]
+            row[name] = cell
+        out["groups"][g] = row
+    return out
+
+
+def comparison_markdown(comp: dict) -> str:
+    """The comparison as a markdown table: one row per overlap group, mean / median / <=10° per method."""
+    methods = comp["methods"]
+    head = ["overlap"] + [f"{m} {s}" for m in methods for s in ("n", "mean°", "median°", "≤10°")]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g in GROUPS:
+        cells = [g]
+        for m in methods:
+            c = comp["groups"][g][m]
+            n = f"{c['n']}/{c['attempted']}" if "attempted" in c else str(c["n"])
+            cells += [n, _fmt(c["mean"]), _fmt(c["median"]), _fmt(c["within_10"], pct=True)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return f"{comp['metric']} error (degrees)\n\n" + "\n".join(lines) + "\n"
+
+
+def write_comparison(tables: Mapping[str, dict], path, metric: str = "rotation") -> dict:
+    """The comparison as markdown at `path` and as JSON beside it (same name, .json); returns it."""
+    comp = comparison_table(tables, metric)
+    path = str(path)
+    stem = path[:-3] if path.endswith(".md") else path
+    storage.write_text(path, comparison_markdown(comp))
+    storage.write_text(stem + ".json", json.dumps(comp, indent=2) + "\n")
+    return comp
+
+
+CURVE_COLOURS = ((200, 90, 30), (40, 140, 240), (60, 160, 60), (150, 60, 170), (0, 0, 0))  # BGR
+
+
+def error_curve(angle_deg, error_deg, bin_deg: float = 15.0) -> list[tuple[float, float, int]]:
+    """(bin centre, median error, n) per `bin_deg`-wide bin of the true angle (0-180), empty bins left out."""
+    a, e = np.asarray(angle_deg, float), np.asarray(error_deg, float)
+    edges = np.arange(0.0, 180.0 + bin_deg, bin_deg)
+    k = np.clip(np.digitize(a, edges) - 1, 0, len(edges) - 2)
+    return [(float(edges[i] + bin_deg / 2), float(np.median(e[k == i])), int((k == i).sum()))
+            for i in range(len(edges) - 1) if (k == i).any()]
+
+
+def plot_error_curves(curves: Mapping[str, dict], path, size=(800, 480), bin_deg: float = 15.0) -> str:
+    """A PNG of median geodesic error against the true relative rotation angle, one line per method
+    (`curves`: name -> pair_errors dict), drawn with OpenCV; the overlap class limits marked."""
+    import cv2
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    left, right, top, bottom = 60, 20, 40, 50
+    pw, ph = w - left - right, h - top - bottom
+    pts = {m: error_curve(c["angle_deg"], c["error_deg"], bin_deg) for m, c in curves.items()}
+    peak = max([y for p in pts.values() for _, y, _ in p] + [10.0])
+    ymax = min(180.0, 10.0 * np.ceil(peak / 10.0))
+    xy = lambda x, y: (left + int(round(x / 180.0 * pw)), top + ph - int(round(min(y, ymax) / ymax * ph)))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
+    for x in range(0, 181, 30):
+        px = xy(x, 0)[0]
+        cv2.line(img, (px, top + ph), (px, top + ph + 4), (0, 0, 0), 1)
+        cv2.putText(img, f"{x}", (px - 10, top + ph + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for y in np.linspace(0, ymax, 5):
+        py = xy(0, y)[1]
+        cv2.line(img, (left - 4, py), (left, py), (0, 0, 0), 1)
+        cv2.putText(img, f"{y:g}", (8, py + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for m in (geo.LARGE_MAX_DEG, geo.SMALL_MAX_DEG):
+        cv2.line(img, xy(m, 0), xy(m, ymax), (180, 180, 180), 1, cv2.LINE_AA)
+    cv2.putText(img, "true rotation angle (deg)", (left + pw // 2 - 90, h - 12), font, 0.45, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    cv2.putText(img, "median geodesic error (deg)", (left, 18), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    x_leg = left + pw - 200
+    for i, (m, p) in enumerate(pts.items()):
+        col = CURVE_COLOURS[i % len(CURVE_COLOURS)]
+        line = np.array([xy(x, y) for x, y, _ in p], np.int32)
+        if len(line) > 1:
+            cv2.polylines(img, [line], False, col, 2, cv2.LINE_AA)
+        for q in line:
+            cv2.circle(img, tuple(int(v) for v in q), 3, col, -1, cv2.LINE_AA)
+        cv2.line(img, (x_leg, top + 14 + 18 * i), (x_leg + 20, top + 14 + 18 * i), col, 2)
+        cv2.putText(img, m, (x_leg + 26, top + 18 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise DatagenError(f"{path}: could not encode the plot")
+    storage.write_bytes(path, buf.tobytes())
+    return str(path)

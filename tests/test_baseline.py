@@ -81,8 +81,14 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
     with pytest.raises(DatagenError, match="not a datagen manifest"):
         sift_baseline(tmp_path)
     write_table(tmp_path / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
-    t = sift_baseline(tmp_path, json_path=tmp_path / "sift.json")
+    per_pair = {}
+    t = sift_baseline(tmp_path, json_path=tmp_path / "sift.json", per_pair=per_pair)
     assert t["pairs"] == 3
+    assert per_pair["pair_id"] == ["p0", "p1"]  # the successful pairs only
+    for k, (_, _, R, _) in enumerate(pairs):
+        trace_angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+        assert per_pair["angle_deg"][k] == pytest.approx(trace_angle, abs=1e-6)
+    assert np.median(per_pair["error_deg"]) == pytest.approx(t["rotation"]["large"]["median"])
     assert t["counts"]["large"] == {"success": 2, "failure": 1} and t["counts"]["none"]["success"] == 0
     assert t["rotation"]["large"]["n"] == 2 and t["rotation"]["large"]["median"] < 2.0
     assert json.loads((tmp_path / "sift.json").read_text())["counts"]["all"]["failure"] == 1

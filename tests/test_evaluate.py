@@ -138,3 +138,60 @@ def test_true_angles_come_from_a_version_checked_pairs_table(tmp_path):
     # a pair the table lacks: the label bins' centres (bin k covers [-180 + k, -179 + k))
     np.testing.assert_array_equal(true_angles_for(tmp_path, ["a", "z"], bins),
                                   [[-179.5, -178.5, -177.5], [-176.5, -175.5, -174.5]])
+
+
+# --- methods side by side, error-vs-angle plot ---
+
+def two_methods():
+    """Hand-made per-group errors of a model and a SIFT table (successes only), as metrics_table gives."""
+    def row(errs):
+        e = np.asarray(errs, float)
+        return {"n": len(e), "mean": float(e.mean()) if len(e) else None,
+                "median": float(np.median(e)) if len(e) else None,
+                "within_10": float((e <= 10).mean()) if len(e) else None}
+    model = {"rotation": {"large": row([1, 2, 30]), "small": row([5, 50]), "none": row([100, 9]),
+                          "all": row([1, 2, 30, 5, 50, 100, 9])}}
+    sift = {"rotation": {"large": row([0.5, 1.5]), "small": row([]), "none": row([]), "all": row([0.5, 1.5])},
+            "counts": {"large": {"success": 2, "failure": 1}, "small": {"success": 0, "failure": 2},
+                       "none": {"success": 0, "failure": 2}, "all": {"success": 2, "failure": 5}}}
+    return model, sift
+
+
+def test_comparison_table_markdown_and_json(tmp_path):
+    from datagen.evaluate import comparison_table, write_comparison
+    model, sift = two_methods()
+    comp = comparison_table({"model": model, "sift": sift})
+    assert comp["methods"] == ["model", "sift"]
+    assert comp["groups"]["large"]["model"] == {"n": 3, "mean": 11.0, "median": 2.0, "within_10": 2 / 3}
+    assert comp["groups"]["large"]["sift"]["attempted"] == 3 and comp["groups"]["small"]["sift"]["median"] is None
+    assert "attempted" not in comp["groups"]["all"]["model"]
+    write_comparison({"model": model, "sift": sift}, tmp_path / "cmp.md")
+    assert json.loads((tmp_path / "cmp.json").read_text()) == json.loads(json.dumps(comp))
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")]
+            for ln in (tmp_path / "cmp.md").read_text().splitlines() if ln.startswith("| ") and "overlap" not in ln}
+    assert set(rows) == {"large", "small", "none", "all"}
+    assert rows["large"][1:] == ["3", "11.00", "2.00", "66.7%", "2/3", "1.00", "1.00", "100.0%"]
+    assert rows["small"][5:] == ["0/2", "-", "-", "-"]
+    with pytest.raises(DatagenError, match="no 'rel_yaw' rows"):
+        comparison_table({"model": model}, metric="rel_yaw")
+
+
+def test_error_curves_png(tmp_path):
+    import cv2
+
+    from datagen.evaluate import error_curve, plot_error_curves
+    g = np.random.default_rng(0)
+    angle = g.uniform(0, 180, 300)
+    model = {"angle_deg": angle, "error_deg": angle / 10}      # error grows with the angle
+    sift = {"angle_deg": angle[:100] / 4, "error_deg": np.full(100, 2.0)}
+    curve = error_curve(angle, angle / 10, bin_deg=30)
+    assert [c[0] for c in curve] == [15, 45, 75, 105, 135, 165] and sum(c[2] for c in curve) == 300
+    assert all(abs(m - x / 10) < 1.6 for x, m, _ in curve)  # median of a/10 over a 30-degree bin
+    path = plot_error_curves({"model": model, "sift": sift}, tmp_path / "curves.png", size=(640, 400))
+    img = cv2.imread(path)
+    assert img.shape == (400, 640, 3)
+    non_white = (img < 250).any(axis=2).mean()
+    assert 0.01 < non_white < 0.5  # axes, text and two curves; not blank, not filled
+    # Both curve colours are drawn (BGR, within anti-aliasing).
+    for colour in ((200, 90, 30), (40, 140, 240)):
+        assert (np.abs(img.astype(int) - colour).sum(axis=2) < 30).sum() > 50
