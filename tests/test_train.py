@@ -365,3 +365,13 @@ def test_train_uses_the_preset_betas_and_schedule(tmp_path):
     assert lrs == pytest.approx([REF_LR * reference_lr_factor(s, 6, REF_LR, 5e-6, 20, 10) for s in range(1, 7)])
     with pytest.raises(DatagenError, match="--preset 'sun361'"):
         train(None, tmp_path / "r2", loader=FixedBatch(), steps=1, preset="sun361", image_size=64)
+
+
+def test_cli_preset_and_baseline_choices_are_one_line_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from datagen.cli import app
+    r = CliRunner().invoke(app, ["train", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "sun36"])
+    assert r.exit_code == 2 and "--preset 'sun36': expected one of sun360, interiornet, streetlearn" in r.output
+    r = CliRunner().invoke(app, ["eval", str(tmp_path), str(tmp_path), "--baseline", "orb"])
+    assert r.exit_code == 2 and "the only baseline is sift" in r.output
