@@ -45,6 +45,8 @@ DEFAULTS: dict[str, Any] = dict(
 )
 DEFAULT_EPOCHS = 20  # the reference's schedule (all its configurations)
 LR_SCHEDULES = ("reference", "half")
+# What a run saved before these options existed trained with: its resume keeps them.
+LEGACY = dict(beta1=0.5, beta2=0.9, weight_decay=0.0, lr_schedule="half", step_epoch=10, encoder_pass="joint")
 # Architecture and data shape: fixed for a run once it has a checkpoint.
 FIXED_ON_RESUME = ("image_size", "skips", "feat_channels", "zdim")
 
@@ -153,8 +155,9 @@ def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
         state = load_checkpoint(ckpt_path, keys=RESUME_KEYS)
         if preset:
             raise DatagenError(f"{out}: --preset sets up a new run; a resumed run keeps its own options")
-        # DEFAULTS first: an option added since the run was saved takes its default.
-        cfg = {**DEFAULTS, **state["config"], **given}
+        # An option added since the run was saved takes the value the run trained with (LEGACY),
+        # or its default.
+        cfg = {**DEFAULTS, **LEGACY, **state["config"], **given}
         for k in FIXED_ON_RESUME:
             if k in state["config"] and cfg[k] != state["config"][k]:
                 raise DatagenError(f"{ckpt_path}: trained with {k}={state['config'][k]}, asked for {cfg[k]}")

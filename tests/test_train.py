@@ -375,3 +375,17 @@ def test_cli_preset_and_baseline_choices_are_one_line_errors(tmp_path):
     assert r.exit_code == 2 and "--preset 'sun36': expected one of sun360, interiornet, streetlearn" in r.output
     r = CliRunner().invoke(app, ["eval", str(tmp_path), str(tmp_path), "--baseline", "orb"])
     assert r.exit_code == 2 and "the only baseline is sift" in r.output
+
+
+def test_resuming_a_run_saved_before_the_reference_options_keeps_its_old_settings(tmp_path):
+    from datagen.model.checkpoint import save_checkpoint
+    from datagen.train import LEGACY, RESUME_KEYS
+    run = tmp_path / "run"
+    train(None, run, loader=TinyLoader(), steps=2, image_size=64, stop_after=1, checkpoint_every=0)
+    state = load_checkpoint(run / "checkpoint.pt", keys=RESUME_KEYS)
+    for k in LEGACY:
+        del state["config"][k]
+    save_checkpoint(run / "checkpoint.pt", state)
+    train(None, run, loader=TinyLoader(), resume=True, checkpoint_every=0)
+    cfg = json.loads((run / "config.json").read_text())
+    assert (cfg["lr_schedule"], cfg["beta1"], cfg["beta2"], cfg["encoder_pass"]) == ("half", 0.5, 0.9, "joint")
