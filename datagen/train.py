@@ -38,7 +38,7 @@ RESUME_KEYS = (*MODEL_KEYS, "optimizer", "scheduler", "scaler", "epoch", "rng")
 
 DEFAULTS: dict[str, Any] = dict(
     epochs=None, steps=None, batch_size=20, lr=5e-4, lr_min=5e-6, image_size=128, workers=2,
-    seed=0, shuffle_buffer=1000, skips=False, log_every=10, checkpoint_every=500, threads=2,
+    seed=0, shuffle_buffer=1000, skips=False, width=1.0, log_every=10, checkpoint_every=500, threads=2,
 )
 DEFAULT_EPOCHS = 20  # the reference's SUN360 schedule
 

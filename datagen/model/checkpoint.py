@@ -29,7 +29,8 @@ _PLAIN = (bool, int, float, str, bytes, type(None), torch.Tensor)
 def build_model(config: dict) -> RotationModel:
     """The model of a run's configuration (image_size; feat_channels, skips, zdim with their defaults)."""
     return RotationModel(image_size=config["image_size"], feat_channels=config.get("feat_channels", 32),
-                         skips=config.get("skips", False), zdim=config.get("zdim", 512))
+                         skips=config.get("skips", False), zdim=config.get("zdim", 512),
+                         width=config.get("width", 1.0))
 
 
 def plain_state(obj: Any, where: str = "state") -> Any:

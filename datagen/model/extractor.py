@@ -3,6 +3,10 @@
 The layout follows the reference model (Cai et al. 2021, after CAPS' ResUNet): a 7x7 stride-2
 stem and a max-pool (H/4), three stages of pre-activation bottlenecks (H/4, H/8, H/16), two
 3x3 up-convolutions back to H/4, and a 1x1 projection to `out_channels` (32) features.
+
+`width` scales every internal width (stem, stages, decoder) for CPU-sized runs; the output
+features stay `out_channels` wide, so the correlation volume and the heads are unchanged.
+width=1 is the reference.
 """
 from __future__ import annotations
 
@@ -63,27 +67,38 @@ class UpConv(nn.Module):
         return self.conv(F.interpolate(x, size=size, mode="bilinear", align_corners=True))
 
 
+def scaled(channels: int, width: float) -> int:
+    """`channels` x `width`, rounded, at least 4; width must lie in (0, 1]."""
+    if not 0 < width <= 1:
+        raise ValueError(f"encoder width {width} must lie in (0, 1]")
+    return max(4, int(round(channels * width)))
+
+
 class ResUNetEncoder(nn.Module):
     """Image (B, 3, H, W) -> features (B, out_channels, H/4, W/4); H, W multiples of 16.
 
     `skips=True` concatenates the encoder's H/8 and H/4 maps into the decoder (a U-Net);
     the reference's SUN360 configuration runs without them (`not_concat: True`).
+    `width` scales the internal widths (64, 128, 256 planes at width 1; see `scaled`).
     """
 
-    def __init__(self, out_channels: int = 32, blocks=(3, 3, 3), skips: bool = False):
+    def __init__(self, out_channels: int = 32, blocks=(3, 3, 3), skips: bool = False, width: float = 1.0):
         super().__init__()
         self.skips = skips
-        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False),
-                                  nn.BatchNorm2d(64), nn.ReLU(inplace=True),
+        c = [scaled(n, width) for n in (64, 128, 256)]      # stem / stage planes
+        e = PreActBottleneck.expansion
+        self.stem = nn.Sequential(nn.Conv2d(3, c[0], 7, stride=2, padding=3, bias=False),
+                                  nn.BatchNorm2d(c[0]), nn.ReLU(inplace=True),
                                   nn.MaxPool2d(3, stride=2, padding=1))          # H/4
-        self.stage1 = make_stage(64, 64, blocks[0], 1)                          # H/4, 256
-        self.stage2 = make_stage(256, 128, blocks[1], 2)                        # H/8, 512
-        self.stage3 = make_stage(512, 256, blocks[2], 2)                        # H/16, 1024
-        self.up4 = UpConv(1024, 512)
-        self.iconv4 = ConvBNELU(512 + (512 if skips else 0), 512, 3)
-        self.up3 = UpConv(512, 256)
-        self.iconv3 = ConvBNELU(256 + (256 if skips else 0), 256, 3)
-        self.out = ConvBNELU(256, out_channels, 1)
+        self.stage1 = make_stage(c[0], c[0], blocks[0], 1)                      # H/4, 4 c0 (256)
+        self.stage2 = make_stage(e * c[0], c[1], blocks[1], 2)                  # H/8, 4 c1 (512)
+        self.stage3 = make_stage(e * c[1], c[2], blocks[2], 2)                  # H/16, 4 c2 (1024)
+        d4, d3 = 2 * c[2], 2 * c[1]                                             # decoder (512, 256)
+        self.up4 = UpConv(e * c[2], d4)
+        self.iconv4 = ConvBNELU(d4 + (e * c[1] if skips else 0), d4, 3)
+        self.up3 = UpConv(d4, d3)
+        self.iconv3 = ConvBNELU(d3 + (e * c[0] if skips else 0), d3, 3)
+        self.out = ConvBNELU(d3, out_channels, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x1 = self.stage1(self.stem(x))

@@ -46,13 +46,13 @@ class RotationModel(nn.Module):
     """
 
     def __init__(self, image_size: int = 128, feat_channels: int = 32, skips: bool = False,
-                 zdim: int = 512):
+                 zdim: int = 512, width: float = 1.0):
         super().__init__()
         if image_size % 64:
             raise ValueError(f"image_size {image_size} must be a multiple of 64")
         self.config = {"image_size": image_size, "feat_channels": feat_channels, "skips": skips,
-                       "zdim": zdim}
-        self.encoder = ResUNetEncoder(feat_channels, skips=skips)
+                       "zdim": zdim, "width": width}
+        self.encoder = ResUNetEncoder(feat_channels, skips=skips, width=width)
         self.heads = nn.ModuleDict({k: AngleHead(image_size // 4, zdim) for k in HEADS})
 
     def forward(self, img1: torch.Tensor, img2: torch.Tensor) -> dict[str, torch.Tensor]:
