@@ -7,7 +7,7 @@ DEMO ?= demo-out
 # torch is pinned here: a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install demo demo-train test bench clean
+.PHONY: install demo demo-train test bench learn clean
 
 install: $(VENV)/.installed
 
@@ -31,5 +31,9 @@ bench: install
 	$(PY) bench/loader.py
 	$(PY) bench/scale.py
 
+# A CPU run that learns relative yaw, and its swapped / negated twins (~35 min on 2 shared cores).
+learn: install
+	$(PY) bench/learn.py --out learn-out
+
 clean:
-	rm -rf $(DEMO) $(DEMO)-train .pytest_cache
+	rm -rf $(DEMO) $(DEMO)-train learn-out .pytest_cache
