@@ -31,7 +31,7 @@ bench: install
 	$(PY) bench/loader.py
 	$(PY) bench/scale.py
 
-# A CPU run that learns relative yaw, and its swapped / negated twins (~35 min on 2 shared cores).
+# A CPU run that learns relative yaw, and its swapped / negated twins (~8 min on 2 quiet cores).
 learn: install
 	$(PY) bench/learn.py --out learn-out
 

@@ -48,7 +48,7 @@ from datagen.pairs.stage import pair_dataset  # noqa: E402
 from datagen.train import make_loader, train  # noqa: E402
 from datagen.views.render import render_dataset  # noqa: E402
 
-LEARN = dict(steps=500, twin_steps=150, image_size=64, width=0.125, skips=True, batch_size=16, lr=2e-3,
+LEARN = dict(steps=1500, twin_steps=400, image_size=64, width=0.125, skips=True, batch_size=16, lr=2e-3,
              views_per_pano=100, pitch=15.0, overlap_mix="large=0.8,small=0.1,none=0.1",
              synth_scenes=20, synth_test=2, synth_width=512, synth_seed=0, real_test="interior",
              test_pairs=300, seed=0)
