@@ -7,7 +7,7 @@ DEMO ?= demo-out
 # torch is pinned here: a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 
-.PHONY: install demo demo-train test bench mutants gpu clean
+.PHONY: install demo demo-train test bench mutants gpu learn clean
 
 install: $(VENV)/.installed
 
@@ -39,5 +39,9 @@ mutants: install
 gpu: install
 	PY=$(PY) sh bench/gpu.sh
 
+# A CPU run that learns relative yaw, and its swapped / negated twins (~8 min on 2 quiet cores).
+learn: install
+	$(PY) bench/learn.py --out learn-out
+
 clean:
-	rm -rf $(DEMO) $(DEMO)-train .pytest_cache
+	rm -rf $(DEMO) $(DEMO)-train learn-out .pytest_cache

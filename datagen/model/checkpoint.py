@@ -31,7 +31,7 @@ def build_model(config: dict) -> RotationModel:
     their defaults; the weights do not depend on encoder_pass)."""
     return RotationModel(image_size=config["image_size"], feat_channels=config.get("feat_channels", 32),
                          skips=config.get("skips", False), zdim=config.get("zdim", 512),
-                         encoder_pass=config.get("encoder_pass", "separate"))
+                         encoder_pass=config.get("encoder_pass", "separate"), width=config.get("width", 1.0))
 
 
 def plain_state(obj: Any, where: str = "state") -> Any:
