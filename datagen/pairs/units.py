@@ -29,6 +29,7 @@ from datagen.pairs.labels import LABEL_COLUMNS, numeric_labels, scene_ids
 from datagen.pairs.select import cell_counts, unit_candidates
 from datagen.pairs.table import TABLE_COLUMNS, write_pair_shard
 from datagen.shards.layout import SPLITS, VIEW_COLUMNS
+from datagen.shards.manifest import check_view_columns
 from datagen import geometry as geo
 
 WORK_DIR = "pairs.work"
@@ -102,21 +103,6 @@ def views_file(path) -> pq.ParquetFile:
 def read_group(path, group: int, wanted) -> pa.Table:
     pf = views_file(path)
     return pf.read_row_group(group, columns=[c for c in wanted if c in pf.schema_arrow.names])
-
-
-def check_view_columns(path, cols: dict) -> None:
-    """The checks of shards.manifest.read_views, on one row group."""
-    heading = np.asarray(cols["heading_deg"], float)
-    bad = ~np.isfinite(heading) | (np.abs(heading) > 360.0)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise DatagenError(f"{path}: heading_deg {heading[i]} of panorama {str(cols['pano_id'][i])!r} "
-                           "is outside [-360, 360]")
-    for name in ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg"):
-        v = np.asarray(cols[name], float)
-        if not np.isfinite(v).all():
-            i = int(np.flatnonzero(~np.isfinite(v))[0])
-            raise DatagenError(f"{path}: {name} of view {str(cols['view_id'][i])!r} is not a number")
 
 
 # --- units ---

@@ -204,15 +204,20 @@ def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
             views[name] = pc.fill_null(col, "").to_numpy(zero_copy_only=False).astype(str)
         else:
             views[name] = col.to_numpy(zero_copy_only=False)
-    heading = np.asarray(views["heading_deg"], float)
+    check_view_columns(path, views)
+    return views
+
+
+def check_view_columns(path, cols: dict) -> None:
+    """Headings in [-360, 360] and finite view angles, naming the first bad panorama or view."""
+    heading = np.asarray(cols["heading_deg"], float)
     bad = ~np.isfinite(heading) | (np.abs(heading) > 360.0)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise DatagenError(f"{path}: heading_deg {heading[i]} of panorama {str(views['pano_id'][i])!r} "
+        raise DatagenError(f"{path}: heading_deg {heading[i]} of panorama {str(cols['pano_id'][i])!r} "
                            "is outside [-360, 360]")
     for name in ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg"):
-        v = np.asarray(views[name], float)
+        v = np.asarray(cols[name], float)
         if not np.isfinite(v).all():
             i = int(np.flatnonzero(~np.isfinite(v))[0])
-            raise DatagenError(f"{path}: {name} of view {str(views['view_id'][i])!r} is not a number")
-    return views
+            raise DatagenError(f"{path}: {name} of view {str(cols['view_id'][i])!r} is not a number")
