@@ -99,7 +99,9 @@ def child(args) -> None:
     s = pair_dataset(args.child, max_translation=10.0, store="index", workers=args.workers, progress=False,
                      executor=args.executor, **kw)
     dt = time.perf_counter() - t0
-    me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    # VmHWM: Linux carries ru_maxrss over exec from the parent, so RUSAGE_SELF could report the bench's
+    # own peak; the workers' RUSAGE_CHILDREN figure is an upper bound for the same reason.
+    me = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM:")) * 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
     print(json.dumps({"pairs": s.pairs, "seconds": dt, "driver_rss": me, "unit_rss": kids,
                       "candidates": s.candidates, "select_s": s.unit_seconds["select"],

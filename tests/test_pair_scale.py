@@ -244,7 +244,9 @@ resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 from datagen.pairs.stage import pair_dataset
 s = pair_dataset(sys.argv[1], max_translation=10.0, store="index", workers=1, progress=False,
                  unit_views=int(sys.argv[3]), bucket_pairs=50_000)
-print(s.pairs, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+# VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the parent (a big pytest process)
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(s.pairs, hwm)
 """
 AS_LIMIT = int(0.8 * 2 ** 30)
 
