@@ -27,23 +27,10 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from streets import streets  # noqa: E402  (bench/streets.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 CHUNK_PANOS = 20_000
-
-
-def street_positions(n_panos: int, seed: int = 0, per_street: int = 200, spacing=(3.0, 5.0)):
-    """Positions along slowly turning random walks (streets) over a square city; scene = street."""
-    rng = np.random.default_rng(seed)
-    n_streets = -(-n_panos // per_street)
-    side = np.sqrt(n_streets) * per_street * 4.0 / 3.0
-    start = rng.uniform(0, side, (n_streets, 2))
-    heading = rng.uniform(0, 2 * np.pi, (n_streets, 1)) + np.cumsum(rng.normal(0, 0.05, (n_streets, per_street)), 1)
-    step = rng.uniform(*spacing, (n_streets, per_street))
-    xy = start[:, None, :] + np.cumsum(np.stack([np.cos(heading), np.sin(heading)], -1) * step[..., None], 1)
-    xy = xy.reshape(-1, 2)[:n_panos]
-    scene = np.repeat(np.arange(n_streets), per_street)[:n_panos]
-    return np.c_[xy, rng.normal(0, 0.2, n_panos)], scene
 
 
 def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0,
@@ -56,7 +43,7 @@ def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0
     from datagen.shards import manifest
     from datagen.shards.layout import VIEW_SCHEMA, VIEWS_KIND, VIEWS_PARQUET
     data_dir.mkdir(parents=True, exist_ok=True)
-    pos, scene = street_positions(n_panos, seed)
+    pos, scene = streets(n_panos, np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 1)
     schema = VIEW_SCHEMA.with_metadata({manifest.VERSION_KEY: str(FORMAT_VERSION).encode(),
                                         manifest.KIND_KEY: VIEWS_KIND.encode()})
