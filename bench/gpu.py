@@ -45,14 +45,8 @@ class TimedLoader:
     def __len__(self):
         return len(self.loader)
 
-    def set_epoch(self, epoch):
-        self.loader.set_epoch(epoch)
-
-    def state_dict(self):
-        return self.loader.state_dict()
-
-    def load_state_dict(self, state):
-        self.loader.load_state_dict(state)
+    def __getattr__(self, name):  # set_epoch, state_dict, load_state_dict: the wrapped loader's
+        return getattr(self.loader, name)
 
     def __iter__(self):
         it = iter(self.loader)

@@ -93,14 +93,8 @@ class Twin:
     def __len__(self):
         return len(self.loader)
 
-    def set_epoch(self, epoch):
-        self.loader.set_epoch(epoch)
-
-    def state_dict(self):
-        return self.loader.state_dict()
-
-    def load_state_dict(self, d):
-        self.loader.load_state_dict(d)
+    def __getattr__(self, name):  # set_epoch, state_dict, load_state_dict: the wrapped loader's
+        return getattr(self.loader, name)
 
     def __iter__(self):
         for b in self.loader:
