@@ -238,7 +238,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     t0 = time.perf_counter()
     seed, workers = seeding.check_seed(seed), ex.check_workers(workers)
     ex.check_executor(executor, ray_address)
-    data_dir = storage.path(storage.check_output_path(data_dir, "DIR"))  # a Path, or a UrlPath for s3://...
+    data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://... (blank paths: the output lock refuses them)
     views_path = data_dir / VIEWS_PARQUET
     if int(shard_size) < 1:
         raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")

@@ -243,7 +243,6 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
     allow_small: render panoramas under a quarter of needed_width(size, fov) too (refused by default).
     """
     t0 = time.perf_counter()
-    storage.check_output_path(out, "--out")
     if panoramas is not None:
         storage.check_output_path(panoramas, "--panoramas")
     params = check_params(views_per_pano=views_per_pano, size=size, fov=fov, pitch_min=pitch_min,
