@@ -31,6 +31,7 @@ from streets import streets  # noqa: E402  (bench/streets.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 CHUNK_PANOS = 20_000
+SHARD_VIEWS, VIEW_BYTES = 10_000, 20_480  # the stand-in view shards' layout
 
 
 def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0,
@@ -63,8 +64,8 @@ def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0
                     "pano_id": np.repeat(pano, V), "scene_id": np.repeat([f"s{s}" for s in scene[ids].tolist()], V),
                     "yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": np.zeros(n), "fov_deg": np.full(n, 90.0),
                     "width": np.full(n, 256, np.int32), "height": np.full(n, 256, np.int32),
-                    "shard": [f"views/views-{(p0 * V + i) // 10000:06d}.tar" for i in range(n)],
-                    "offset": (p0 * V + k) % 10000 * 20480, "size": np.full(n, 19000, np.int64),
+                    "shard": [f"views/views-{(p0 * V + i) // SHARD_VIEWS:06d}.tar" for i in range(n)],
+                    "offset": (p0 * V + k) % SHARD_VIEWS * VIEW_BYTES, "size": np.full(n, 19000, np.int64),
                     "heading_deg": np.repeat(heading, V), "pano_pitch_deg": np.zeros(n),
                     "pano_roll_deg": np.zeros(n), "world_yaw_deg": wy, "east_m": np.repeat(pos[ids, 0], V),
                     "north_m": np.repeat(pos[ids, 1], V), "up_m": np.repeat(pos[ids, 2], V),
@@ -72,7 +73,16 @@ def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0
                                                          pa.array(R.reshape(-1)))}
             w.write_table(pa.table({f.name: pa.array(cols[f.name], f.type) if not isinstance(cols[f.name], pa.Array)
                                     else cols[f.name] for f in VIEW_SCHEMA}, schema=schema), row_group_size=row_group)
-    manifest.update_dataset(data_dir, "render", {"status": "complete", "shards": []})
+    # stand-in view shards: sparse files of the size the offsets need (the index store checks sizes,
+    # reads no byte); unhashed, so this folder is for pairing only (verify would reject it)
+    records = []
+    for i in range(-(-n_panos * V // SHARD_VIEWS)):
+        rel = f"views/views-{i:06d}.tar"
+        (data_dir / "views").mkdir(exist_ok=True)
+        with open(data_dir / rel, "wb") as f:
+            f.truncate(SHARD_VIEWS * VIEW_BYTES)
+        records.append({"path": rel, "size": SHARD_VIEWS * VIEW_BYTES, "sha256": "stand-in: not hashed"})
+    manifest.update_dataset(data_dir, "render", {"status": "complete", "shards": records})
 
 
 def child(args) -> None:

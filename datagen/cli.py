@@ -50,6 +50,11 @@ class Executor(str, Enum):
     ray = "ray"
 
 
+class Store(str, Enum):
+    shards = "shards"
+    index = "index"
+
+
 @app.command()
 def render(
     out: str = typer.Option(..., "--out", help="Output folder or URL (s3://bucket/prefix): views/, views.parquet, dataset.json."),
@@ -127,6 +132,9 @@ def pair(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace different pair data already in DIR."),
     executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
+    store: Store = typer.Option(Store.shards, "--store", help="shards: pair shards with copies of the JPEGs; "
+                                "index: pairs.parquet only, each pair pointing at its views' bytes in the "
+                                "view shards (PairLoader reads them by offset)."),
 ) -> None:
     """Pair the views of DIR within and across panoramas into pair shards and pairs.parquet."""
     with _user_errors():
@@ -135,7 +143,8 @@ def pair(
                                pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
                                overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes,
                                shard_size=shard_size, seed=seed, workers=workers, overwrite=overwrite,
-                               executor=executor.value, ray_address=ray_address, progress=sys.stderr.isatty())
+                               executor=executor.value, ray_address=ray_address, progress=sys.stderr.isatty(),
+                               store=store.value)
     typer.echo(str(summary))
 
 

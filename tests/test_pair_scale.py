@@ -5,6 +5,7 @@ store="index"; the shard store's bytes are checked on the rendered fixture of te
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import resource
 import subprocess
@@ -66,8 +67,22 @@ def write_views_dir(d: Path, views: dict, row_group: int | None = None) -> Path:
     if row_group:  # several row groups: several scan/partition units
         meta = pq.read_schema(d / "views.parquet").metadata
         pq.write_table(table.replace_schema_metadata(meta), d / "views.parquet", row_group_size=row_group)
-    manifest.update_dataset(d, "render", {"status": "complete", "shards": []})
+    # stand-in view shards (sparse, of the size the offsets need) and their records: the index store checks sizes
+    ends: dict = {}
+    for sh, off, size in zip(views["shard"].tolist(), views["offset"].tolist(), views["size"].tolist()):
+        ends[sh] = max(ends.get(sh, 0), off + size)
+    records = []
+    for sh, end in sorted(ends.items()):
+        (d / sh).parent.mkdir(parents=True, exist_ok=True)
+        os.truncate(_touch(d / sh), end)
+        records.append({"path": sh, "size": end, "sha256": hashlib.sha256(b"\0" * end).hexdigest()})
+    manifest.update_dataset(d, "render", {"status": "complete", "shards": records})
     return d
+
+
+def _touch(p: Path) -> Path:
+    p.touch()
+    return p
 
 
 KW = dict(max_translation=10.0, min_translation=2.0, pairs_per_pano=8, cross_pairs_per_pano=24, test_pairs=150,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import pyarrow.parquet as pq
 from datagen import DatagenError
 from datagen import executor as ex
 from datagen import locks, seeding, storage
+from datagen.pairs import inputs as I
 from datagen.pairs import units as U
 from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
 from datagen.geometry import OVERLAP_CLASSES
@@ -35,8 +35,7 @@ from datagen.pairs.cuts import KINDS, plan_cuts
 from datagen.pairs.select import merge_stats, pair_params, parse_test_scenes, selection_notes, test_rule
 from datagen.progress import Bar
 from datagen.shards import manifest
-from datagen.shards.layout import (PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEW_COLUMNS, VIEWS_KIND,
-                                   VIEWS_PARQUET)
+from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEWS_PARQUET
 from datagen.shards.tar import sha256_file, shard_name
 from datagen.storage import listdir, remove, remove_temporaries
 
@@ -72,50 +71,6 @@ class PairSummary:
         return "\n".join(lines)
 
 
-# --- inputs ---
-
-def check_positions(views: dict[str, np.ndarray], where: str) -> None:
-    """Cross-panorama pairing needs a finite position for every panorama."""
-    pos = np.stack([np.asarray(views[c], float) for c in ("east_m", "north_m", "up_m")], axis=1)
-    bad = ~np.isfinite(pos).all(axis=1)
-    if bad.all():
-        raise DatagenError(f"{where}: no panorama has a position (east_m/north_m/up_m are NaN); "
-                           "--max-translation needs positions in the catalog")
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise DatagenError(f"{where}: panorama {str(views['pano_id'][i])!r} has no position (NaN), "
-                           f"{len(np.unique(views['pano_id'][bad]))} panorama(s) in all; "
-                           "--max-translation needs a position for every panorama")
-
-
-def check_view_shards(data_dir, shards: list[str], render: dict, workers: int = 1) -> None:
-    """Each view shard still has the size and sha256 `datagen render` recorded, or a DatagenError.
-
-    Done once per run in the driver: every pair shard copies from nearly every view shard (the
-    pairs are globally shuffled), so hashing in the workers would hash each view shard once per
-    pair shard. Hashing runs on threads (hashlib and file reads release the GIL).
-    """
-    recorded = {s.get("path"): s for s in render.get("shards", []) if isinstance(s, dict)}
-    for rel in shards:
-        path = storage.join(data_dir, rel)
-        rec = recorded.get(rel)
-        if rec is None or rec.get("size") is None or not rec.get("sha256"):
-            raise DatagenError(f"{path}: no size/sha256 recorded for it in dataset.json's render section; "
-                               "rerun datagen render")
-        if not storage.exists(path):
-            raise DatagenError(f"{path}: missing since render; rerun datagen render")
-        got = storage.size(path)
-        if got != rec["size"]:
-            raise DatagenError(f"{path}: changed since render: {got} bytes, dataset.json records "
-                               f"{rec['size']}; rerun datagen render")
-    with ThreadPoolExecutor(max(1, min(workers, len(shards)))) as pool:
-        digests = list(pool.map(lambda rel: sha256_file(storage.join(data_dir, rel)), shards))
-    for rel, digest in zip(shards, digests):  # the first bad one in shard order: the same line every run
-        if digest != recorded[rel]["sha256"]:
-            raise DatagenError(f"{storage.join(data_dir, rel)}: changed since render: sha256 differs; "
-                               "rerun datagen render")
-
-
 UNIT_VIEWS = 40_000       # views per pairing unit (core), ~0.5M candidate pairs at the defaults
 BUCKET_PAIRS = 500_000    # candidate pairs per shuffle bucket
 STORES = ("shards", "index")
@@ -141,28 +96,6 @@ def _map(fn, units, n_workers, executor, ray_address, label, progress, waves):
                                 ray_address=ray_address))
     waves[label.split()[-1]] = (len(units), time.perf_counter() - t0)
     return out
-
-
-def _plan_views(views_path):
-    pf = U.views_file(views_path)
-    manifest.check_table_version(views_path, pf.schema_arrow.empty_table(), kind=VIEWS_KIND)
-    missing = [c for c in VIEW_COLUMNS if c not in pf.schema_arrow.names]
-    if missing:
-        raise DatagenError(f"{views_path}: missing column(s) {', '.join(missing)}")
-    sizes = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
-    return sizes, np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
-
-
-def _check_scan(scans, views_path) -> None:
-    bad = sum(s["bad_views"] for s in scans)
-    if bad and bad == sum(s["views"] for s in scans):
-        raise DatagenError(f"{views_path}: no panorama has a position (east_m/north_m/up_m are NaN); "
-                           "--max-translation needs positions in the catalog")
-    if bad:
-        first = next(s["bad_first"] for s in scans if s["bad_first"] is not None)
-        raise DatagenError(f"{views_path}: panorama {first!r} has no position (NaN), "
-                           f"{sum(s['bad_panos'] for s in scans)} panorama(s) in all; "
-                           "--max-translation needs a position for every panorama")
 
 
 def _shard_plan(n_split: dict, runs_n: list, data_dir, shard_size: int):
@@ -251,7 +184,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     if not views_path.exists():
         raise DatagenError(f"{views_path}: does not exist (run `datagen render` first)")
     doc = manifest.read_dataset(data_dir)
-    sizes, row0 = _plan_views(views_path)
+    sizes, row0 = I.plan_views(views_path)
     unfinished = manifest.unfinished_stage(doc, "render")
     if unfinished:
         raise DatagenError(f"{manifest.dataset_path(data_dir)}: {unfinished}")
@@ -264,7 +197,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     # 1. scan: cells, scenes, checks
     scans = _map(U.scan, [(str(views_path), i, width) for i in range(len(sizes))], label="pair scan", **run)
     if max_translation is not None:
-        _check_scan(scans, views_path)
+        I.check_scan(scans, views_path)
     notes: list[str] = []
     scene_keys = np.unique(np.concatenate([s["scenes"] for s in scans] or [np.zeros(0, np.uint64)]))
     rule = test_rule(scene_keys, test_scenes, pp, notes)
@@ -362,14 +295,14 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         todo.append((str(data_dir), rel, split, lo, int(shard_size), PAIRS_DIR, slices))
     # before anything changes: the view shards these pair shards copy from are as rendered
     used: set = set()
-    if todo and len(todo) == len(plan):  # every shard to write: the view shards of every run
+    if store == "index" or (todo and len(todo) == len(plan)):  # every view shard any pair points at
         for path in runs:
             used.update(U.unit_result(path)["view_shards"])
     for unit in (todo if len(todo) < len(plan) else []):  # a resume: only what the rest copies from
         rows = U.read_rows(unit[-1])
         for j in "12":
             used.update(pc.unique(rows.column(f"_src{j}")).to_pylist())
-    check_view_shards(data_dir, sorted(used), doc["render"], n_workers)
+    I.check_view_shards(data_dir, sorted(used), doc["render"], n_workers, digest=store == "shards")
     for rel in existing:  # stale shards (another plan or store, or names this plan no longer has)
         if not same_plan or rel not in shard_rel or store != "shards":
             remove(data_dir / rel)
@@ -386,8 +319,10 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel if rel in done]
     section = {"status": "complete", "params": params, "counts": counts_out, "test_scenes": sorted(test_list),
                "notes": notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards}
-    if store == "index":
+    if store == "index":  # what the loader checks the view shards against before reading them by offset
         section["planned_shards"] = len(shard_rel)
+        render_rec = {r["path"]: r for r in doc["render"].get("shards", [])}
+        section["view_shards"] = [{k: render_rec[rel][k] for k in ("path", "size", "sha256")} for rel in sorted(used)]
     manifest.update_dataset(data_dir, "pair", section)
     _remove_tree(work)
     total = sum(n_split.values())

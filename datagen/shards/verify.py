@@ -190,13 +190,14 @@ def _shards(report: Report, root: str, folder: str, t: dict, records: dict, deep
             yield rel, rows, got
 
 
-def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
+def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> dict:
+    """The views table (checked against its shards), {} when there is none."""
     path = storage.join(root, VIEWS_PARQUET)
     records = _records(doc, "render")
     if not storage.exists(path):
         if records:
             report.bad(VIEWS_PARQUET, "missing (dataset.json records view shards)")
-        return set()
+        return {}
     t = _table(path, "views").to_pydict()
     ids = t["view_id"]
     for rel, rows, (data, members, order) in _shards(report, root, "views", t, records, deep):
@@ -220,12 +221,40 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> set[str]:
             else:
                 _check_json(report, rel, f"{vid}.json", data[meta[0]:meta[0] + meta[1]], "view_id", vid)
         _extra_members(report, rel, order, listed, VIEWS_PARQUET)
-    return set(ids)
+    return t
 
 
 # --- pairs ---
 
-def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: set[str]) -> None:
+def _verify_index(report: Report, root: str, doc: dict, t: dict, views: dict) -> None:
+    """An index dataset: no pair shard, and every pair points at its views' bytes exactly where
+    views.parquet (checked against the view shards) has them, in view shards unchanged since pairing."""
+    for rel in sorted(_folder_listing(report, root, "pairs")):
+        report.bad(rel, "a pair shard in an index dataset (pairs.parquet points into the view shards)")
+    render = _records(doc, "render")
+    for rec in (doc.get("pair") or {}).get("view_shards", []):
+        now = render.get(rec.get("path"))
+        if now is None or (now.get("size"), now.get("sha256")) != (rec.get("size"), rec.get("sha256")):
+            report.bad(rec.get("path", "?"), "view shard changed since pairing (dataset.json's render and "
+                                             "pair sections disagree): the pairs' offsets may point at other bytes")
+    where = {v: (sh, off, n) for v, sh, off, n in zip(views.get("view_id", []), views.get("shard", []),
+                                                       views.get("offset", []), views.get("size", []))}
+    bad = 0
+    for j in "12":
+        cols = (t["pair_id"], t[f"view{j}"], t[f"view{j}_shard"], t[f"view{j}_offset"], t[f"view{j}_size"])
+        for pid, vid, *ref in zip(*cols):
+            w = where.get(vid)
+            if w is not None and w != tuple(ref):
+                bad += 1
+                if bad <= 5:
+                    report.bad(PAIRS_PARQUET, f"{pid}: view{j} {vid} at {ref[0]} offset {ref[1]} size {ref[2]}, "
+                                              f"views.parquet says {w[0]} offset {w[1]} size {w[2]}")
+    if bad > 5:
+        report.bad(PAIRS_PARQUET, f"{bad} view references in all disagree with views.parquet")
+    report.samples += len(t["pair_id"])
+
+
+def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, views: dict) -> None:
     path = storage.join(root, PAIRS_PARQUET)
     records = _records(doc, "pair")
     if not storage.exists(path):
@@ -243,10 +272,13 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, view_ids: se
         return
     check_table_version(path, table, kind="pairs")
     t = table.to_pydict()
-    if view_ids:
-        unknown = sorted({v for c in ("view1", "view2") for v in t[c]} - view_ids)
+    if views:
+        unknown = sorted({v for c in ("view1", "view2") for v in t[c]} - set(views["view_id"]))
         if unknown:
             report.bad(PAIRS_PARQUET, f"{len(unknown)} pair view(s) not in views.parquet, e.g. {unknown[0]}")
+    if "view1_offset" in t:
+        _verify_index(report, root, doc, t, views)
+        return
     for rel, rows, (data, members, order) in _shards(report, root, "pairs", t, records, deep):
         rows = sorted(rows, key=lambda k: t["index"][k])
         keys = list(dict.fromkeys(n.partition(".")[0] for n in order))
@@ -301,6 +333,6 @@ def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
         why = manifest.unfinished_stage(doc, stage) if present and doc else None
         if why:  # its outputs may be a mix of runs, or stop short: nothing here can vouch for them
             report.bad(DATASET_JSON, why)
-    view_ids = _verify_views(report, root, doc, deep)
-    _verify_pairs(report, root, doc, deep, view_ids)
+    views = _verify_views(report, root, doc, deep)
+    _verify_pairs(report, root, doc, deep, views)
     return report
