@@ -112,6 +112,32 @@ def test_memory_url_and_join():
     assert not storage.is_url("file:///tmp/x") and storage.is_url("s3://b/k")
 
 
+@pytest.mark.parametrize("where", ["local", "memory", "s3"])
+def test_range_reader_and_list_sizes(where, tmp_path, request):
+    """Random ranges of several files, a bounded number of local descriptors, failures per range."""
+    base = {"local": str(tmp_path), "memory": "memory://dg-ranges",
+            "s3": request.getfixturevalue("bucket") + "/r" if where == "s3" else None}[where]
+    blobs = {f"f{i}.bin": bytes(range(i, i + 200)) for i in range(4)}
+    for name, data in blobs.items():
+        storage.write_bytes(storage.join(base, "d", name), data)
+    storage.write_bytes(storage.join(base, "d", "x.tmp-123"), b"leftover")
+    assert storage.list_sizes(storage.join(base, "d")) == {n: 200 for n in blobs}
+    assert storage.list_sizes(storage.join(base, "nothing")) == {}
+    want = [(n, off, size) for k, n in enumerate(sorted(blobs) * 3) for off, size in [(k * 7, 13 + k)]]
+    with storage.RangeReader(max_open=2) as r:
+        got = r.read_many([(storage.join(base, "d", n), off, size) for n, off, size in want])
+        assert len(r.open_files()) <= 2
+        assert got == [blobs[n][off:off + size] for n, off, size in want]
+        bad = r.read_many([(storage.join(base, "d", "f0.bin"), 190, 20), (storage.join(base, "d", "gone.bin"), 0, 4),
+                           (storage.join(base, "d", "f1.bin"), 5, 3)])
+        assert isinstance(bad[0], DatagenError) and "f0.bin: truncated: wanted 20 bytes at 190, got 10" in str(bad[0])
+        assert isinstance(bad[1], DatagenError) and "gone.bin" in str(bad[1])
+        assert bad[2] == blobs["f1.bin"][5:8]
+        with pytest.raises(DatagenError, match="gone.bin"):
+            r.read(storage.join(base, "d", "gone.bin"), 0, 1)
+    assert r.open_files() == []
+
+
 # ---- local disk ---------------------------------------------------------------------------------
 
 class _FullDisk(io.RawIOBase):

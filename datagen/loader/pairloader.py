@@ -14,6 +14,10 @@ bad data (an undecodable image, JSON that is not JSON, a label out of range), is
 warning naming it, and its lost samples are replaced by repeats of the reader's last good sample,
 whatever `ragged` says: dropping them would need the ranks to agree, and every rank must stay at
 `len(loader)` batches.
+
+An index-store folder (`datagen pair --store index`: no pair tar) is read through the same plan:
+its virtual shards are pairs.parquet's row ranges, each sample built from a row and the two view
+JPEGs it points at, read by offset (index.py); the batches are those of the copied shards.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ import webdataset as wds
 from datagen import DatagenError
 from datagen.loader.plan import RAGGED, EpochSpec, batches_per_rank, worker_plan
 from datagen.loader.slots import BufferPool, SlotRing, blob_params, collate, to_tensors
+from datagen.loader.index import read_index_samples
 from datagen.loader.sources import resolve
 from datagen.loader.stages import Counters, decoded, read_samples, shuffled
 
@@ -73,7 +78,8 @@ class PairDataset(torch.utils.data.IterableDataset):
 
         pipeline = wds.DataPipeline(
             lambda: iter(plan.pieces),
-            lambda src: read_samples(src, counters, plan.fallback),
+            (lambda src: read_index_samples(src, counters, s.index, plan.fallback)) if s.index is not None else
+            (lambda src: read_samples(src, counters, plan.fallback)),
             lambda src: shuffled(src, plan.out_order, plan.skip),
             lambda src: decoded(src, s.image_size, counters, s.dct),
             wds.batched(s.batch_size, collation_fn=batch, partial=False),
@@ -107,11 +113,12 @@ def _warn(message: str) -> None:
 class PairLoader:
     """Batches of pair shards for one rank; see the module docstring for the guarantees.
 
-    `source`: a data folder (its pairs.parquet names the shards of `split`), a brace pattern or a
+    `source`: a data folder (its pairs.parquet names the shards of `split`, or is an index store's:
+    see the module docstring), a brace pattern or a
     list of shard paths/URLs (counted by a header scan), or a mapping {url: sample count}; paths
     may be local, file://, http(s):// or any fsspec URL (all through datagen.storage).
-    `stats`: samples and batches delivered; corrupt_shards; skipped_samples (lost to a corrupt shard
-    or bad data), of which bad_samples (an undecodable image or invalid JSON/labels); padded_samples
+    `stats`: samples and batches delivered; corrupt_shards (an index store: unreadable view shards);
+    skipped_samples (lost to a corrupt shard or bad data), of which bad_samples (an undecodable image or invalid JSON/labels); padded_samples
     (repeats standing in for them, and the "pad" policy's); dropped_samples (the "drop" policy's).
     """
 
@@ -136,7 +143,7 @@ class PairLoader:
         self.stats = {"samples": 0, "batches": 0, "corrupt_shards": 0, "skipped_samples": 0,
                       "padded_samples": 0, "dropped_samples": 0, "bad_samples": 0}
         self._corrupt: set[str] = set()
-        self.shards, corrupt = resolve(source, split)
+        self.shards, corrupt, self.index = resolve(source, split)
         for c in corrupt:
             self._note_corrupt(c.url, f"{c.url}: corrupt shard ({c.problem}): skipped, {c.readable} readable "
                                       "sample(s) not used")
@@ -193,7 +200,8 @@ class PairLoader:
         return EpochSpec([sh.url for sh in self.shards], [sh.count for sh in self.shards], self.epoch,
                          self._consumed, self.seed, self.shuffle, self.shuffle_buffer, self.rank,
                          self.world_size, max(1, self.num_workers), self.batch_size, self.image_size,
-                         self.ragged, self.normalize, "uint8" if self._cuda() else "float32", self.dct_scaling)
+                         self.ragged, self.normalize, "uint8" if self._cuda() else "float32", self.dct_scaling,
+                         self.index)
 
     def _cuda(self) -> bool:
         return self.device is not None and self.device.type == "cuda"

@@ -36,6 +36,7 @@ class EpochSpec:
     normalize: bool = True
     planes: str = "float32"  # what the worker writes: "float32" (final) or "uint8" (for a CUDA device)
     dct: bool = True  # decode_image's DCT scaling
+    index: object = None  # sources.IndexSource: the urls are an index store's virtual shards
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,11 @@
 """Where the shards are and how many samples each holds: a data folder (its pairs.parquet), a brace
 pattern or list of shard URLs (counted by a header walk), or a {url: count} mapping.
 
+A folder of the index store (`datagen pair --store index`: pairs.parquet has the view offsets, no
+pair tar exists) gives the same virtual shards, planned from dataset.json, each with its first row
+in pairs.parquet, and an IndexSource that tells the workers where to read; its view shards are
+checked against the sizes dataset.json records before anything is read.
+
 Every path goes through datagen.storage: local paths and file:// are local files, http(s) is
 streamed, anything else (s3://, gs://, memory://) goes through fsspec.
 """
@@ -9,13 +14,15 @@ from __future__ import annotations
 import io
 import os
 import posixpath
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 from datagen import DatagenError, storage
-from datagen.shards.layout import PAIR_MEMBERS, PAIRS_PARQUET
+from datagen.shards import manifest
+from datagen.shards.index import INDEX_COLUMNS
+from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_DIR, PAIRS_PARQUET, SPLITS
 from datagen.shards.manifest import check_table_version
-from datagen.shards.tar import TarError, split_name, tar_members
+from datagen.shards.tar import TarError, shard_name, split_name, tar_members
 
 # What a shard that cannot be read raises (storage turns remote errors into OSError/DatagenError).
 READ_ERRORS = (OSError, TarError, DatagenError)
@@ -25,6 +32,7 @@ READ_ERRORS = (OSError, TarError, DatagenError)
 class Shard:
     url: str
     count: int  # samples
+    row0: int = -1  # index store: the shard's first row in pairs.parquet
 
 
 @dataclass(frozen=True)
@@ -35,24 +43,55 @@ class Corrupt:
     problem: str
 
 
+@dataclass(frozen=True)
+class IndexSource:
+    """An index-store folder, as a worker reads it (plain data: picklable)."""
+    folder: str
+    pairs: str  # pairs.parquet
+    split: str
+    rows: int  # pairs.parquet's row count, and its row groups' first rows: a changed file is refused
+    row_groups: tuple[int, ...]
+    shards: dict = field(default_factory=dict)  # virtual shard url -> (relpath, first row, count)
+    view_sizes: dict = field(default_factory=dict)  # view shard relpath -> size (checked at construction)
+
+
 def missing_members(parts) -> str:
     """The required members a sample lacks, comma-separated ("" when complete)."""
     return ", ".join(p for p in PAIR_MEMBERS if p not in parts)
 
 
-def folder_shards(folder: str, split: str) -> list[Shard]:
-    """The shards of `split` and their sample counts, from DIR/pairs.parquet; every shard it names
-    must be there (checked with one listing per shard folder, where the storage can list)."""
+def open_pairs(path: str, ranged: bool = False):
+    """pq.ParquetFile of pairs.parquet: a local file, an fsspec file for a URL (row groups read by
+    range), or for http(s) the whole file in memory unless `ranged` (which needs fsspec's http)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = storage.join(folder, PAIRS_PARQUET)
     try:
-        with storage.open_stream(path) as f:
-            table = pq.read_table(io.BytesIO(f.read()), columns=["split", "shard", "index"], use_threads=False)
-    except (OSError, DatagenError, pa.ArrowException, KeyError) as e:
+        if not storage.is_url(path):
+            return pq.ParquetFile(str(storage.local_path(path)))
+        if storage.is_http(path) and not ranged:
+            with storage.open_stream(path) as f:
+                return pq.ParquetFile(io.BytesIO(f.read()))
+        return pq.ParquetFile(storage.open_read(path))
+    except (OSError, pa.ArrowException) as e:
         raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
-    check_table_version(path, table, kind="pairs")
+
+
+def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | None]:
+    """The shards of `split` and their sample counts, from DIR/pairs.parquet; every shard it names
+    must be there (checked with one listing per shard folder, where the storage can list). For an
+    index-store folder, the virtual shards and the IndexSource (see index_shards)."""
+    import pyarrow as pa
+
+    path = storage.join(folder, PAIRS_PARQUET)
+    pf = open_pairs(path)
+    check_table_version(path, pf.schema_arrow.empty_table(), kind="pairs")
+    if "view1_offset" in pf.schema_arrow.names:
+        return index_shards(folder, split, pf)
+    try:
+        table = pf.read(columns=["split", "shard", "index"], use_threads=False)
+    except (OSError, pa.ArrowException, KeyError) as e:
+        raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
     splits, shards, index = (table.column(c).to_pylist() for c in ("split", "shard", "index"))
     counts: dict[str, list[int]] = {}
     for s, sh, i in zip(splits, shards, index):
@@ -67,7 +106,124 @@ def folder_shards(folder: str, split: str) -> list[Shard]:
             raise DatagenError(f"{path}: shard {sh}: indices are not 0..{len(idx) - 1}")
         out.append(Shard(storage.join(folder, sh), len(idx)))
     check_present(folder, sorted(counts), path)
-    return out
+    return out, None
+
+
+def _split_counts(section: dict, where: str) -> tuple[dict[str, int], int]:
+    try:
+        n = {s: sum(int(v) for kind in section["counts"].get(s, {}).values() for v in kind.values()) for s in SPLITS}
+        return n, int(section["params"]["shard_size"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise DatagenError(f"{where}: pair section lacks counts or params.shard_size ({e})") from e
+
+
+def index_shards(folder: str, split: str, pf) -> tuple[list[Shard], IndexSource]:
+    """An index-store folder's virtual shards, planned as the pair stage plans them (rows train then
+    test, each in position order; shard k of a split holds positions k*shard_size...) from
+    dataset.json's counts, so nothing reads all of pairs.parquet: its row count and the rows of its
+    first and last row groups are checked here, every row a worker reads is checked there. Every
+    view shard dataset.json records (`pair.view_shards`, else `render.shards`) must be there with
+    its recorded size."""
+    from datagen.pairs.table import TABLE_COLUMNS  # the sample JSON's columns
+
+    path, where = storage.join(folder, PAIRS_PARQUET), storage.join(folder, DATASET_JSON)
+    doc = manifest.read_dataset(folder)
+    section = doc.get("pair")
+    if not isinstance(section, dict):
+        raise DatagenError(f"{where}: no pair section, but {path} is an index store's (view offsets)")
+    unfinished = manifest.unfinished_stage(doc, "pair")
+    if unfinished:
+        raise DatagenError(f"{where}: {unfinished}")
+    if (section.get("params") or {}).get("store") != "index":
+        raise DatagenError(f"{where}: pair params.store is {(section.get('params') or {}).get('store')!r}, but "
+                           f"{path} has the index store's columns; rerun `datagen pair`")
+    missing = [c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c not in pf.schema_arrow.names]
+    if missing:
+        raise DatagenError(f"{path}: missing column(s) {', '.join(missing)}")
+    n, shard_size = _split_counts(section, where)
+    meta = pf.metadata
+    if meta.num_rows != sum(n.values()):
+        raise DatagenError(f"{path}: {meta.num_rows} rows, but {where} counts {sum(n.values())} pairs; "
+                           "rerun `datagen pair`")
+    plan, row = [], 0  # (split, relpath, first row, count)
+    for s in SPLITS:
+        for k in range(-(-n[s] // shard_size)):
+            plan.append((s, f"{PAIRS_DIR}/{shard_name(s, k)}", row + k * shard_size,
+                         min(shard_size, n[s] - k * shard_size)))
+        row += n[s]
+    if section.get("planned_shards") is not None and int(section["planned_shards"]) != len(plan):
+        raise DatagenError(f"{where}: planned_shards {section['planned_shards']}, but counts and shard_size "
+                           f"make {len(plan)}")
+    starts = [0]
+    for i in range(meta.num_row_groups):
+        starts.append(starts[-1] + meta.row_group(i).num_rows)
+    for g in sorted({0, meta.num_row_groups - 1} if meta.num_row_groups else ()):
+        check_plan_rows(path, pf.read_row_group(g, columns=["split", "shard", "index"], use_threads=False),
+                        starts[g], plan)
+    mine = [(rel, r0, c) for s, rel, r0, c in plan if s == split]
+    if not mine:
+        raise DatagenError(f"{path}: no pairs in split {split!r} (counts: {', '.join(f'{s} {n[s]}' for s in SPLITS)})")
+    records = section.get("view_shards")
+    name = "pair.view_shards"
+    if records is None:
+        records, name = (doc.get("render") or {}).get("shards"), "render.shards"
+    sizes = check_view_shards(folder, records, f"{where} ({name})")
+    shards = [Shard(storage.join(folder, rel), c, r0) for rel, r0, c in mine]
+    src = IndexSource(os.fspath(folder), path, split, meta.num_rows, tuple(starts[:-1]),
+                      {sh.url: (rel, sh.row0, sh.count) for sh, (rel, _, _) in zip(shards, mine)}, sizes)
+    return shards, src
+
+
+def check_plan_rows(path: str, table, row0: int, plan: Sequence[tuple[str, str, int, int]]) -> None:
+    """Rows row0... of pairs.parquet (columns split, shard, index) are where the plan puts them."""
+    import bisect
+
+    firsts = [p[2] for p in plan]
+    cols = [table.column(c).to_pylist() for c in ("split", "shard", "index")]
+    for i, (s, sh, ix) in enumerate(zip(*cols)):
+        k = bisect.bisect_right(firsts, row0 + i) - 1
+        want = plan[k][:2] + (row0 + i - plan[k][2],) if k >= 0 else None
+        if want is None or (s, sh, ix) != want:
+            said = f"{want[0]} {want[1]} #{want[2]}" if want else "nothing"
+            raise DatagenError(f"{path}: row {row0 + i} is {s} {sh} #{ix}, the shard plan says {said}; the "
+                               "file changed since it was paired (rerun `datagen pair`)")
+
+
+def check_view_shards(folder: str, records, where: str) -> dict[str, int]:
+    """{relpath: size} of the view shards `records` ([{path, size, ...}]) name, each checked to be in
+    `folder` with that size: one listing per folder where the storage can list, a stat per file
+    otherwise (http). DatagenError naming the first missing or resized one."""
+    if not isinstance(records, list) or not records:
+        raise DatagenError(f"{where}: no view shard records to check the index store's offsets against")
+    sizes: dict[str, int] = {}
+    for r in records:
+        try:
+            sizes[str(r["path"])] = int(r["size"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise DatagenError(f"{where}: view shard record {r!r} lacks path or size") from e
+    by_dir: dict[str, list[str]] = {}
+    for rel in sizes:
+        by_dir.setdefault(posixpath.dirname(rel), []).append(rel)
+    for d, rels in sorted(by_dir.items()):
+        there = storage.join(folder, d) if d else os.fspath(folder)
+        if storage.is_http(there):
+            found = {}
+            for rel in rels:
+                try:
+                    found[posixpath.basename(rel)] = storage.size(storage.join(folder, rel))
+                except DatagenError:
+                    pass
+        else:
+            found = storage.list_sizes(there)
+        for rel in sorted(rels):
+            got = found.get(posixpath.basename(rel))
+            if got is None:
+                raise DatagenError(f"{storage.join(folder, rel)}: named in {where}, but not there")
+            if got != sizes[rel]:
+                raise DatagenError(f"{storage.join(folder, rel)}: {got} bytes, {where} records {sizes[rel]}: "
+                                   "changed since it was paired, so the pairs' offsets would point at other "
+                                   "bytes; rerun `datagen render` and `datagen pair`")
+    return sizes
 
 
 def check_present(folder: str, rels: Sequence[str], manifest: str) -> None:
@@ -122,18 +278,20 @@ def scan_shard(url: str) -> tuple[int, str | None]:
     return n, None
 
 
-def resolve(source, split: str) -> tuple[list[Shard], list[Corrupt]]:
-    """The shards of `source` with their counts, and those left out as corrupt (count 0 in the plan).
+def resolve(source, split: str) -> tuple[list[Shard], list[Corrupt], IndexSource | None]:
+    """The shards of `source` with their counts, those left out as corrupt (count 0 in the plan), and
+    for an index-store folder where its samples are.
 
     A string without a brace and not ending in .tar is a data folder (local, file:// or a URL)."""
     if isinstance(source, Mapping):
-        return [Shard(os.fspath(u), int(n)) for u, n in source.items()], []
+        return [Shard(os.fspath(u), int(n)) for u, n in source.items()], [], None
     if isinstance(source, (str, os.PathLike)):
         s = os.fspath(source)
         if "{" not in s and not s.endswith(".tar"):
             if not storage.is_url(s) and not storage.path(s).is_dir():
                 raise DatagenError(f"{s}: not a data folder or a shard path")
-            return folder_shards(s, split), []
+            shards, index = folder_shards(s, split)
+            return shards, [], index
     urls = expand_urls(source)
     if not urls:
         raise DatagenError(f"{source}: no shards")
@@ -144,4 +302,4 @@ def resolve(source, split: str) -> tuple[list[Shard], list[Corrupt]]:
             corrupt.append(Corrupt(u, n, problem))
             n = 0
         shards.append(Shard(u, n))
-    return shards, corrupt
+    return shards, corrupt, None

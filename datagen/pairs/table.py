@@ -7,7 +7,6 @@ bytes without reading views.parquet.
 """
 from __future__ import annotations
 
-import json
 from typing import Mapping
 
 import numpy as np
@@ -17,6 +16,7 @@ from datagen import geometry as geo
 from datagen import storage
 from datagen.pairs.labels import LABEL_COLUMNS, pair_labels
 from datagen.pairs.select import Selection
+from datagen.shards.index import sample_jsons
 from datagen.shards.layout import PAIRS_DIR, SPLITS
 from datagen.shards.tar import shard_name, write_shard
 
@@ -81,13 +81,6 @@ def pairs_table(rows: Mapping[str, np.ndarray]) -> pa.Table:
     return pa.table(cols)
 
 
-def sample_jsons(cols: Mapping[str, np.ndarray]) -> list[bytes]:
-    """Each pair's JSON (the pairs.parquet columns, same order); numpy -> Python once per column."""
-    lists = [cols[name].tolist() for name in TABLE_COLUMNS]  # floats, ints, str; rotation/translation as lists
-    dumps = json.JSONEncoder(ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode
-    return [dumps(dict(zip(TABLE_COLUMNS, values))).encode("utf-8") for values in zip(*lists)]
-
-
 def shard_columns(rows: Mapping[str, np.ndarray], views: Mapping[str, np.ndarray], ks) -> dict[str, np.ndarray]:
     """One shard's work: its label columns plus where each view's JPEG lies (numpy, cheap to pickle)."""
     ks = np.arange(ks.start, ks.stop) if isinstance(ks, range) else np.asarray(ks)
@@ -110,7 +103,7 @@ def write_pair_shard(unit: tuple) -> dict:
     got = {src: storage.read_ranges(storage.join(data_dir, src), r) for src, r in sorted(wanted.items())}
     src = {j: (cols[f"_src{j}"].tolist(), cols[f"_off{j}"].tolist(), cols[f"_size{j}"].tolist()) for j in "12"}
     out = []
-    for k, (pair_id, js) in enumerate(zip(cols["pair_id"].tolist(), sample_jsons(cols))):
+    for k, (pair_id, js) in enumerate(zip(cols["pair_id"].tolist(), sample_jsons(cols, TABLE_COLUMNS))):
         img = [got[src[j][0][k]][(src[j][1][k], src[j][2][k])] for j in "12"]
         out.append((pair_id, {"img1.jpg": img[0], "img2.jpg": img[1], "json": js}))
     info = write_shard(storage.join(data_dir, rel), out)

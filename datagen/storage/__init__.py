@@ -6,18 +6,20 @@ storage is buffered and sent as one PUT (an object appears whole or not at all).
 S3 endpoints come from the usual places: AWS_ENDPOINT_URL / AWS_ENDPOINT_URL_S3 (botocore), or
 fsspec's config (e.g. FSSPEC_S3_ENDPOINT_URL); credentials from AWS_* variables or ~/.aws.
 
-urls.py: what is local, how paths join; files.py: reads, atomic writes, listing; paths.py: UrlPath.
+urls.py: what is local, how paths join; files.py: reads, atomic writes, listing; paths.py: UrlPath;
+ranges.py: random-access byte ranges of many files (RangeReader).
 """
 import os  # noqa: F401  (tests patch os/tempfile calls through this module)
 import tempfile  # noqa: F401
 
 from datagen.storage.files import (LOCK_NAME, OBJECT_STORES, atomic_write, create_exclusive, exists, is_temporary,
-                                   listdir, makedirs, open_read, open_stream, read_bytes, read_range, read_ranges,
+                                   list_sizes, listdir, makedirs, open_read, open_stream, read_bytes, read_range, read_ranges,
                                    remove, remove_temporaries, size, write_bytes, write_text)
 from datagen.storage.paths import UrlPath, path
+from datagen.storage.ranges import RangeReader
 from datagen.storage.urls import check_output_path, filesystem, is_http, is_url, join, local_path, reason
 
-__all__ = ["LOCK_NAME", "OBJECT_STORES", "UrlPath", "atomic_write", "check_output_path", "create_exclusive", "exists", "filesystem",
-           "is_http", "is_temporary", "is_url", "join", "listdir", "local_path", "makedirs", "open_read",
+__all__ = ["LOCK_NAME", "OBJECT_STORES", "RangeReader", "UrlPath", "atomic_write", "check_output_path", "create_exclusive", "exists", "filesystem",
+           "is_http", "is_temporary", "is_url", "join", "list_sizes", "listdir", "local_path", "makedirs", "open_read",
            "open_stream", "path", "read_bytes", "read_range", "read_ranges", "reason", "remove",
            "remove_temporaries", "size", "write_bytes", "write_text"]

@@ -236,6 +236,32 @@ def listdir(path: str | os.PathLike, *, temporary: bool = False) -> list[str]:
     return sorted(n for n in names if temporary or not is_temporary(n))
 
 
+def list_sizes(path: str | os.PathLike) -> dict[str, int]:
+    """{name: size in bytes} of the files in a folder, from one listing; {} when it does not exist.
+    Temporary names are left out. (http(s) cannot list: stat each file with size().)"""
+    if is_url(path):
+        fs, p = filesystem(path)
+        fs.invalidate_cache(p)
+        try:
+            entries = fs.ls(p, detail=True)
+        except FileNotFoundError:
+            entries = []
+        except Exception as e:
+            raise DatagenError(f"{path}: cannot list: {reason(e)}") from e
+        out = {e["name"].rstrip("/").rsplit("/", 1)[-1]: int(e.get("size") or 0)
+               for e in entries if e.get("type", "file") == "file"}
+    else:
+        pl = local_path(path)
+        try:
+            with os.scandir(pl) as it:
+                out = {e.name: e.stat().st_size for e in it if e.is_file()}
+        except FileNotFoundError:
+            out = {}
+        except OSError as e:
+            raise DatagenError(f"{path}: cannot list: {reason(e)}") from e
+    return {n: v for n, v in sorted(out.items()) if n and not is_temporary(n)}
+
+
 def remove_temporaries(path: str | os.PathLike) -> list[str]:
     """Delete a killed run's temporary files in a folder; returns their names."""
     stale = [n for n in listdir(path, temporary=True) if is_temporary(n)]
