@@ -16,6 +16,12 @@ interleaved, in the same run:
 Goal: loader >= 90% of floor+norm (same images, same output, same parallelism) at every worker
 count, and flat memory (PSS of the loader's processes after each block of batches over a long run).
 The ratio against the decode-only floor is printed too ("vs floor").
+
+Index store (--index 1, the default): one render of the sample panoramas (256x256 q95 views, a
+view shard per panorama) paired twice with the same seed, `--store shards` and `--store index`,
+then PairLoader over each (same settings as above, local disk, page cache warm for both),
+interleaved, best of --repeats. Goal: index >= 80% of the copied shards' pairs/s at every worker
+count.
 """
 from __future__ import annotations
 
@@ -47,6 +53,7 @@ from datagen.shards.tar import write_shard  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, BATCH, GOAL = 128, 20, 0.90
+INDEX_GOAL = 0.80  # the index store's loader against the copied shards' loader
 DCT = True  # --exact sets False: both floor and loader then decode in full and resize
 
 
@@ -246,6 +253,86 @@ def naive_rate(root: Path, workers: int) -> float:
     return n, time.perf_counter() - t
 
 
+# --- the index store against copied shards ---
+
+def paired_both_ways(root: Path, n_pairs: int, seed: int = 0) -> dict[str, Path]:
+    """One render of the sample panoramas, paired with --store shards and --store index (same seed)."""
+    from datagen.pairs.stage import pair_dataset
+    from datagen.views.render import render_dataset
+
+    folder = panoramas()[0].parent
+    n_panos = len(panoramas())
+    views = max(8, n_pairs // 10)  # each view in ~2 x n_pairs / (n_panos x views) pairs, as build() makes them
+    render_dataset(folder, root / "rendered", views_per_pano=views, size=256, panos_per_shard=1, seed=seed,
+                   workers=2, progress=False)
+    out = {}
+    for store in ("shards", "index"):
+        shutil.copytree(root / "rendered", root / store)
+        pair_dataset(root / store, store=store, pairs_per_pano=-(-n_pairs // n_panos), test_pairs=0,
+                     shard_size=300, seed=seed, workers=2, progress=False)
+        out[store] = root / store
+    return out
+
+
+def index_comparison(root: Path, n_pairs: int, workers: list[int], repeats: int) -> bool:
+    t = time.perf_counter()
+    dirs = paired_both_ways(root, n_pairs)
+    disk = {k: sum(p.stat().st_size for p in d.rglob("*") if p.is_file() and p.suffix == ".tar")
+            for k, d in dirs.items()}
+    n = PairLoader(dirs["index"], world_size=1, rank=0, num_workers=0).num_samples
+    print(f"\nindex store: {n} pairs of one render ({len(panoramas())} panoramas, 256x256 q95 views), paired as "
+          f"copied shards ({disk['shards'] / 2**20:.0f} MiB of tars) and as an index ({disk['index'] / 2**20:.0f} MiB "
+          f"of view shards, no pair tar); built in {time.perf_counter() - t:.1f} s; same loader settings")
+    print(f"{'workers':>7} {'shards':>7} {'cpu':>5} {'index':>7} {'cpu':>5} {'ratio':>6} {'cpu ratio':>9}")
+    ok = True
+    loaders: dict = {}
+    for w in workers:
+        runs = {"shards": [], "index": []}
+        for r in range(repeats):
+            for store in ("shards", "index"):
+                def one(store=store, r=r):
+                    key = (store, w)
+                    if key not in loaders:
+                        loaders[key] = PairLoader(dirs[store], batch_size=BATCH, image_size=SIZE, num_workers=w,
+                                                  world_size=1, rank=0, dct_scaling=DCT)
+                    ld = loaders[key]
+                    ld.set_epoch(r)
+                    t0 = time.perf_counter()
+                    got = sum(len(b["pair_id"]) for b in ld)
+                    return got, time.perf_counter() - t0
+                runs[store].append(measured(one))
+        best = {k: (max(x[0] for x in v), min(x[1] for x in v)) for k, v in runs.items()}
+        ratio = best["index"][0] / best["shards"][0]
+        ok &= ratio >= INDEX_GOAL
+        print(f"{w:>7} {best['shards'][0]:>7.0f} {best['shards'][1]:>5.0f} {best['index'][0]:>7.0f} "
+              f"{best['index'][1]:>5.0f} {ratio:>6.0%} {best['shards'][1] / best['index'][1]:>9.0%}", flush=True)
+    print(f"{'PASS' if ok else 'MISS'}: index store >= {INDEX_GOAL:.0%} of the copied shards' pairs/s at every "
+          "worker count")
+    group_ms = row_group_ms(dirs["index"] / "pairs.parquet")
+    print(f"at scale (not in the rates above: these {n} pairs are one row group): each piece a worker reads costs "
+          f"one read of the 65,536-row group holding it, {group_ms:.0f} ms CPU here (rows of this pairs.parquet "
+          f"repeated), i.e. {group_ms * 1e3 / 1000:.0f} us per pair at the default shard size 1000 "
+          f"({group_ms * 1e3 / 1000 / best['index'][1]:.0%} of the index loader's CPU per pair), "
+          f"{group_ms * 1e3 / 300:.0f} us at shard size 300")
+    return ok
+
+
+def row_group_ms(path: Path, repeats: int = 3) -> float:
+    """CPU ms of the read a worker makes per piece on a large pairs.parquet: one whole 65,536-row group."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    big = pa.concat_tables([t] * (65536 // t.num_rows + 1)).slice(0, 65536)
+    out = path.with_name("big.parquet")
+    pq.write_table(big, out, compression="zstd", row_group_size=65536)
+    pf, best = pq.ParquetFile(out), float("inf")
+    for _ in range(repeats):
+        c = time.process_time()
+        pf.read_row_group(0, use_threads=False)
+        best = min(best, time.process_time() - c)
+    return best * 1e3
+
+
 # --- memory ---
 
 def pss_mib(pid: int) -> float:
@@ -284,6 +371,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="best of, per measurement")
     ap.add_argument("--exact", action="store_true", help="no DCT scaling: full decode + INTER_AREA, floor and loader")
     ap.add_argument("--memory", type=int, default=1, help="0: skip the memory run")
+    ap.add_argument("--index", type=int, default=1, help="0: skip the index store comparison; 2: only it")
     args = ap.parse_args()
     global DCT
     DCT = not args.exact
@@ -292,6 +380,11 @@ def main():
     warnings.filterwarnings("ignore", message="This DataLoader will create")  # 4 workers on 2 cores: on purpose
     tmp = Path(tempfile.mkdtemp(prefix="bench-loader-"))
     try:
+        load = os.getloadavg()
+        print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+        if args.index == 2:
+            index_comparison(tmp / "index", args.pairs, [int(x) for x in args.workers.split(",")], args.repeats)
+            return
         t = time.perf_counter()
         pairs = build(tmp, args.pairs)
         size = sum(len(a) + len(b) for a, b in pairs) / len(pairs) / 2
@@ -327,6 +420,8 @@ def main():
               f"the loader's CPU per pair ({w} workers)")
         print(f"{'PASS' if ok_raw else 'MISS'}: loader >= {GOAL:.0%} of the decode+resize-only floor at every "
               "worker count (the issue's definition of the floor)")
+        if args.index:
+            index_comparison(tmp / "index", args.pairs, [int(x) for x in args.workers.split(",")], args.repeats)
         if not args.memory:
             print(f"{'PASS' if ok else 'MISS'}: loader >= {GOAL:.0%} of floor+norm at every worker count "
                   "(memory run skipped)")

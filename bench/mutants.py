@@ -37,6 +37,7 @@ PACKAGE = "datagen"
 
 RENDER_TESTS = ("tests/test_perspective.py", "tests/test_nona.py")
 LABEL_TESTS = ("tests/test_geometry.py", "tests/test_pair.py")
+INDEX_TESTS = ("tests/test_loader_index.py",)
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,32 @@ MUTANTS = [
     m("resume-trusts-shard", "render resume keeps a unit whose shard changed on disk",
       [('if _file_size(str(shard)) != info["size"] or sha256_file(shard) != info["sha256"]:', "if False:")],
       ("tests/test_render.py", "tests/test_resume.py")),
+    # --- the index store: samples read by reference ---
+    m("index-offset-off-by-one", "the index store's view reads start one byte late",
+      [("todo.append((self.url(rel), off, size))", "todo.append((self.url(rel), off + 1, size))")], INDEX_TESTS),
+    m("index-swaps-images", "the index store's sample holds view 2's JPEG as img1",
+      [('parts = {"img1.jpg": views[0][0], "img2.jpg": views[1][0], "json": jsons[i]}',
+        'parts = {"img1.jpg": views[1][0], "img2.jpg": views[0][0], "json": jsons[i]}')], INDEX_TESTS),
+    m("index-test-row0", "the index store's test shards start at row 0 (the train rows not skipped)",
+      [("plan.append((s, f\"{PAIRS_DIR}/{shard_name(s, k)}\", row + k * shard_size,",
+        "plan.append((s, f\"{PAIRS_DIR}/{shard_name(s, k)}\", k * shard_size,")], INDEX_TESTS),
+    m("index-row0-unchecked", "a worker reads one row late and does not check its rows",
+      [("cols = rows.take(row0 + a, b - a)", "cols = rows.take(row0 + a + 1, b - a)"),
+       ("_check_rows(src, cols, rel, a, row0 + a)", "pass")], INDEX_TESTS),
+    m("index-plan-rows-unchecked", "building the loader does not check the first and last row groups against the plan",
+      [("check_plan_rows(path, pf.read_row_group(", "(lambda *a: None)(path, pf.read_row_group(")], INDEX_TESTS),
+    m("index-rows-unchecked", "a worker does not check that the rows it reads are the plan's",
+      [("_check_rows(src, cols, rel, a, row0 + a)", "pass")], INDEX_TESTS),
+    m("index-no-jpeg-check", "view bytes are not checked to be a whole JPEG",
+      [('    if len(data) < 4 or data[:3] != b"\\xff\\xd8\\xff":', '    if False:'),
+       ('    if data[-2:] != b"\\xff\\xd9":', '    if False:')], INDEX_TESTS),
+    m("index-no-range-check", "a view range past its shard's recorded size is read anyway",
+      [("if off < 0 or size < 1 or off + size > total:", "if off < 0 or size < 1:")], INDEX_TESTS),
+    m("index-no-size-check", "a resized view shard is not refused when the loader is built",
+      [("if got != sizes[rel]:", "if False:")], INDEX_TESTS),
+    m("index-lost-not-counted", "a sample lost to an unreadable view shard is repeated but not counted",
+      [('                        counters.add("skipped_samples")\n                        if last is None:',
+        '                        if last is None:')], INDEX_TESTS),
 ]
 
 

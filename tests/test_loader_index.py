@@ -67,7 +67,7 @@ def _rows(d: Path) -> list[dict]:
 
 
 def _rewrite(d: Path, rows: list[dict]) -> None:
-    """pairs.parquet with these rows, same schema and metadata (the version stamp)."""
+    """pairs.parquet with these rows in one row group, same schema and metadata (the version stamp)."""
     import pyarrow as pa
     schema = pq.read_schema(d / "pairs.parquet")
     pq.write_table(pa.Table.from_pylist(rows, schema=schema), d / "pairs.parquet")
@@ -281,6 +281,10 @@ def test_changed_pairs_parquet_refused(stores, tmp_path):
     ld = PairLoader(d, batch_size=4, image_size=32, num_workers=0, world_size=1)
     _rewrite(d, rows[:-1])
     with pytest.raises(DatagenError, match="pairs.parquet: changed since the loader was built"):
+        list(ld)
+    n_train = sum(r["split"] == "train" for r in rows)  # rows moved inside the train split: same count, groups
+    _rewrite(d, rows[:1] + rows[2:n_train] + rows[1:2] + rows[n_train:])
+    with pytest.raises(DatagenError, match=r"pairs.parquet: row \d+ is train pairs/train-0000\d\d.tar #\d+, the shard plan says"):
         list(ld)
     doc = json.loads((d / "dataset.json").read_text())
     doc["pair"]["params"].pop("store")

@@ -72,6 +72,8 @@ class PairRows:
         """Rows lo..lo+n-1 as {column: list}."""
         import bisect
 
+        if lo < 0 or n < 1 or lo + n > self.src.rows:
+            raise ChangedManifest(f"{self.src.pairs}: rows {lo}..{lo + n - 1} asked for, it has {self.src.rows}")
         starts, parts, row = self.src.row_groups, [], lo
         while row < lo + n:
             g = bisect.bisect_right(starts, row) - 1
