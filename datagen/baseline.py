@@ -16,6 +16,8 @@ import os
 
 import cv2
 import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from datagen import DatagenError, storage
 from datagen import geometry as geo
@@ -127,6 +129,9 @@ def read_pairs(data, split: str = "test"):
     path = storage.join(data, PAIRS_PARQUET)
     if not storage.exists(path):
         raise DatagenError(f"{path}: no pairs manifest (run `datagen pair` first)")
+    if "view1_offset" in pq.read_schema(storage.open_read(path) if storage.is_url(path) else path).names:
+        yield from _index_pairs(data, path, split)
+        return
     t = read_table(path, kind="pairs", columns=["split", "shard"], required=["split", "shard"]).to_pydict()
     shards = sorted({s for s, sp in zip(t["shard"], t["split"]) if sp == split})
     if not shards:
@@ -136,6 +141,25 @@ def read_pairs(data, split: str = "test"):
         for key, p in read_shard(sp):
             if set(PAIR_MEMBERS) <= set(p):
                 yield json.loads(p["json"]), p["img1.jpg"], p["img2.jpg"]
+
+
+def _index_pairs(data: str, path: str, split: str, chunk: int = 256):
+    """The same, for an index-store folder: each sample built from its row, JPEGs read by offset."""
+    from datagen.pairs.table import TABLE_COLUMNS
+    from datagen.shards.index import INDEX_COLUMNS, ViewReader, pair_samples
+    from datagen.shards.manifest import read_dataset
+    t = read_table(path, kind="pairs", columns=[*TABLE_COLUMNS, *INDEX_COLUMNS])
+    t = t.filter(pc.equal(t.column("split"), split)).sort_by([("shard", "ascending"), ("index", "ascending")])
+    if not t.num_rows:
+        raise DatagenError(f"{path}: no {split} pairs")
+    doc = read_dataset(data)
+    records = (doc.get("pair") or {}).get("view_shards") or (doc.get("render") or {}).get("shards", [])
+    with ViewReader(data, {r["path"]: int(r["size"]) for r in records}) as reader:
+        for a in range(0, t.num_rows, chunk):
+            for s in pair_samples(t.slice(a, chunk).to_pydict(), reader, TABLE_COLUMNS):
+                if s.bad or s.lost:
+                    raise DatagenError(f"{path}: pair {s.key} ({s.where}): {s.bad or s.lost[1]}")
+                yield json.loads(s.parts["json"]), s.parts["img1.jpg"], s.parts["img2.jpg"]
 
 
 def _view_fov(data) -> dict[str, float]:

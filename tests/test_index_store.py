@@ -127,11 +127,57 @@ def test_verify_names_a_pair_shard_in_an_index_dataset(index_copy, stores):
     assert not rep.ok and "a pair shard in an index dataset" in str(rep)
 
 
-def test_index_pairing_refuses_a_changed_view_shard(stores, tmp_path):
+def test_index_pairing_refuses_a_resized_view_shard_and_verify_a_changed_one(stores, tmp_path):
+    """The index store reads no image byte: a view shard of another size stops it; one changed in
+    place is verify's to find (sha256), and the loader's (JPEG markers, docs/loader.md)."""
     d = Path(shutil.copytree(stores[0], tmp_path / "d"))
     shard = sorted((d / "views").glob("*.tar"))[1]
-    data = bytearray(shard.read_bytes())
-    data[2000] ^= 0x40
-    shard.write_bytes(bytes(data))
+    data = shard.read_bytes()
+    shard.write_bytes(data + b"\0" * 512)
     r = cli(*PAIR[:1], d, *PAIR[1:], "--store", "index", "--overwrite", check=False)
-    assert r.returncode == 2 and f"{shard.name}: changed since render" in r.stderr, r.stderr
+    assert r.returncode == 2 and f"{shard.name}: changed since render: {len(data) + 512} bytes" in r.stderr, r.stderr
+    flipped = bytearray(data)
+    flipped[2000] ^= 0x40
+    shard.write_bytes(bytes(flipped))
+    cli(*PAIR[:1], d, *PAIR[1:], "--store", "index", "--overwrite")
+    rep = verify_dataset(d)
+    assert not rep.ok and any(shard.name in line and "sha256" in line for line in str(rep).splitlines()), str(rep)
+
+
+def _losses(run: Path) -> list:
+    return [{k: v for k, v in json.loads(line).items() if k.startswith("loss")}
+            for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_train_and_eval_read_the_index_store(stores, tmp_path):
+    """The same batches from both stores: the same losses and the same evaluation (in process)."""
+    from typer.testing import CliRunner
+    from datagen.cli import app
+    shards, index = stores
+    runner, runs, tables = CliRunner(), {}, []
+    for d in (shards, index):
+        runs[d.name] = run = tmp_path / f"run-{d.name}"
+        r = runner.invoke(app, ["train", str(d), "--out", str(run), "--steps", "1", "--batch-size", "4",
+                                "--image-size", "64", "--workers", "0", "--checkpoint-every", "0", "--device", "cpu"])
+        assert r.exit_code == 0, r.output
+    a, b = _losses(runs["shards"]), _losses(runs["index"])
+    assert len(a) >= 1 and a == b
+    for d in (shards, index):
+        out = tmp_path / f"eval-{d.name}.json"
+        r = runner.invoke(app, ["eval", str(runs["shards"]), str(d), "--workers", "0", "--device", "cpu",
+                                "--json", str(out)])
+        assert r.exit_code == 0, r.output
+        t = json.loads(out.read_text())
+        assert t.pop("data") == str(d)
+        tables.append(t)
+    assert tables[0]["n"] == 20 and tables[0] == tables[1]
+
+
+def test_sift_baseline_reads_the_index_store(stores):
+    from datagen.baseline import read_pairs, sift_baseline
+    shards, index = stores
+    a, b = list(read_pairs(shards)), list(read_pairs(index))
+    assert len(a) == 20 and a == b
+    pa_, pb = {}, {}
+    assert sift_baseline(shards, per_pair=pa_) == sift_baseline(index, per_pair=pb)
+    assert str(pa_) == str(pb)
