@@ -226,6 +226,12 @@ def test_missing_resized_or_unrecorded_view_shard_refused(stores, tmp_path):
     shard = d / "views" / "views-000001.tar"
     size = shard.stat().st_size
     shard.rename(tmp_path / "aside.tar")
+    with pytest.raises(DatagenError, match=r"views-000001.tar: named in .*dataset.json \(pair.view_shards\), but not there"):
+        PairLoader(d, num_workers=0)
+    # without the pair section's list (written by datagen pair), the render's records are checked
+    doc = json.loads((d / "dataset.json").read_text())
+    del doc["pair"]["view_shards"]
+    (d / "dataset.json").write_text(json.dumps(doc))
     with pytest.raises(DatagenError, match=r"views-000001.tar: named in .*dataset.json \(render.shards\), but not there"):
         PairLoader(d, num_workers=0)
     (tmp_path / "aside.tar").rename(shard)
