@@ -3,8 +3,10 @@
 views.parquet is written directly (VIEW_SCHEMA, stamped like the render's, streamed in chunks)
 for panoramas on random-walk streets; `datagen pair --store index` pairs it (pairs.parquet with
 each view's shard/offset/size, no tars). Each pairing runs in its own process; printed: pairs,
-seconds, pairs/s, peak RSS of the driver (its own getrusage) and of the largest unit process
-(getrusage of its children), and bytes of peak RSS per pair.
+seconds, pairs/s, peak RSS of the driver (its VmHWM) and of the unit processes (getrusage of its
+children: an upper bound, as Linux carries ru_maxrss over fork and exec), the VmHWM each draw and
+shuffle unit reads at its end (the largest, and its bytes per pair above the RSS of a fresh
+process after imports), and selection + labels CPU time per candidate pair.
 
     .venv/bin/python bench/pair_scale.py [--panos 10000 100000] [--views-per-pano 10] [--workers 2]
         [--pairs-per-pano N --cross-pairs-per-pano N] [--executor local|ray] [--keep DIR]
@@ -91,7 +93,7 @@ def child(args) -> None:
     me = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM:")) * 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
     print(json.dumps({"pairs": s.pairs, "seconds": dt, "driver_rss": me, "unit_rss": kids,
-                      "candidates": s.candidates, "select_s": s.unit_seconds["select"],
+                      "peaks": s.peaks, "candidates": s.candidates, "select_s": s.unit_seconds["select"],
                       "labels_s": s.unit_seconds["labels"], "waves": s.waves,
                       "same": sum(v for sp in s.counts.values() for v in sp["same"].values()),
                       "cross": sum(v for sp in s.counts.values() for v in sp["cross"].values())}))
@@ -116,6 +118,8 @@ def main() -> None:
           f"cross-pairs-per-pano {args.cross_pairs_per_pano or 'default'}")
     root = args.keep or Path(tempfile.mkdtemp(prefix="pair_scale_"))
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    base = import_baseline(env)
+    print(f"baseline: a fresh process after importing the units holds {base / 2**20:.0f} MiB (VmRSS)")
     rows = []
     try:
         for n in args.panos:
@@ -143,6 +147,9 @@ def main() -> None:
                   f"({r['pairs'] / r['seconds'] / 1e6 / args.workers:.2f} per worker); peak RSS driver "
                   f"{r['driver_rss'] / 2**20:.0f} MiB, largest unit process {r['unit_rss'] / 2**20:.0f} MiB; "
                   f"{peak / max(1, r['pairs']):.0f} B of peak RSS per pair")
+            for wave, (hwm, n_pairs) in r["peaks"].items():
+                print(f"            {wave} unit with the highest peak: VmHWM {hwm / 2**20:.0f} MiB, {n_pairs} pairs in "
+                      f"it: {(hwm - base) / max(1, n_pairs):.0f} B per pair above the baseline (goal <= 200)")
             sl = r["select_s"] + r["labels_s"]
             print(f"            selection + labels inside the units: {r['candidates']} candidates in {sl:.1f} "
                   f"CPU-s (select {r['select_s']:.1f}, labels {r['labels_s']:.1f}) = "
@@ -160,6 +167,14 @@ def main() -> None:
         print(f"driver peak RSS at {b['panos']} / at {a['panos']}: {b['driver_rss'] / a['driver_rss']:.2f} "
               f"(goal <= 1.5); every process under 1 GiB: "
               f"{'PASS' if all(max(r['driver_rss'], r['unit_rss']) < 2**30 for r in rows) else 'MISS'}")
+
+
+def import_baseline(env) -> int:
+    """VmRSS of a fresh process that imported what a unit needs: the floor under every unit's peak."""
+    code = ("import datagen.pairs.units, datagen.executor; print(next(int(l.split()[1]) for l in "
+            "open('/proc/self/status') if l.startswith('VmRSS:')))")
+    return int(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                              check=True).stdout) * 1024
 
 
 def write_render_section(d: Path) -> None:

@@ -100,6 +100,15 @@ def views_file(path) -> pq.ParquetFile:
         raise DatagenError(f"{path}: unreadable Parquet: {e}") from e
 
 
+def peak_rss() -> int:
+    """This process's peak RSS in bytes (VmHWM; 0 where /proc is missing): for benchmarks only."""
+    try:
+        with open("/proc/self/status") as f:
+            return next((int(ln.split()[1]) * 1024 for ln in f if ln.startswith("VmHWM:")), 0)
+    except OSError:
+        return 0
+
+
 def read_group(path, group: int, wanted) -> pa.Table:
     pf = views_file(path)
     return pf.read_row_group(group, columns=[c for c in wanted if c in pf.schema_arrow.names])
@@ -202,7 +211,7 @@ def draw(unit: tuple) -> dict:
               "views": int(table.num_rows), "candidates": int(len(c.key)),
               "seconds": {"select": t1 - t0, "labels": t2 - t1}}  # for benchmarks; never in an output
     write_batches(out, batch.schema, split_batches(batch, cuts), result)
-    return result
+    return dict(result, vm_hwm=peak_rss())  # after the write: its buffers count
 
 
 def shuffle(unit: tuple) -> dict:
@@ -216,9 +225,10 @@ def shuffle(unit: tuple) -> dict:
     kept = table.take(pa.array(idx)).combine_chunks()
     split = cols["_split"][idx]
     shards = sorted(set(pc.unique(kept.column("_src1")).to_pylist()) | set(pc.unique(kept.column("_src2")).to_pylist()))
-    result = {"train": int(np.sum(split == 0)), "test": int(np.sum(split == 1)), "view_shards": shards}
+    result = {"train": int(np.sum(split == 0)), "test": int(np.sum(split == 1)), "view_shards": shards,
+              "rows": int(len(cols["_key"]))}
     write_batches(out, kept.schema, kept.to_batches(max_chunksize=RUN_BATCH), result)
-    return result
+    return dict(result, vm_hwm=peak_rss())
 
 
 def read_rows(slices) -> pa.Table:
