@@ -48,22 +48,31 @@ def _stack(rows) -> np.ndarray:
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-def rot_x(deg) -> np.ndarray:
+def _rotation(deg, i: int, j: int, sign: float) -> np.ndarray:
+    """Rotation about the axis other than i, j: c on (i, i) and (j, j), sign*s on (i, j), -sign*s
+    on (j, i), 1 on the axis; filled in place (np.stack of 9 planes costs 3x as much)."""
     a = np.deg2rad(np.asarray(deg, dtype=np.float64))
-    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    return _stack([(o, z, z), (z, c, -s), (z, s, c)])
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(a.shape + (3, 3))
+    k = 3 - i - j
+    out[..., k, k] = 1.0
+    out[..., i, i] = c
+    out[..., j, j] = c
+    out[..., i, j] = s if sign > 0 else -s
+    out[..., j, i] = -s if sign > 0 else s
+    return out
+
+
+def rot_x(deg) -> np.ndarray:
+    return _rotation(deg, 1, 2, -1.0)   # [[1, 0, 0], [0, c, -s], [0, s, c]]
 
 
 def rot_y(deg) -> np.ndarray:
-    a = np.deg2rad(np.asarray(deg, dtype=np.float64))
-    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    return _stack([(c, z, s), (z, o, z), (-s, z, c)])
+    return _rotation(deg, 0, 2, 1.0)    # [[c, 0, s], [0, 1, 0], [-s, 0, c]]
 
 
 def rot_z(deg) -> np.ndarray:
-    a = np.deg2rad(np.asarray(deg, dtype=np.float64))
-    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    return _stack([(c, -s, z), (s, c, z), (z, z, o)])
+    return _rotation(deg, 0, 1, -1.0)   # [[c, -s, 0], [s, c, 0], [0, 0, 1]]
 
 
 # --- camera and panorama orientation ---

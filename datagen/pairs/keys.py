@@ -43,9 +43,10 @@ def purpose(seed: int, tag: str) -> np.uint64:
 
 
 def string_keys(strings) -> np.ndarray:
-    """64-bit keys of ids (blake2b): the same id gets the same key in every unit and run."""
-    return np.fromiter((int.from_bytes(hashlib.blake2b(str(s).encode("utf-8"), digest_size=8).digest(), "little")
-                        for s in strings), dtype=np.uint64, count=len(strings))
+    """64-bit keys of ids (blake2b, read little-endian): the same id gets the same key in every unit and run."""
+    blake = hashlib.blake2b
+    digests = b"".join([blake(str(s).encode("utf-8"), digest_size=8).digest() for s in strings])
+    return np.frombuffer(digests, dtype="<u8").astype(np.uint64)
 
 
 def uniform(h) -> np.ndarray:

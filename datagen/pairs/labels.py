@@ -60,6 +60,13 @@ def view_rotations(views: Mapping[str, np.ndarray]) -> np.ndarray:
                                np.asarray(views["pitch_deg"], np.float64), roll)
 
 
+def view_positions(views: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(n, 3) east, north, up of every view; zeros where the table has no positions."""
+    if all(c in views for c in ("east_m", "north_m", "up_m")):
+        return np.stack([np.asarray(views[c], np.float64) for c in ("east_m", "north_m", "up_m")], axis=1)
+    return np.zeros((len(views["pano_id"]), 3))
+
+
 # --- labels ---
 
 def pair_angles(rotations: np.ndarray, view1: np.ndarray, view2: np.ndarray) -> np.ndarray:
@@ -84,8 +91,13 @@ STRING_COLUMNS = ("view1", "view2", "pano1", "pano2", "scene1", "scene2", "overl
 
 
 def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
-                   rotations: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The numeric label columns (no ids, no overlap class name) for pairs of rows (view1[k], view2[k])."""
+                   rotations: np.ndarray | None = None, pano_code: np.ndarray | None = None,
+                   enu: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The numeric label columns (no ids, no overlap class name) for pairs of rows (view1[k], view2[k]).
+
+    rotations (view_rotations), pano_code (equal for the views of one pano_id) and enu (n, 3)
+    may be given once for many calls on the same views.
+    """
     def col(name, rows):
         return np.asarray(views[name], dtype=np.float64)[rows]
 
@@ -93,13 +105,11 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     wy1, wy2 = col("world_yaw_deg", view1), col("world_yaw_deg", view2)
     p1, p2 = col("pitch_deg", view1), col("pitch_deg", view2)
     rel_yaw = geo.wrap_deg(wy2 - wy1)
-    pano_id = np.asarray(views["pano_id"]).astype(str)
-    _, pano_code = encode(pano_id)
+    if pano_code is None:
+        _, pano_code = encode(np.asarray(views["pano_id"]).astype(str))
     same = pano_code[view1] == pano_code[view2]
-    if all(c in views for c in ("east_m", "north_m", "up_m")):
-        enu = np.stack([np.asarray(views[c], np.float64) for c in ("east_m", "north_m", "up_m")], axis=1)
-    else:
-        enu = np.zeros((len(pano_id), 3))
+    if enu is None:
+        enu = view_positions(views)
     m = len(view1)
     rot = np.empty((m, 3, 3))
     t = np.empty((m, 3))

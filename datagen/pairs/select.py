@@ -26,6 +26,7 @@ from datagen import geometry as geo
 from datagen.pairs import keys as K
 from datagen.pairs.cuts import apply_cuts, plan_cuts
 from datagen.pairs.draw import CROSS, SAME, cross_pairs, panoramas, same_pairs
+from datagen.pairs.ids import ViewIds, from_numpy
 from datagen.pairs.labels import overlap_codes, pair_angles, scene_ids, view_rotations
 
 DEFAULT_TEST_SCENE_FRACTION = 0.1
@@ -181,7 +182,8 @@ def held_out(scenes: np.ndarray, rule, seed: int) -> np.ndarray:
 
 @dataclass
 class Candidates:
-    """One unit's candidate pairs: rows into its views table, order key, split, kind, overlap class."""
+    """One unit's candidate pairs: rows into its views table, order key, split, kind, overlap class
+    (int32/uint64/int8: ~23 bytes a pair)."""
     view1: np.ndarray
     view2: np.ndarray
     key: np.ndarray
@@ -192,23 +194,28 @@ class Candidates:
     test_scenes: list = field(default_factory=list)   # held-out scenes of the core panoramas
 
     def take(self, idx: np.ndarray) -> "Candidates":
-        return Candidates(*(getattr(self, f)[idx] for f in ("view1", "view2", "key", "split", "kind", "cls")),
-                          self.stats, self.test_scenes)
+        return Candidates(*(None if getattr(self, f) is None else getattr(self, f)[idx]
+                            for f in ("view1", "view2", "key", "split", "kind", "cls")), self.stats, self.test_scenes)
 
 
-def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: PairParams, rule) -> Candidates:
-    """The candidates of the core panoramas (views with core True) and the cross pairs they own."""
-    pano_raw = np.asarray(views["pano_id"]).astype(str)
-    view_id = np.asarray(views["view_id"]).astype(str)
-    p = panoramas(pano_raw, view_id)
+def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: PairParams, rule,
+                    ids: ViewIds | None = None, classify: bool = True) -> Candidates:
+    """The candidates of the core panoramas (views with core True) and the cross pairs they own.
+
+    `ids`: the views' ids as numbers (datagen.pairs.ids; made from `views` when None). With
+    classify False, `cls` is left None for the caller to fill (the pair stage takes it from the
+    labels it computes anyway).
+    """
+    ids = from_numpy(views) if ids is None else ids
+    p = panoramas(None, ids.view_rank, ids.pano_key)
     order = p.order
-    if len(np.unique(view_id)) != len(view_id):
+    if ids.duplicates:
         raise DatagenError("views: duplicate view_id")
-    scenes = scene_ids(views)
-    pano_scene = scenes[p.first_row]
-    if (scenes[order] != np.repeat(pano_scene, p.size)).any():
+    scene = ids.scene
+    pano_scene = scene[p.first_row]
+    if (scene[order] != np.repeat(pano_scene, p.size)).any():
         raise DatagenError("views: a panorama's views carry different scene ids")
-    pano_split = held_out(pano_scene, rule, params.seed).astype(np.int8)
+    pano_split = held_out(ids.scenes, rule, params.seed).astype(np.int8)[pano_scene]
     pano_core = np.asarray(core, bool)[p.first_row]
     stats: dict = {"panos": int(pano_core.sum())}
 
@@ -245,9 +252,10 @@ def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: P
     for s in range(2):
         want[s, CROSS] = int(np.sum((kind == CROSS) & (split == s))) // f
     stats["want"] = want.tolist()
-    v1, v2 = order[a], order[b]
-    cls = overlap_codes(pair_angles(view_rotations(views), v1, v2)).astype(np.int8)
-    test = sorted(set(pano_scene[pano_core & (pano_split == 1)].tolist()))
+    rows = np.int32 if len(order) < 2 ** 31 else np.int64
+    v1, v2 = order[a].astype(rows), order[b].astype(rows)
+    cls = overlap_codes(pair_angles(view_rotations(views), v1, v2)).astype(np.int8) if classify else None
+    test = sorted(set(ids.scenes[pano_scene[pano_core & (pano_split == 1)]].tolist()))
     return Candidates(v1, v2, key, split, kind, cls, stats, test)
 
 

@@ -3,17 +3,19 @@
     scan       one row group of views.parquet -> cell counts, scene keys, view shards (no file)
     partition  one row group -> WORK/cells/part-R.arrow, one record batch per pairing unit
                (its core views and the halo views it needs)
-    draw       one pairing unit -> WORK/buckets/unit-U.arrow: candidate pairs with their labels,
-               one record batch per bucket (a range of order keys); the unit's counts in its metadata
+    draw       one pairing unit -> WORK/buckets/unit-U.arrow: candidate pairs with their labels by
+               order key, in batches that each hold one fine key range (a bucket has 2**FINE_BITS)
     shuffle    one bucket -> WORK/runs/bucket-B.arrow: its kept pairs, train then test, by order key
     shard      one pair shard -> pairs/{split}-NNNNNN.tar, read from the runs, JPEGs copied by offset
 
 WORK files are Arrow IPC (lz4), written atomically under their final names, so a file that
-exists is complete and a resumed run skips its unit.
+exists is complete and a resumed run skips its unit. A unit's result (counts for the driver,
+and where each fine key range's batches are) rides on an empty last batch, written once known.
 """
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -24,18 +26,25 @@ import pyarrow.parquet as pq
 from datagen import DatagenError, storage
 from datagen.pairs import cells
 from datagen.pairs.cuts import apply_cuts, bucket_of
+from datagen.pairs.ids import from_arrow
 from datagen.pairs.keys import string_keys
-from datagen.pairs.labels import LABEL_COLUMNS, numeric_labels, scene_ids
+from datagen.pairs.labels import scene_ids
+from datagen.pairs.rows import INTERNAL, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
 from datagen.pairs.select import cell_counts, unit_candidates
 from datagen.pairs.table import TABLE_COLUMNS, write_pair_shard
-from datagen.shards.layout import SPLITS, VIEW_COLUMNS
+from datagen.shards.layout import VIEW_COLUMNS
 from datagen.shards.manifest import check_view_columns
-from datagen import geometry as geo
+
+# Processes started from here on (the executor's workers) take the system allocator: with
+# pyarrow's default (mimalloc) a draw unit held ~45 MiB more, and more after each unit it ran.
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
 WORK_DIR = "pairs.work"
 RUN_BATCH = 4096
 PART_COLUMNS = (*VIEW_COLUMNS, "scene_id")
-INTERNAL = ("_key", "_split", "_kind", "_cls", "_src1", "_off1", "_size1", "_src2", "_off2", "_size2")
+DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "_core")
+COMPACT = ("_key", "_split", "_kind", "_cls")  # what the cuts need of a candidate
+FINE_BITS = 3  # a shuffle holds one of its bucket's 2**FINE_BITS key ranges of label rows at a time
 
 
 def work_path(data_dir, kind: str, i: int) -> str:
@@ -45,25 +54,42 @@ def work_path(data_dir, kind: str, i: int) -> str:
 
 # --- files ---
 
-def write_batches(path, schema: pa.Schema, batches, result: dict | None = None) -> None:
-    meta = {b"result": json.dumps(result).encode()} if result is not None else None
+def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
+    return pa.RecordBatch.from_arrays([pa.array([], f.type) for f in schema], schema=schema)
+
+
+def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
+    """Batches into one IPC file; `result` (a dict, or a function giving it once the batches are
+    written) on an empty last batch."""
     with storage.atomic_write(path) as f:
-        with pa.ipc.new_file(f, schema.with_metadata(meta),
-                             options=pa.ipc.IpcWriteOptions(compression="lz4")) as w:
+        with pa.ipc.new_file(f, schema, options=pa.ipc.IpcWriteOptions(compression="lz4")) as w:
             for b in batches:
                 w.write_batch(b)
+            if result is not None:
+                doc = result() if callable(result) else result
+                w.write_batch(empty_batch(schema), custom_metadata={"result": json.dumps(doc)})
 
 
-def open_batches(path) -> pa.ipc.RecordBatchFileReader:
+def open_batches(path, columns=None) -> pa.ipc.RecordBatchFileReader:
+    """A work file's reader (memory-mapped on disk); with `columns`, its batches hold only those."""
     try:
-        src = pa.BufferReader(storage.read_bytes(path)) if storage.is_url(path) else pa.memory_map(str(path))
-        return pa.ipc.open_file(src)
+        src = pa.PythonFile(storage.open_read(path), mode="r") if storage.is_url(path) else pa.memory_map(str(path))
+        r = pa.ipc.open_file(src)
+        if columns is not None:
+            fields = [r.schema.get_field_index(c) for c in columns]
+            r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(included_fields=fields))
+        return r
     except (pa.ArrowException, OSError) as e:
         raise DatagenError(f"{path}: unreadable work file ({e}); remove {WORK_DIR}/ and rerun") from e
 
 
-def unit_result(path) -> dict:
-    return json.loads(open_batches(path).schema.metadata[b"result"])
+def unit_result(path, reader=None) -> dict:
+    r = open_batches(path) if reader is None else reader
+    try:
+        _, meta = r.get_batch_with_custom_metadata(r.num_record_batches - 1)
+        return json.loads(meta[b"result"])
+    except (pa.ArrowException, KeyError, IndexError, TypeError, ValueError) as e:
+        raise DatagenError(f"{path}: work file without its result ({e}); remove {WORK_DIR}/ and rerun") from e
 
 
 def batch_of(table: pa.Table) -> pa.RecordBatch:
@@ -147,88 +173,171 @@ def partition(unit: tuple) -> int:
     return len(rows)
 
 
-def _take_str(values: np.ndarray, rows: np.ndarray) -> pa.Array:
-    return pa.array(values, pa.string()).take(pa.array(rows))
-
-
-def _list_column(v: np.ndarray) -> pa.Array:
-    flat = np.ascontiguousarray(v, dtype=np.float64)
-    offsets = np.arange(0, flat.size + 1, max(1, flat.shape[1]), dtype=np.int32)[:len(flat) + 1]
-    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat.reshape(-1)))
-
-
-def label_table(table: pa.Table, views: dict, c) -> pa.RecordBatch:
-    """The pairs' label columns (pairs.parquet types, no pair_id/shard/index) and the internal ones."""
-    num = numeric_labels(views, c.view1, c.view2)
-    scenes = pa.array(scene_ids({"pano_id": table.column("pano_id").to_numpy(zero_copy_only=False),
-                                 **({"scene_id": table.column("scene_id").to_numpy(zero_copy_only=False)}
-                                    if "scene_id" in table.column_names else {})}), pa.string())
-    v1, v2 = pa.array(c.view1), pa.array(c.view2)
-    col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
-    strings = {"view1": (col["view_id"], v1), "view2": (col["view_id"], v2), "pano1": (col["pano_id"], v1),
-               "pano2": (col["pano_id"], v2), "scene1": (scenes, v1), "scene2": (scenes, v2)}
-    out = {}
-    for name in LABEL_COLUMNS:
-        if name == "pair_id":
-            continue
-        if name in strings:
-            src, rows = strings[name]
-            out[name] = src.take(rows)
-        elif name == "split":
-            out[name] = _take_str(np.array(SPLITS), c.split.astype(np.int64))
-        elif name == "overlap":
-            out[name] = _take_str(np.array(geo.OVERLAP_CLASSES), c.cls.astype(np.int64))
-        elif name in ("rotation", "translation"):
-            out[name] = _list_column(num[name])
-        elif num[name].dtype.kind in "iu":
-            out[name] = pa.array(num[name].astype(np.int64))
-        else:
-            out[name] = pa.array(num[name].astype(np.float64))
-    out["_key"] = pa.array(c.key, pa.uint64())
-    out["_split"], out["_kind"], out["_cls"] = (pa.array(x.astype(np.int8)) for x in (c.split, c.kind, c.cls))
-    off, size = (table.column(n).to_numpy().astype(np.int64) for n in ("offset", "size"))
-    for j, rows in (("1", c.view1), ("2", c.view2)):
-        out[f"_src{j}"] = col["shard"].take(pa.array(rows))
-        out[f"_off{j}"] = pa.array(off[rows])
-        out[f"_size{j}"] = pa.array(size[rows])
-    return pa.RecordBatch.from_pydict(out)
+def _unit_views(data_dir, u: int, n_parts: int) -> pa.Table:
+    """Unit u's views (core and halo) from every partition file: the columns draw needs."""
+    parts = []
+    for i in range(n_parts):
+        path = work_path(data_dir, "cells", i)
+        names = open_batches(path).schema.names
+        parts.append(open_batches(path, [n for n in DRAW_COLUMNS if n in names]).get_batch(u))
+    table = pa.Table.from_batches(parts)
+    del parts
+    columns = {}
+    for name in table.column_names:  # one chunk each (numpy views of them copy nothing), a column at a time
+        columns[name] = table.column(name).combine_chunks()
+        table = table.drop_columns([name])
+    return pa.table(columns)
 
 
 def draw(unit: tuple) -> dict:
-    """(data dir, unit, partition files, PairParams, test rule, bucket bits, out path): its candidates."""
+    """(data dir, unit, partition files, PairParams, test rule, bucket bits, out path): its candidates.
+
+    Selection holds every candidate in compact form, sorted by key; labels are then made and
+    written a window at a time, each window cut at fine key-range bounds.
+    """
     data_dir, u, n_parts, params, rule, bits, out = unit
-    parts = [open_batches(work_path(data_dir, "cells", i)).get_batch(u) for i in range(n_parts)]
-    table = pa.Table.from_batches(parts)
-    views = numpy_columns(table.drop_columns([n for n in ("shard", "offset", "size") if n in table.column_names]))
-    t0 = time.process_time()  # CPU time: what a core costs, on a busy machine too
-    c = unit_candidates(views, views["_core"].astype(bool), params, rule)
+    c0 = time.process_time()  # CPU time: what a core costs, on a busy machine too
+    table = _unit_views(data_dir, u, n_parts)
+    n_views = table.num_rows
+    views = {n: table.column(n).to_numpy() for n in NUMERIC_VIEW_COLUMNS}
+    t0 = time.process_time()
+    ids = from_arrow(table)
+    c = unit_candidates(views, table.column("_core").to_numpy(), params, rule, ids, classify=False)
     c = c.take(np.argsort(c.key, kind="stable"))
+    c.cls = np.zeros(len(c.key), np.int8)
     t1 = time.process_time()
-    batch = label_table(table, views, c)
-    t2 = time.process_time()
-    cuts = np.searchsorted(bucket_of(c.key, bits), np.arange((1 << bits) + 1))
-    result = {"counts": cell_counts(c, bits).tolist(), "stats": c.stats, "test_scenes": c.test_scenes,
-              "views": int(table.num_rows), "candidates": int(len(c.key)),
-              "seconds": {"select": t1 - t0, "labels": t2 - t1}}  # for benchmarks; never in an output
-    write_batches(out, batch.schema, split_batches(batch, cuts), result)
-    return dict(result, vm_hwm=peak_rss())  # after the write: its buffers count
+    labeller = Labeller(table, views, ids)
+    del table  # what labels need of it, the labeller holds
+    n, fine = len(c.key), 1 << (bits + FINE_BITS)
+    starts = np.searchsorted(bucket_of(c.key, bits + FINE_BITS), np.arange(fine + 1))
+    cuts = np.unique(np.r_[starts, np.arange(0, n, LABEL_ROWS)])  # batch k: rows cuts[k]..cuts[k + 1]
+    seconds = {"read": t0 - c0, "select": t1 - t0, "labels": time.process_time() - t1}
+    schema = labeller.batch(c, 0, 0).schema
+
+    def batches():
+        for w0 in range(0, n, LABEL_ROWS):
+            t = time.process_time()
+            w1 = min(n, w0 + LABEL_ROWS)
+            batch = labeller.batch(c, w0, w1)
+            seconds["labels"] += time.process_time() - t
+            for k in range(int(np.searchsorted(cuts, w0)), int(np.searchsorted(cuts, w1))):
+                yield batch.slice(int(cuts[k] - w0), int(cuts[k + 1] - cuts[k]))
+
+    def result():  # for the driver; "seconds" for benchmarks only, never in an output
+        seconds["write"] = time.process_time() - c0 - sum(seconds.values())
+        return {"counts": cell_counts(c, bits).tolist(), "stats": c.stats, "test_scenes": c.test_scenes,
+                "views": n_views, "candidates": n, "seconds": seconds,
+                "layout": np.searchsorted(cuts, starts).tolist()}  # first batch of each fine key range
+
+    write_batches(out, schema, batches(), result)
+    return dict(unit_result(out), vm_hwm=peak_rss())  # after the write: its buffers count
+
+
+class Runs:
+    """Pieces of rows in order -> record batches of exactly RUN_BATCH rows (the last one fewer)."""
+
+    def __init__(self):
+        self.pending: pa.Table | None = None
+
+    def add(self, piece: pa.Table):
+        t = piece if self.pending is None else pa.concat_tables([self.pending, piece])
+        while t.num_rows >= RUN_BATCH:
+            yield t.slice(0, RUN_BATCH).combine_chunks().to_batches()[0]
+            t = t.slice(RUN_BATCH)
+        self.pending = t
+
+    def flush(self):
+        if self.pending is not None and self.pending.num_rows:
+            yield self.pending.combine_chunks().to_batches()[0]
+        self.pending = None
+
+
+def _fine_rows(data_dir, n_units: int, layouts: list, f: int) -> pa.Table:
+    """Every unit's rows of fine key range f (unit order, each by key)."""
+    parts = []
+    for u in range(n_units):
+        lo, hi = layouts[u][f], layouts[u][f + 1]
+        if hi > lo:
+            r = open_batches(work_path(data_dir, "buckets", u))
+            parts += [r.get_batch(i) for i in range(lo, hi)]
+    return pa.Table.from_batches(parts)
 
 
 def shuffle(unit: tuple) -> dict:
-    """(data dir, bucket, pairing units, keep (2, 2, 3), test cap, out path): the bucket's kept pairs."""
+    """(data dir, bucket, pairing units, keep (2, 2, 3), test cap, out path): the bucket's kept pairs.
+
+    The cuts are decided from the compact columns of every row; label rows are then read one fine
+    key range at a time (the units' files are memory-mapped) and written in batches of RUN_BATCH.
+    """
     data_dir, b, n_units, keep, cap, out = unit
-    table = pa.Table.from_batches([open_batches(work_path(data_dir, "buckets", i)).get_batch(b)
-                                   for i in range(n_units)])
-    cols = {k: table.column(k).to_numpy() for k in ("_key", "_split", "_kind", "_cls")}
+    fine = 1 << FINE_BITS
+    cols: dict = {k: [] for k in COMPACT}
+    layouts, seg_n, schema = [], np.zeros((n_units, fine), np.int64), None
+    for u in range(n_units):
+        path = work_path(data_dir, "buckets", u)
+        r = open_batches(path, COMPACT)
+        lay = unit_result(path, r)["layout"][b << FINE_BITS:((b + 1) << FINE_BITS) + 1]
+        layouts.append(lay)
+        for f in range(fine):
+            for i in range(lay[f], lay[f + 1]):
+                batch = r.get_batch(i)
+                seg_n[u, f] += batch.num_rows
+                for k in COMPACT:
+                    cols[k].append(batch.column(k).to_numpy())
+        if schema is None:
+            schema = open_batches(path).schema
+    cols = {k: np.concatenate(v) if v else np.zeros(0, np.uint64 if k == "_key" else np.int8) for k, v in cols.items()}
     idx = apply_cuts(cols["_key"], cols["_split"], cols["_kind"], cols["_cls"], np.asarray(keep), int(cap))
-    idx = idx[np.argsort(cols["_split"][idx], kind="stable")]  # train then test, each by key
-    kept = table.take(pa.array(idx)).combine_chunks()
+    rows = len(cols["_key"])
     split = cols["_split"][idx]
-    shards = sorted(set(pc.unique(kept.column("_src1")).to_pylist()) | set(pc.unique(kept.column("_src2")).to_pylist()))
-    result = {"train": int(np.sum(split == 0)), "test": int(np.sum(split == 1)), "view_shards": shards,
-              "rows": int(len(cols["_key"]))}
-    write_batches(out, kept.schema, kept.to_batches(max_chunksize=RUN_BATCH), result)
-    return dict(result, vm_hwm=peak_rss())
+    del cols
+    order = np.argsort(split, kind="stable")  # train then test, each by key
+    idx, split = idx[order], split[order]
+    # where each kept row lies: its fine range, and its row in that range's table (_fine_rows)
+    seg = np.searchsorted(np.cumsum(seg_n.ravel()), idx, side="right")
+    first = (np.cumsum(seg_n.ravel()) - seg_n.ravel())[seg]
+    in_fine = (np.cumsum(seg_n, axis=0) - seg_n).ravel()[seg]
+    f_of, pos = (seg % fine).astype(np.int64), idx - first + in_fine
+    del idx, seg, first, in_fine, order
+    n_test = int(np.sum(split == 1))
+    n_train = len(split) - n_test
+    hold = n_test <= max(RUN_BATCH, rows >> FINE_BITS)  # test rows few: kept from the one pass
+    shards: set = set()
+
+    def pieces():
+        held = []
+        for f in range(fine):
+            tr = slice(*np.searchsorted(f_of[:n_train], [f, f + 1]))
+            te = slice(*(n_train + np.searchsorted(f_of[n_train:], [f, f + 1])))
+            if tr.stop == tr.start and (te.stop == te.start or not hold):
+                continue
+            t = _fine_rows(data_dir, n_units, layouts, f)
+            yield t.take(pa.array(pos[tr]))
+            if hold and te.stop > te.start:
+                held.append(t.take(pa.array(pos[te])))
+        yield from held
+        for f in ([] if hold else range(fine)):
+            te = slice(*(n_train + np.searchsorted(f_of[n_train:], [f, f + 1])))
+            if te.stop > te.start:
+                yield _fine_rows(data_dir, n_units, layouts, f).take(pa.array(pos[te]))
+
+    def batches():
+        runs = Runs()
+        for piece in pieces():
+            for batch in runs.add(piece):
+                shards.update(pc.unique(batch.column("_src1")).to_pylist())
+                shards.update(pc.unique(batch.column("_src2")).to_pylist())
+                yield batch
+        for batch in runs.flush():
+            shards.update(pc.unique(batch.column("_src1")).to_pylist())
+            shards.update(pc.unique(batch.column("_src2")).to_pylist())
+            yield batch
+
+    def result():
+        return {"train": n_train, "test": n_test, "view_shards": sorted(shards), "rows": rows}
+
+    write_batches(out, schema, batches(), result)
+    return dict(result(), vm_hwm=peak_rss())
 
 
 def read_rows(slices) -> pa.Table:
@@ -251,7 +360,7 @@ def final_columns(table: pa.Table, split: str, pos0: int, shard_size: int, pairs
     names = np.array([f"{pairs_dir}/{shard_name(split, i)}" for i in range(k[0] // shard_size,
                                                                             k[-1] // shard_size + 1)]) \
         if len(k) else np.zeros(0, str)
-    shard = _take_str(names, k // shard_size - (k[0] // shard_size if len(k) else 0))
+    shard = take_str(names, k // shard_size - (k[0] // shard_size if len(k) else 0))
     cols = {"pair_id": pid, "shard": shard, "index": pa.array(k % shard_size, pa.int64())}
     return pa.table({n: cols[n] if n in cols else table.column(n) for n in TABLE_COLUMNS})
 
