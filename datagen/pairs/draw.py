@@ -68,8 +68,12 @@ def _first_distinct(g, ctr, a, b, need):
     """
     lo, hi = np.minimum(a, b).astype(np.int64), np.maximum(a, b).astype(np.int64)
     n = int(hi.max()) + 1 if len(hi) else 1
-    _, first = np.unique(lo * n + hi, return_index=True)
-    keep = np.sort(first)
+    x = lo * n + hi
+    by_x = np.argsort(x, kind="stable")  # np.unique(x, return_index=True) in place, its sort saved
+    xs = x[by_x]
+    first = np.zeros(len(x), bool)
+    first[by_x[np.r_[True, xs[1:] != xs[:-1]] if len(x) else np.zeros(0, bool)]] = True
+    keep = np.flatnonzero(first)
     g, ctr, a, b = g[keep], ctr[keep], a[keep], b[keep]
     starts = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1] if len(g) else np.zeros(0, np.int64)
     rank = np.arange(len(g)) - np.repeat(starts, np.diff(np.r_[starts, len(g)]))
@@ -92,7 +96,9 @@ def _draw_rounds(need, draw, rounds: int = 12):
         nxt += extra
         an, bn = draw(gn, cn)
         g, ctr, a, b = (np.r_[x, y] for x, y in ((g, gn), (ctr, cn), (a, an), (b, bn)))
-        o = np.lexsort((ctr, g))
+        # by (g, ctr): both parts are sorted so, and a group's new counters exceed its old ones,
+        # so a stable sort by g alone gives lexsort((ctr, g)) (and merges two runs: fast)
+        o = np.argsort(g, kind="stable")
         g, ctr, a, b = _first_distinct(g[o], ctr[o], a[o], b[o], need)
     return g, ctr, a, b
 

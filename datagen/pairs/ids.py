@@ -69,7 +69,9 @@ def from_arrow(table: pa.Table) -> ViewIds:
         k = len(values)
         sel = np.where((values == "")[code], k + pano_code, code)  # into values, then panos
         lab = np.where(pc.equal(raw, "").to_numpy(zero_copy_only=False)[raw_code], k + pano_code, code)
-        used = np.unique(np.r_[sel, lab])
+        used = np.zeros(k + len(panos), bool)
+        used[sel] = used[lab] = True
+        used = np.flatnonzero(used)
         pool, inv = encode(np.r_[values, panos][used])  # only the pano ids that stand in for a scene
         scene, label_scene = (inv[np.searchsorted(used, x)].astype(np.int32) for x in (sel, lab))
         return ViewIds(string_keys(panos)[pano_code], pano_code, view_rank, scene, pool, label_scene)

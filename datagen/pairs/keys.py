@@ -22,10 +22,21 @@ TOP = float(2 ** 64)
 def mix64(x) -> np.ndarray:
     """The splitmix64 finaliser, elementwise on uint64 (wrapping arithmetic)."""
     x = np.asarray(x, dtype=np.uint64)
+    if x.ndim == 0:
+        with np.errstate(over="ignore"):
+            x = (x ^ (x >> np.uint64(30))) * _M1
+            x = (x ^ (x >> np.uint64(27))) * _M2
+        return x ^ (x >> np.uint64(31))
+    y = x >> np.uint64(30)  # the same steps in place: two arrays instead of seven
+    y ^= x
     with np.errstate(over="ignore"):
-        x = (x ^ (x >> np.uint64(30))) * _M1
-        x = (x ^ (x >> np.uint64(27))) * _M2
-    return x ^ (x >> np.uint64(31))
+        y *= _M1
+        t = y >> np.uint64(27)
+        y ^= t
+        y *= _M2
+    np.right_shift(y, np.uint64(31), out=t)
+    y ^= t
+    return y
 
 
 def combine(*parts) -> np.ndarray:
@@ -45,7 +56,8 @@ def purpose(seed: int, tag: str) -> np.uint64:
 def string_keys(strings) -> np.ndarray:
     """64-bit keys of ids (blake2b, read little-endian): the same id gets the same key in every unit and run."""
     blake = hashlib.blake2b
-    digests = b"".join([blake(str(s).encode("utf-8"), digest_size=8).digest() for s in strings])
+    items = strings.tolist() if isinstance(strings, np.ndarray) else strings  # Python str: faster to walk
+    digests = b"".join([blake(str(s).encode("utf-8"), digest_size=8).digest() for s in items])
     return np.frombuffer(digests, dtype="<u8").astype(np.uint64)
 
 

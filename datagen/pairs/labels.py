@@ -60,6 +60,15 @@ def view_rotations(views: Mapping[str, np.ndarray]) -> np.ndarray:
                                np.asarray(views["pitch_deg"], np.float64), roll)
 
 
+def matrices(m: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """m[rows] for a stack of matrices, by np.take (~3x faster), in the very layout m[rows] has:
+    matmul's results depend on its operands' layout (it hands BLAS transposed ones as such)."""
+    if m.flags.c_contiguous:
+        return np.take(m, rows, axis=0)
+    t = np.swapaxes(m, -1, -2)
+    return np.swapaxes(np.take(t, rows, axis=0), -1, -2) if t.flags.c_contiguous else m[rows]
+
+
 def view_positions(views: Mapping[str, np.ndarray]) -> np.ndarray:
     """(n, 3) east, north, up of every view; zeros where the table has no positions."""
     if all(c in views for c in ("east_m", "north_m", "up_m")):
@@ -79,12 +88,11 @@ def pair_angles(rotations: np.ndarray, view1: np.ndarray, view2: np.ndarray) -> 
 
 
 def overlap_codes(angle_deg: np.ndarray) -> np.ndarray:
-    """Index into geometry.OVERLAP_CLASSES of each angle's overlap class (int64)."""
-    cls = np.asarray(geo.overlap_class(np.asarray(angle_deg, np.float64))).reshape(-1)
-    codes = np.zeros(len(cls), np.int64)
-    for k, name in enumerate(geo.OVERLAP_CLASSES):
-        codes[cls == name] = k
-    return codes
+    """Index into geometry.OVERLAP_CLASSES of each angle's overlap class (int64): the thresholds of
+    geometry.overlap_class, without its strings (NaN is 'none' there too)."""
+    a = np.asarray(angle_deg, np.float64).reshape(-1)
+    large, small, none = (geo.OVERLAP_CLASSES.index(c) for c in ("large", "small", "none"))
+    return np.where(a < geo.LARGE_MAX_DEG, large, np.where(a <= geo.SMALL_MAX_DEG, small, none)).astype(np.int64)
 
 
 STRING_COLUMNS = ("view1", "view2", "pano1", "pano2", "scene1", "scene2", "overlap")
@@ -99,7 +107,7 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     may be given once for many calls on the same views.
     """
     def col(name, rows):
-        return np.asarray(views[name], dtype=np.float64)[rows]
+        return np.asarray(views[name], dtype=np.float64).take(rows)
 
     Rv = view_rotations(views) if rotations is None else rotations  # per view, then indexed per pair
     wy1, wy2 = col("world_yaw_deg", view1), col("world_yaw_deg", view2)
@@ -107,7 +115,7 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     rel_yaw = geo.wrap_deg(wy2 - wy1)
     if pano_code is None:
         _, pano_code = encode(np.asarray(views["pano_id"]).astype(str))
-    same = pano_code[view1] == pano_code[view2]
+    same = pano_code.take(view1) == pano_code.take(view2)
     if enu is None:
         enu = view_positions(views)
     m = len(view1)
@@ -116,9 +124,9 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     dist = np.empty(m)
     for s0 in range(0, m, CHUNK):
         i1, i2 = view1[s0:s0 + CHUNK], view2[s0:s0 + CHUNK]
-        R1 = Rv[i1]
-        rot[s0:s0 + CHUNK] = geo.relative_rotation(R1, Rv[i2])
-        d = enu[i2] - enu[i1]
+        R1 = matrices(Rv, i1)
+        rot[s0:s0 + CHUNK] = geo.relative_rotation(R1, matrices(Rv, i2))
+        d = np.take(enu, i2, axis=0) - np.take(enu, i1, axis=0)
         d[same[s0:s0 + CHUNK]] = 0.0  # within one panorama: no translation (and NaN positions are fine)
         t[s0:s0 + CHUNK] = np.matmul(R1, geo.enu_to_world(d)[..., None])[..., 0]
         dist[s0:s0 + CHUNK] = np.linalg.norm(d, axis=1)

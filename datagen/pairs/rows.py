@@ -55,7 +55,7 @@ class Labeller:
         scene = self.ids.label_scene
         strings = {"view1": (self.col["view_id"], r1), "view2": (self.col["view_id"], r2),
                    "pano1": (self.col["pano_id"], r1), "pano2": (self.col["pano_id"], r2),
-                   "scene1": (self.scenes, pa.array(scene[v1])), "scene2": (self.scenes, pa.array(scene[v2]))}
+                   "scene1": (self.scenes, pa.array(scene.take(v1))), "scene2": (self.scenes, pa.array(scene.take(v2)))}
         out = {}
         for name in LABEL_COLUMNS:
             if name == "pair_id":
@@ -70,13 +70,13 @@ class Labeller:
             elif name in ("rotation", "translation"):
                 out[name] = list_column(num[name])
             elif num[name].dtype.kind in "iu":
-                out[name] = pa.array(num[name].astype(np.int64))
+                out[name] = pa.array(num[name].astype(np.int64, copy=False))
             else:
-                out[name] = pa.array(num[name].astype(np.float64))
+                out[name] = pa.array(num[name].astype(np.float64, copy=False))
         out["_key"] = pa.array(c.key[lo:hi], pa.uint64())
         out["_split"], out["_kind"], out["_cls"] = (pa.array(x.astype(np.int8)) for x in (split, kind, cls))
         for j, rows in (("1", v1), ("2", v2)):
             out[f"_src{j}"] = self.col["shard"].take(pa.array(rows))
-            out[f"_off{j}"] = pa.array(self.off[rows])
-            out[f"_size{j}"] = pa.array(self.size[rows])
+            out[f"_off{j}"] = pa.array(self.off.take(rows))
+            out[f"_size{j}"] = pa.array(self.size.take(rows))
         return pa.RecordBatch.from_pydict(out)

@@ -180,10 +180,16 @@ def _unit_views(data_dir, u: int, n_parts: int) -> pa.Table:
         path = work_path(data_dir, "cells", i)
         names = open_batches(path).schema.names
         parts.append(open_batches(path, [n for n in DRAW_COLUMNS if n in names]).get_batch(u))
-    table = pa.Table.from_batches(parts)
-    del parts
+    return one_chunk(parts)
+
+
+def one_chunk(batches: list) -> pa.Table:
+    """The batches as a table of one chunk a column (numpy views and takes of it copy nothing
+    and are fast), combined a column at a time so that the two copies never all exist."""
+    table = pa.Table.from_batches(batches)
+    batches.clear()
     columns = {}
-    for name in table.column_names:  # one chunk each (numpy views of them copy nothing), a column at a time
+    for name in table.column_names:
         columns[name] = table.column(name).combine_chunks()
         table = table.drop_columns([name])
     return pa.table(columns)
@@ -244,7 +250,7 @@ class Runs:
         while t.num_rows >= RUN_BATCH:
             yield t.slice(0, RUN_BATCH).combine_chunks().to_batches()[0]
             t = t.slice(RUN_BATCH)
-        self.pending = t
+        self.pending = t.combine_chunks()  # a copy: a slice would hold the whole piece
 
     def flush(self):
         if self.pending is not None and self.pending.num_rows:
@@ -252,15 +258,21 @@ class Runs:
         self.pending = None
 
 
-def _fine_rows(data_dir, n_units: int, layouts: list, f: int) -> pa.Table:
-    """Every unit's rows of fine key range f (unit order, each by key)."""
+def _fine_rows(data_dir, n_units: int, layouts: list, f: int, schema: pa.Schema) -> pa.Table:
+    """Every unit's rows of fine key range f (unit order, each by key), one chunk a column."""
     parts = []
     for u in range(n_units):
         lo, hi = layouts[u][f], layouts[u][f + 1]
         if hi > lo:
             r = open_batches(work_path(data_dir, "buckets", u))
             parts += [r.get_batch(i) for i in range(lo, hi)]
-    return pa.Table.from_batches(parts)
+    return one_chunk(parts) if parts else schema.empty_table()
+
+
+def _taken(table: pa.Table, pos: np.ndarray):
+    """Rows pos of the table, RUN_BATCH at a time (one big take would be a second copy of them)."""
+    for i in range(0, len(pos), RUN_BATCH):
+        yield table.take(pa.array(pos[i:i + RUN_BATCH]))
 
 
 def shuffle(unit: tuple) -> dict:
@@ -295,10 +307,10 @@ def shuffle(unit: tuple) -> dict:
     idx, split = idx[order], split[order]
     # where each kept row lies: its fine range, and its row in that range's table (_fine_rows)
     seg = np.searchsorted(np.cumsum(seg_n.ravel()), idx, side="right")
-    first = (np.cumsum(seg_n.ravel()) - seg_n.ravel())[seg]
-    in_fine = (np.cumsum(seg_n, axis=0) - seg_n).ravel()[seg]
-    f_of, pos = (seg % fine).astype(np.int64), idx - first + in_fine
-    del idx, seg, first, in_fine, order
+    f_of = (seg % fine).astype(np.int16)
+    pos = (idx - (np.cumsum(seg_n.ravel()) - seg_n.ravel())[seg] + (np.cumsum(seg_n, axis=0) - seg_n).ravel()[seg])
+    pos = pos.astype(np.int32)
+    del idx, seg, order
     n_test = int(np.sum(split == 1))
     n_train = len(split) - n_test
     hold = n_test <= max(RUN_BATCH, rows >> FINE_BITS)  # test rows few: kept from the one pass
@@ -311,15 +323,16 @@ def shuffle(unit: tuple) -> dict:
             te = slice(*(n_train + np.searchsorted(f_of[n_train:], [f, f + 1])))
             if tr.stop == tr.start and (te.stop == te.start or not hold):
                 continue
-            t = _fine_rows(data_dir, n_units, layouts, f)
-            yield t.take(pa.array(pos[tr]))
+            t = _fine_rows(data_dir, n_units, layouts, f, schema)
+            yield from _taken(t, pos[tr])
             if hold and te.stop > te.start:
-                held.append(t.take(pa.array(pos[te])))
+                held += list(_taken(t, pos[te]))
+            del t  # before the next range is read
         yield from held
         for f in ([] if hold else range(fine)):
             te = slice(*(n_train + np.searchsorted(f_of[n_train:], [f, f + 1])))
             if te.stop > te.start:
-                yield _fine_rows(data_dir, n_units, layouts, f).take(pa.array(pos[te]))
+                yield from _taken(_fine_rows(data_dir, n_units, layouts, f, schema), pos[te])
 
     def batches():
         runs = Runs()
