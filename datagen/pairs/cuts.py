@@ -14,6 +14,7 @@ import numpy as np
 
 from datagen import DatagenError
 from datagen import geometry as geo
+from datagen.pairs.keys import key_order
 
 KINDS = ("same", "cross")
 KIND_TEXT = ("same-panorama", "cross-panorama")
@@ -76,14 +77,14 @@ def plan_cuts(counts: np.ndarray, want: np.ndarray, weights: dict | None, test_p
 
 def apply_cuts(key, split, kind, cls, keep_b: np.ndarray, cap_b: int) -> np.ndarray:
     """Indices of the kept candidates of one bucket, in order of key (train and test mixed)."""
-    order = np.argsort(np.asarray(key, np.uint64), kind="stable")
-    cell = (np.asarray(split, np.int64) * 2 + np.asarray(kind, np.int64)) * 3 + np.asarray(cls, np.int64)
-    cell = cell[order]
+    order = key_order(key)
+    cell = ((np.asarray(split, np.int8) * 2 + np.asarray(kind, np.int8)) * 3 + np.asarray(cls, np.int8))[order]
     rank = np.zeros(len(order), np.int64)
     for c in np.unique(cell):
         m = cell == c
         rank[m] = np.arange(int(m.sum()))
     ok = rank < np.asarray(keep_b, np.int64).reshape(-1)[cell]
-    test = ok & (np.asarray(split)[order] == 1)
+    del rank
+    test = ok & (cell >= 6)  # cells 6..11: split 1
     ok &= ~test | (np.cumsum(test) <= cap_b)
     return order[ok]

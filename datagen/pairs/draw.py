@@ -81,20 +81,25 @@ def _first_distinct(g, ctr, a, b, need):
     return g[keep], ctr[keep], a[keep], b[keep]
 
 
+def _narrow(x: np.ndarray) -> np.ndarray:
+    """int32 where the values fit (half the memory of the draws), else as given."""
+    return x.astype(np.int32) if not len(x) or (x.max() < 2 ** 31 and x.min() >= -2 ** 31) else x
+
+
 def _draw_rounds(need, draw, rounds: int = 12):
     """Draw counters 0, 1, ... per group until need[g] distinct pairs (or `rounds` tries)."""
     G = len(need)
     nxt = np.zeros(G, np.int64)
-    g = ctr = a = b = np.zeros(0, np.int64)
+    g = ctr = a = b = np.zeros(0, np.int32)
     for _ in range(rounds):
         short = need - np.bincount(g, minlength=G)
         if not (short > 0).any():
             break
         extra = np.where(short > 0, np.ceil(short * 1.3).astype(np.int64) + 2, 0)
-        gn = np.repeat(np.arange(G), extra)
-        cn = np.repeat(nxt, extra) + (np.arange(len(gn)) - np.repeat(np.cumsum(extra) - extra, extra))
+        gn = _narrow(np.repeat(np.arange(G), extra))
+        cn = _narrow(np.repeat(nxt, extra) + (np.arange(len(gn)) - np.repeat(np.cumsum(extra) - extra, extra)))
         nxt += extra
-        an, bn = draw(gn, cn)
+        an, bn = (_narrow(x) for x in draw(gn, cn))
         g, ctr, a, b = (np.r_[x, y] for x, y in ((g, gn), (ctr, cn), (a, an), (b, bn)))
         # by (g, ctr): both parts are sorted so, and a group's new counters exceed its old ones,
         # so a stable sort by g alone gives lexsort((ctr, g)) (and merges two runs: fast)
@@ -121,7 +126,7 @@ def same_pairs(p: Panoramas, target: np.ndarray, tag: np.uint64, order_tag: np.u
         swap = (h[row, cc] & np.uint64(1)) == 1
         a = p.start[idx][row] + np.where(swap, ib[cc], ia[cc])
         b = p.start[idx][row] + np.where(swap, ia[cc], ib[cc])
-        out.append((idx[row], cc.astype(np.int64), a, b))
+        out.append((_narrow(idx[row]), cc.astype(np.int64), _narrow(a), _narrow(b)))
 
     def draw(g, ctr):
         h = K.combine(tag, p.key[g], ctr.astype(np.uint64) + np.uint64(1 << 40))
@@ -132,7 +137,7 @@ def same_pairs(p: Panoramas, target: np.ndarray, tag: np.uint64, order_tag: np.u
         return p.start[g] + a, p.start[g] + b
 
     g, ctr, a, b = _draw_rounds(np.where(dense, 0, target), draw)
-    out.append((g, ctr + (1 << 40), a, b))
+    out.append((g, ctr.astype(np.int64) + (1 << 40), a, b))
     g, ctr, a, b = (np.concatenate(x) for x in zip(*out))
     ident = K.combine(order_tag, np.uint64(SAME), p.key[g], ctr.astype(np.uint64))
     return Drawn(a, b, ident)

@@ -64,3 +64,11 @@ def string_keys(strings) -> np.ndarray:
 def uniform(h) -> np.ndarray:
     """Floats in [0, 1) from hashes (53 high bits)."""
     return (np.asarray(h, np.uint64) >> np.uint64(11)).astype(np.float64) * (1.0 / 2 ** 53)
+
+
+def key_order(key: np.ndarray) -> np.ndarray:
+    """np.argsort(key, kind="stable"), by the ~2x faster unstable sort where no two keys are equal."""
+    key = np.asarray(key, np.uint64)
+    order = np.argsort(key)
+    ks = key[order]
+    return np.argsort(key, kind="stable") if len(ks) and bool((ks[1:] == ks[:-1]).any()) else order

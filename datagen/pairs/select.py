@@ -243,11 +243,14 @@ def unit_candidates(views: Mapping[str, np.ndarray], core: np.ndarray, params: P
                             params.min_translation, K.purpose(seed, "cross"), order_tag, f)
         stats.update(cross.stats)
         drawn.append((cross, CROSS))
-    a = np.concatenate([d.a for d, _ in drawn]).astype(np.int64)
-    b = np.concatenate([d.b for d, _ in drawn]).astype(np.int64)
+        del cross
+    del same
+    a = np.concatenate([d.a for d, _ in drawn])
+    b = np.concatenate([d.b for d, _ in drawn])
     kind = np.concatenate([np.full(len(d.a), k, np.int8) for d, k in drawn])
-    key = np.concatenate([d.ident for d, _ in drawn]).astype(np.uint64)
-    pano_of = np.repeat(np.arange(len(p.size)), p.size)
+    key = np.concatenate([d.ident for d, _ in drawn]).astype(np.uint64, copy=False)
+    drawn.clear()  # what is left of the draws: ~23 bytes a candidate
+    pano_of = np.repeat(np.arange(len(p.size), dtype=np.int32), p.size)
     split = pano_split[pano_of[a]]
     for s in range(2):
         want[s, CROSS] = int(np.sum((kind == CROSS) & (split == s))) // f

@@ -27,7 +27,7 @@ from datagen import DatagenError, storage
 from datagen.pairs import cells
 from datagen.pairs.cuts import apply_cuts, bucket_of
 from datagen.pairs.ids import from_arrow
-from datagen.pairs.keys import string_keys
+from datagen.pairs.keys import key_order, string_keys
 from datagen.pairs.labels import scene_ids
 from datagen.pairs.rows import INTERNAL, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
 from datagen.pairs.select import cell_counts, unit_candidates
@@ -62,7 +62,7 @@ def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
     """Batches into one IPC file; `result` (a dict, or a function giving it once the batches are
     written) on an empty last batch."""
     with storage.atomic_write(path) as f:
-        with pa.ipc.new_file(f, schema, options=pa.ipc.IpcWriteOptions(compression="lz4")) as w:
+        with pa.ipc.new_file(f, schema, options=pa.ipc.IpcWriteOptions(compression="lz4", use_threads=False)) as w:
             for b in batches:
                 w.write_batch(b)
             if result is not None:
@@ -71,13 +71,14 @@ def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
 
 
 def open_batches(path, columns=None) -> pa.ipc.RecordBatchFileReader:
-    """A work file's reader (memory-mapped on disk); with `columns`, its batches hold only those."""
+    """A work file's reader (memory-mapped on disk); with `columns`, its batches hold only those.
+    No threads: a unit has its core, and buffers freed by other threads stay in their arenas."""
     try:
         src = pa.PythonFile(storage.open_read(path), mode="r") if storage.is_url(path) else pa.memory_map(str(path))
-        r = pa.ipc.open_file(src)
+        r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False))
         if columns is not None:
             fields = [r.schema.get_field_index(c) for c in columns]
-            r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(included_fields=fields))
+            r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False, included_fields=fields))
         return r
     except (pa.ArrowException, OSError) as e:
         raise DatagenError(f"{path}: unreadable work file ({e}); remove {WORK_DIR}/ and rerun") from e
@@ -209,7 +210,7 @@ def draw(unit: tuple) -> dict:
     t0 = time.process_time()
     ids = from_arrow(table)
     c = unit_candidates(views, table.column("_core").to_numpy(), params, rule, ids, classify=False)
-    c = c.take(np.argsort(c.key, kind="stable"))
+    c = c.take(key_order(c.key))
     c.cls = np.zeros(len(c.key), np.int8)
     t1 = time.process_time()
     labeller = Labeller(table, views, ids)
