@@ -93,7 +93,7 @@ def child(args) -> None:
     me = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM:")) * 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
     print(json.dumps({"pairs": s.pairs, "seconds": dt, "driver_rss": me, "unit_rss": kids,
-                      "peaks": s.peaks, "candidates": s.candidates, "select_s": s.unit_seconds["select"],
+                      "peaks": s.peaks, "pid": os.getpid(), "candidates": s.candidates, "select_s": s.unit_seconds["select"],
                       "labels_s": s.unit_seconds["labels"], "waves": s.waves,
                       "same": sum(v for sp in s.counts.values() for v in sp["same"].values()),
                       "cross": sum(v for sp in s.counts.values() for v in sp["cross"].values())}))
@@ -147,9 +147,10 @@ def main() -> None:
                   f"({r['pairs'] / r['seconds'] / 1e6 / args.workers:.2f} per worker); peak RSS driver "
                   f"{r['driver_rss'] / 2**20:.0f} MiB, largest unit process {r['unit_rss'] / 2**20:.0f} MiB; "
                   f"{peak / max(1, r['pairs']):.0f} B of peak RSS per pair")
-            for wave, (hwm, n_pairs) in r["peaks"].items():
-                print(f"            {wave} unit with the highest peak: VmHWM {hwm / 2**20:.0f} MiB, {n_pairs} pairs in "
-                      f"it: {(hwm - base) / max(1, n_pairs):.0f} B per pair above the baseline (goal <= 200)")
+            for wave, (hwm, n_pairs, pid) in r["peaks"].items():
+                where = " (ran in the driver: the driver's peak)" if pid == r["pid"] else ""
+                print(f"            {wave} unit with the highest peak: VmHWM {hwm / 2**20:.0f} MiB{where}, {n_pairs} pairs "
+                      f"in it: {(hwm - base) / max(1, n_pairs):.0f} B per pair above the baseline (goal <= 200)")
             sl = r["select_s"] + r["labels_s"]
             print(f"            selection + labels inside the units: {r['candidates']} candidates in {sl:.1f} "
                   f"CPU-s (select {r['select_s']:.1f}, labels {r['labels_s']:.1f}) = "

@@ -18,6 +18,7 @@ from datagen.pairs.select import Candidates
 from datagen.shards.layout import SPLITS
 
 INTERNAL = ("_key", "_split", "_kind", "_cls", "_src1", "_off1", "_size1", "_src2", "_off2", "_size2")
+CANDIDATE_COLUMNS = (*(n for n in LABEL_COLUMNS if n != "pair_id"), *INTERNAL)  # Labeller.batch's, in order
 LABEL_ROWS = 16384  # candidates labelled at once
 # the numeric view columns labels and selection read (the string ones stay Arrow)
 NUMERIC_VIEW_COLUMNS = ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg", "east_m", "north_m", "up_m")

@@ -54,7 +54,7 @@ class PairSummary:
     unit_seconds: dict = field(default_factory=dict)  # summed over the pairing units: select, labels
     candidates: int = 0
     waves: dict = field(default_factory=dict)  # wave -> (units run, wall seconds)
-    peaks: dict = field(default_factory=dict)  # wave -> (VmHWM, pairs) of its unit run here with the highest peak
+    peaks: dict = field(default_factory=dict)  # wave -> (VmHWM, pairs, pid) of its unit with the highest peak
 
     def total(self, split: str) -> int:
         return sum(sum(d.values()) for d in self.counts.get(split, {}).values())
@@ -318,8 +318,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     out = [U.work_path(data_dir, "buckets", u) for u in range(len(bounds))]
     todo = [(str(data_dir), u, len(sizes), pp, rule, bits, out[u]) for u in range(len(bounds))
             if not storage.exists(out[u])]
-    peaks = {"draw": max(((r["vm_hwm"], r["candidates"]) for r in _map(U.draw, todo, label="pair units", **run)),
-                         default=(0, 0))}
+    peaks = {"draw": max(((r["vm_hwm"], r["candidates"], r["pid"]) for r in _map(U.draw, todo, label="pair units",
+                                                                                  **run)), default=(0, 0, 0))}
     counts = np.zeros((1 << bits, 2, 2, 3), np.int64)
     stats: dict = {}
     test_list: set = set()
@@ -341,8 +341,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     runs = [U.work_path(data_dir, "runs", b) for b in range(1 << bits)]
     todo = [(str(data_dir), b, len(bounds), keep[b].tolist(), int(cap[b]), runs[b]) for b in range(1 << bits)
             if not storage.exists(runs[b])]
-    peaks["shuffle"] = max(((r["vm_hwm"], r["rows"]) for r in _map(U.shuffle, todo, label="pair shuffle", **run)),
-                           default=(0, 0))
+    peaks["shuffle"] = max(((r["vm_hwm"], r["rows"], r["pid"]) for r in _map(U.shuffle, todo, label="pair shuffle",
+                                                                             **run)), default=(0, 0, 0))
     runs_n = [{"train": int(keep[b, 0].sum()), "test": int(cap[b])} for b in range(1 << bits)]
     n_split = {s: sum(n[s] for n in runs_n) for s in SPLITS}
     plan = _shard_plan(n_split, runs_n, str(data_dir), int(shard_size))

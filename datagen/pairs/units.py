@@ -29,7 +29,7 @@ from datagen.pairs.cuts import apply_cuts, bucket_of
 from datagen.pairs.ids import from_arrow
 from datagen.pairs.keys import key_order, string_keys
 from datagen.pairs.labels import scene_ids
-from datagen.pairs.rows import INTERNAL, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
+from datagen.pairs.rows import CANDIDATE_COLUMNS, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
 from datagen.pairs.select import cell_counts, unit_candidates
 from datagen.pairs.table import TABLE_COLUMNS, write_pair_shard
 from datagen.shards.layout import VIEW_COLUMNS
@@ -75,10 +75,13 @@ def open_batches(path, columns=None) -> pa.ipc.RecordBatchFileReader:
     No threads: a unit has its core, and buffers freed by other threads stay in their arenas."""
     try:
         src = pa.PythonFile(storage.open_read(path), mode="r") if storage.is_url(path) else pa.memory_map(str(path))
-        r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False))
-        if columns is not None:
-            fields = [r.schema.get_field_index(c) for c in columns]
-            r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False, included_fields=fields))
+        if columns is None:
+            return pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False))
+        names = CANDIDATE_COLUMNS if columns is COMPACT else open_batches(path).schema.names  # draw files: known
+        fields = [names.index(c) for c in columns]
+        r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False, included_fields=fields))
+        if tuple(r.schema.names) != tuple(names[i] for i in sorted(fields)):
+            raise DatagenError(f"{path}: columns {r.schema.names} where {list(columns)} were expected")
         return r
     except (pa.ArrowException, OSError) as e:
         raise DatagenError(f"{path}: unreadable work file ({e}); remove {WORK_DIR}/ and rerun") from e
@@ -233,11 +236,11 @@ def draw(unit: tuple) -> dict:
     def result():  # for the driver; "seconds" for benchmarks only, never in an output
         seconds["write"] = time.process_time() - c0 - sum(seconds.values())
         return {"counts": cell_counts(c, bits).tolist(), "stats": c.stats, "test_scenes": c.test_scenes,
-                "views": n_views, "candidates": n, "seconds": seconds,
-                "layout": np.searchsorted(cuts, starts).tolist()}  # first batch of each fine key range
+                "views": n_views, "candidates": n, "seconds": seconds}
 
-    write_batches(out, schema, batches(), result)
-    return dict(unit_result(out), vm_hwm=peak_rss())  # after the write: its buffers count
+    layout = np.searchsorted(cuts, starts).astype("<i8")  # first batch of each fine key range, then the end
+    write_batches(out, schema.with_metadata({b"layout": layout.tobytes()}), batches(), result)
+    return dict(unit_result(out), vm_hwm=peak_rss(), pid=os.getpid())  # after the write: its buffers count
 
 
 class Runs:
@@ -289,8 +292,8 @@ def shuffle(unit: tuple) -> dict:
     for u in range(n_units):
         path = work_path(data_dir, "buckets", u)
         r = open_batches(path, COMPACT)
-        lay = unit_result(path, r)["layout"][b << FINE_BITS:((b + 1) << FINE_BITS) + 1]
-        layouts.append(lay)
+        lay = np.frombuffer(r.schema.metadata[b"layout"], "<i8")[b << FINE_BITS:((b + 1) << FINE_BITS) + 1]
+        layouts.append(lay.tolist())
         for f in range(fine):
             for i in range(lay[f], lay[f + 1]):
                 batch = r.get_batch(i)
@@ -298,7 +301,7 @@ def shuffle(unit: tuple) -> dict:
                 for k in COMPACT:
                     cols[k].append(batch.column(k).to_numpy())
         if schema is None:
-            schema = open_batches(path).schema
+            schema = open_batches(path).schema.remove_metadata()
     cols = {k: np.concatenate(v) if v else np.zeros(0, np.uint64 if k == "_key" else np.int8) for k, v in cols.items()}
     idx = apply_cuts(cols["_key"], cols["_split"], cols["_kind"], cols["_cls"], np.asarray(keep), int(cap))
     rows = len(cols["_key"])
@@ -351,7 +354,7 @@ def shuffle(unit: tuple) -> dict:
         return {"train": n_train, "test": n_test, "view_shards": sorted(shards), "rows": rows}
 
     write_batches(out, schema, batches(), result)
-    return dict(result(), vm_hwm=peak_rss())
+    return dict(result(), vm_hwm=peak_rss(), pid=os.getpid())
 
 
 def read_rows(slices) -> pa.Table:
