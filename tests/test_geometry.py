@@ -146,3 +146,21 @@ def test_intrinsics_and_rays():
     assert ok.all()
     np.testing.assert_allclose(u, np.broadcast_to(np.arange(256.0), (256, 256)), atol=1e-9)
     np.testing.assert_allclose(v, np.broadcast_to(np.arange(256.0)[:, None], (256, 256)), atol=1e-9)
+
+
+def test_elementary_rotations_are_bit_for_bit_the_stacked_matrices():
+    """rot_x/y/z fill their matrices in place; the values, signed zeros and NaNs included, are
+    those of stacking (c, s, 0, 1) planes, which is what every label was computed from."""
+    def stacked(deg, which):
+        a = np.deg2rad(np.asarray(deg, dtype=np.float64))
+        c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+        rows = {"x": [(o, z, z), (z, c, -s), (z, s, c)], "y": [(c, z, s), (z, o, z), (-s, z, c)],
+                "z": [(c, -s, z), (s, c, z), (z, z, o)]}[which]
+        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    rng = np.random.default_rng(0)
+    deg = np.r_[rng.uniform(-720, 720, 20000), 0.0, -0.0, 90.0, -90.0, 180.0, -180.0, np.nan, np.inf]
+    with np.errstate(invalid="ignore"):
+        for which, fn in (("x", g.rot_x), ("y", g.rot_y), ("z", g.rot_z)):
+            for d in (deg, deg[:20000].reshape(-1, 4), -0.0, 33.0):
+                want, got = stacked(d, which), fn(d)
+                assert got.shape == want.shape and np.array_equal(got.view(np.uint64), want.view(np.uint64))

@@ -8,13 +8,12 @@
     shuffle    one bucket -> WORK/runs/bucket-B.arrow: its kept pairs, train then test, by order key
     shard      one pair shard -> pairs/{split}-NNNNNN.tar, read from the runs, JPEGs copied by offset
 
-WORK files are Arrow IPC (lz4), written atomically under their final names, so a file that
-exists is complete and a resumed run skips its unit. A unit's result (counts for the driver,
-and where each fine key range's batches are) rides on an empty last batch, written once known.
+WORK files: datagen.pairs.work. No unit holds label rows for all its pairs: a draw holds its
+candidates in compact form and labels them a window at a time, a shuffle decides from the
+compact columns and reads label rows one fine key range at a time.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -29,71 +28,18 @@ from datagen.pairs.cuts import apply_cuts, bucket_of
 from datagen.pairs.ids import from_arrow
 from datagen.pairs.keys import key_order, string_keys
 from datagen.pairs.labels import scene_ids
-from datagen.pairs.rows import CANDIDATE_COLUMNS, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
+from datagen.pairs.rows import LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
 from datagen.pairs.select import cell_counts, unit_candidates
 from datagen.pairs.table import TABLE_COLUMNS, write_pair_shard
+from datagen.pairs.work import (COMPACT, RUN_BATCH, WORK_DIR, Readers, Runs, one_chunk, open_batches,  # noqa: F401
+                                peak_rss, unit_result, work_path, write_batches)
 from datagen.shards.layout import VIEW_COLUMNS
 from datagen.shards.manifest import check_view_columns
 
-# Processes started from here on (the executor's workers) take the system allocator: with
-# pyarrow's default (mimalloc) a draw unit held ~45 MiB more, and more after each unit it ran.
-os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
-
-WORK_DIR = "pairs.work"
-RUN_BATCH = 4096
 PART_COLUMNS = (*VIEW_COLUMNS, "scene_id")
 DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "_core")
-COMPACT = ("_key", "_split", "_kind", "_cls")  # what the cuts need of a candidate
 FINE_BITS = 3  # a shuffle holds one of its bucket's 2**FINE_BITS key ranges of label rows at a time
-
-
-def work_path(data_dir, kind: str, i: int) -> str:
-    name = {"cells": "part", "buckets": "unit", "runs": "bucket"}[kind]
-    return storage.join(data_dir, WORK_DIR, kind, f"{name}-{i:06d}.arrow")
-
-
-# --- files ---
-
-def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
-    return pa.RecordBatch.from_arrays([pa.array([], f.type) for f in schema], schema=schema)
-
-
-def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
-    """Batches into one IPC file; `result` (a dict, or a function giving it once the batches are
-    written) on an empty last batch."""
-    with storage.atomic_write(path) as f:
-        with pa.ipc.new_file(f, schema, options=pa.ipc.IpcWriteOptions(compression="lz4", use_threads=False)) as w:
-            for b in batches:
-                w.write_batch(b)
-            if result is not None:
-                doc = result() if callable(result) else result
-                w.write_batch(empty_batch(schema), custom_metadata={"result": json.dumps(doc)})
-
-
-def open_batches(path, columns=None) -> pa.ipc.RecordBatchFileReader:
-    """A work file's reader (memory-mapped on disk); with `columns`, its batches hold only those.
-    No threads: a unit has its core, and buffers freed by other threads stay in their arenas."""
-    try:
-        src = pa.PythonFile(storage.open_read(path), mode="r") if storage.is_url(path) else pa.memory_map(str(path))
-        if columns is None:
-            return pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False))
-        names = CANDIDATE_COLUMNS if columns is COMPACT else open_batches(path).schema.names  # draw files: known
-        fields = [names.index(c) for c in columns]
-        r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False, included_fields=fields))
-        if tuple(r.schema.names) != tuple(names[i] for i in sorted(fields)):
-            raise DatagenError(f"{path}: columns {r.schema.names} where {list(columns)} were expected")
-        return r
-    except (pa.ArrowException, OSError) as e:
-        raise DatagenError(f"{path}: unreadable work file ({e}); remove {WORK_DIR}/ and rerun") from e
-
-
-def unit_result(path, reader=None) -> dict:
-    r = open_batches(path) if reader is None else reader
-    try:
-        _, meta = r.get_batch_with_custom_metadata(r.num_record_batches - 1)
-        return json.loads(meta[b"result"])
-    except (pa.ArrowException, KeyError, IndexError, TypeError, ValueError) as e:
-        raise DatagenError(f"{path}: work file without its result ({e}); remove {WORK_DIR}/ and rerun") from e
+HOLD_ROWS = 4096  # a shuffle holds up to max(this, a fine range's rows) test rows, else reads them again
 
 
 def batch_of(table: pa.Table) -> pa.RecordBatch:
@@ -128,15 +74,6 @@ def views_file(path) -> pq.ParquetFile:
         return pq.ParquetFile(storage.open_read(path) if storage.is_url(path) else str(path))
     except (pa.ArrowException, OSError) as e:
         raise DatagenError(f"{path}: unreadable Parquet: {e}") from e
-
-
-def peak_rss() -> int:
-    """This process's peak RSS in bytes (VmHWM; 0 where /proc is missing): for benchmarks only."""
-    try:
-        with open("/proc/self/status") as f:
-            return next((int(ln.split()[1]) * 1024 for ln in f if ln.startswith("VmHWM:")), 0)
-    except OSError:
-        return 0
 
 
 def read_group(path, group: int, wanted) -> pa.Table:
@@ -187,18 +124,6 @@ def _unit_views(data_dir, u: int, n_parts: int) -> pa.Table:
     return one_chunk(parts)
 
 
-def one_chunk(batches: list) -> pa.Table:
-    """The batches as a table of one chunk a column (numpy views and takes of it copy nothing
-    and are fast), combined a column at a time so that the two copies never all exist."""
-    table = pa.Table.from_batches(batches)
-    batches.clear()
-    columns = {}
-    for name in table.column_names:
-        columns[name] = table.column(name).combine_chunks()
-        table = table.drop_columns([name])
-    return pa.table(columns)
-
-
 def draw(unit: tuple) -> dict:
     """(data dir, unit, partition files, PairParams, test rule, bucket bits, out path): its candidates.
 
@@ -243,33 +168,13 @@ def draw(unit: tuple) -> dict:
     return dict(unit_result(out), vm_hwm=peak_rss(), pid=os.getpid())  # after the write: its buffers count
 
 
-class Runs:
-    """Pieces of rows in order -> record batches of exactly RUN_BATCH rows (the last one fewer)."""
-
-    def __init__(self):
-        self.pending: pa.Table | None = None
-
-    def add(self, piece: pa.Table):
-        t = piece if self.pending is None else pa.concat_tables([self.pending, piece])
-        while t.num_rows >= RUN_BATCH:
-            yield t.slice(0, RUN_BATCH).combine_chunks().to_batches()[0]
-            t = t.slice(RUN_BATCH)
-        self.pending = t.combine_chunks()  # a copy: a slice would hold the whole piece
-
-    def flush(self):
-        if self.pending is not None and self.pending.num_rows:
-            yield self.pending.combine_chunks().to_batches()[0]
-        self.pending = None
-
-
-def _fine_rows(data_dir, n_units: int, layouts: list, f: int, schema: pa.Schema) -> pa.Table:
+def _fine_rows(readers: Readers, layouts: list, f: int, schema: pa.Schema) -> pa.Table:
     """Every unit's rows of fine key range f (unit order, each by key), one chunk a column."""
     parts = []
-    for u in range(n_units):
-        lo, hi = layouts[u][f], layouts[u][f + 1]
-        if hi > lo:
-            r = open_batches(work_path(data_dir, "buckets", u))
-            parts += [r.get_batch(i) for i in range(lo, hi)]
+    for u, lay in enumerate(layouts):
+        if lay[f + 1] > lay[f]:
+            r = readers(u)
+            parts += [r.get_batch(i) for i in range(lay[f], lay[f + 1])]
     return one_chunk(parts) if parts else schema.empty_table()
 
 
@@ -289,8 +194,7 @@ def shuffle(unit: tuple) -> dict:
     fine = 1 << FINE_BITS
     cols: dict = {k: [] for k in COMPACT}
     layouts, seg_n, schema = [], np.zeros((n_units, fine), np.int64), None
-    for u in range(n_units):
-        path = work_path(data_dir, "buckets", u)
+    for u, path in enumerate(work_path(data_dir, "buckets", u) for u in range(n_units)):
         r = open_batches(path, COMPACT)
         lay = np.frombuffer(r.schema.metadata[b"layout"], "<i8")[b << FINE_BITS:((b + 1) << FINE_BITS) + 1]
         layouts.append(lay.tolist())
@@ -317,8 +221,9 @@ def shuffle(unit: tuple) -> dict:
     del idx, seg, order
     n_test = int(np.sum(split == 1))
     n_train = len(split) - n_test
-    hold = n_test <= max(RUN_BATCH, rows >> FINE_BITS)  # test rows few: kept from the one pass
+    hold = n_test <= max(HOLD_ROWS, rows >> FINE_BITS)  # test rows few: kept from the one pass
     shards: set = set()
+    readers = Readers(data_dir, n_units)
 
     def pieces():
         held = []
@@ -327,7 +232,7 @@ def shuffle(unit: tuple) -> dict:
             te = slice(*(n_train + np.searchsorted(f_of[n_train:], [f, f + 1])))
             if tr.stop == tr.start and (te.stop == te.start or not hold):
                 continue
-            t = _fine_rows(data_dir, n_units, layouts, f, schema)
+            t = _fine_rows(readers, layouts, f, schema)
             yield from _taken(t, pos[tr])
             if hold and te.stop > te.start:
                 held += list(_taken(t, pos[te]))
@@ -336,7 +241,7 @@ def shuffle(unit: tuple) -> dict:
         for f in ([] if hold else range(fine)):
             te = slice(*(n_train + np.searchsorted(f_of[n_train:], [f, f + 1])))
             if te.stop > te.start:
-                yield from _taken(_fine_rows(data_dir, n_units, layouts, f, schema), pos[te])
+                yield from _taken(_fine_rows(readers, layouts, f, schema), pos[te])
 
     def batches():
         runs = Runs()

@@ -1,0 +1,134 @@
+"""The pair stage's work files (DIR/pairs.work/): Arrow IPC, lz4, written atomically.
+
+A file that exists is complete (a resumed run skips its unit). A unit's result rides on an
+empty last batch, written once known; a draw file's schema metadata holds where each fine key
+range's batches are. Readers and writers use no threads: a unit has its core, and buffers freed
+by other threads stay in those threads' arenas (a draw unit held ~10 MiB more with them).
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import pyarrow as pa
+
+from datagen import DatagenError, storage
+from datagen.pairs.rows import CANDIDATE_COLUMNS
+
+# Processes started from here on (the executor's workers) take the system allocator: with
+# pyarrow's default (mimalloc) a draw unit held ~45 MiB more, and more after each unit it ran.
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+
+WORK_DIR = "pairs.work"
+RUN_BATCH = 4096  # rows a batch of the runs (shuffle's output)
+COMPACT = ("_key", "_split", "_kind", "_cls")  # what the cuts need of a candidate
+
+
+def work_path(data_dir, kind: str, i: int) -> str:
+    name = {"cells": "part", "buckets": "unit", "runs": "bucket"}[kind]
+    return storage.join(data_dir, WORK_DIR, kind, f"{name}-{i:06d}.arrow")
+
+
+def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
+    return pa.RecordBatch.from_arrays([pa.array([], f.type) for f in schema], schema=schema)
+
+
+def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
+    """Batches into one IPC file; `result` (a dict, or a function giving it once the batches are
+    written) on an empty last batch."""
+    with storage.atomic_write(path) as f:
+        with pa.ipc.new_file(f, schema, options=pa.ipc.IpcWriteOptions(compression="lz4", use_threads=False)) as w:
+            for b in batches:
+                w.write_batch(b)
+            if result is not None:
+                doc = result() if callable(result) else result
+                w.write_batch(empty_batch(schema), custom_metadata={"result": json.dumps(doc)})
+
+
+def open_batches(path, columns=None, mapped: bool = True) -> pa.ipc.RecordBatchFileReader:
+    """A work file's reader (memory-mapped on disk, else read as asked); with `columns`, its batches
+    hold only those. No threads: a unit has its core, and buffers freed by other threads stay in
+    their arenas."""
+    try:
+        if storage.is_url(path):
+            src = pa.PythonFile(storage.open_read(path), mode="r")
+        else:
+            src = pa.memory_map(str(path)) if mapped else pa.OSFile(str(path))
+        if columns is None:
+            return pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False))
+        names = CANDIDATE_COLUMNS if columns is COMPACT else open_batches(path).schema.names  # draw files: known
+        fields = [names.index(c) for c in columns]
+        r = pa.ipc.open_file(src, options=pa.ipc.IpcReadOptions(use_threads=False, included_fields=fields))
+        if tuple(r.schema.names) != tuple(names[i] for i in sorted(fields)):
+            raise DatagenError(f"{path}: columns {r.schema.names} where {list(columns)} were expected")
+        return r
+    except (pa.ArrowException, OSError) as e:
+        raise DatagenError(f"{path}: unreadable work file ({e}); remove {WORK_DIR}/ and rerun") from e
+
+
+def unit_result(path, reader=None) -> dict:
+    r = open_batches(path) if reader is None else reader
+    try:
+        _, meta = r.get_batch_with_custom_metadata(r.num_record_batches - 1)
+        return json.loads(meta[b"result"])
+    except (pa.ArrowException, KeyError, IndexError, TypeError, ValueError) as e:
+        raise DatagenError(f"{path}: work file without its result ({e}); remove {WORK_DIR}/ and rerun") from e
+
+
+def peak_rss() -> int:
+    """This process's peak RSS in bytes (VmHWM; 0 where /proc is missing): for benchmarks only."""
+    try:
+        with open("/proc/self/status") as f:
+            return next((int(ln.split()[1]) * 1024 for ln in f if ln.startswith("VmHWM:")), 0)
+    except OSError:
+        return 0
+
+
+def one_chunk(batches: list) -> pa.Table:
+    """The batches as a table of one chunk a column (numpy views and takes of it copy nothing
+    and are fast), combined a column at a time so that the two copies never all exist."""
+    table = pa.Table.from_batches(batches)
+    batches.clear()
+    columns = {}
+    for name in table.column_names:
+        columns[name] = table.column(name).combine_chunks()
+        table = table.drop_columns([name])
+    return pa.table(columns)
+
+
+class Runs:
+    """Pieces of rows in order -> record batches of exactly RUN_BATCH rows (the last one fewer)."""
+
+    def __init__(self):
+        self.pending: pa.Table | None = None
+
+    def add(self, piece: pa.Table):
+        t = piece if self.pending is None else pa.concat_tables([self.pending, piece])
+        while t.num_rows >= RUN_BATCH:
+            yield t.slice(0, RUN_BATCH).combine_chunks().to_batches()[0]
+            t = t.slice(RUN_BATCH)
+        self.pending = t.combine_chunks()  # a copy: a slice would hold the whole piece
+
+    def flush(self):
+        if self.pending is not None and self.pending.num_rows:
+            yield self.pending.combine_chunks().to_batches()[0]
+        self.pending = None
+
+
+MAX_READERS = 512  # a shuffle keeps up to this many units' files open (read, not mapped: no RSS)
+
+
+class Readers:
+    """The units' draw files, each opened once (its footer parsed once) where there are few enough."""
+
+    def __init__(self, data_dir, n_units: int):
+        self.paths = [work_path(data_dir, "buckets", u) for u in range(n_units)]
+        self.open: dict = {}
+
+    def __call__(self, u: int) -> pa.ipc.RecordBatchFileReader:
+        r = self.open.get(u)
+        if r is None:
+            r = open_batches(self.paths[u], mapped=False)
+            if len(self.paths) <= MAX_READERS:
+                self.open[u] = r
+        return r
