@@ -17,7 +17,10 @@ from datagen.pairs.rows import CANDIDATE_COLUMNS
 
 # Processes started from here on (the executor's workers) take the system allocator: with
 # pyarrow's default (mimalloc) a draw unit held ~45 MiB more, and more after each unit it ran.
+# Two glibc arenas: each thread's own arena reserves 64 MiB of address space, which RLIMIT_AS
+# counts (the memory-limit test failed without it). Either can be overridden from the environment.
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+os.environ.setdefault("MALLOC_ARENA_MAX", "2")
 
 WORK_DIR = "pairs.work"
 RUN_BATCH = 4096  # rows a batch of the runs (shuffle's output)
