@@ -22,10 +22,21 @@ TOP = float(2 ** 64)
 def mix64(x) -> np.ndarray:
     """The splitmix64 finaliser, elementwise on uint64 (wrapping arithmetic)."""
     x = np.asarray(x, dtype=np.uint64)
+    if x.ndim == 0:
+        with np.errstate(over="ignore"):
+            x = (x ^ (x >> np.uint64(30))) * _M1
+            x = (x ^ (x >> np.uint64(27))) * _M2
+        return x ^ (x >> np.uint64(31))
+    y = x >> np.uint64(30)  # the same steps in place: two arrays instead of seven
+    y ^= x
     with np.errstate(over="ignore"):
-        x = (x ^ (x >> np.uint64(30))) * _M1
-        x = (x ^ (x >> np.uint64(27))) * _M2
-    return x ^ (x >> np.uint64(31))
+        y *= _M1
+        t = y >> np.uint64(27)
+        y ^= t
+        y *= _M2
+    np.right_shift(y, np.uint64(31), out=t)
+    y ^= t
+    return y
 
 
 def combine(*parts) -> np.ndarray:
@@ -43,11 +54,21 @@ def purpose(seed: int, tag: str) -> np.uint64:
 
 
 def string_keys(strings) -> np.ndarray:
-    """64-bit keys of ids (blake2b): the same id gets the same key in every unit and run."""
-    return np.fromiter((int.from_bytes(hashlib.blake2b(str(s).encode("utf-8"), digest_size=8).digest(), "little")
-                        for s in strings), dtype=np.uint64, count=len(strings))
+    """64-bit keys of ids (blake2b, read little-endian): the same id gets the same key in every unit and run."""
+    blake = hashlib.blake2b
+    items = strings.tolist() if isinstance(strings, np.ndarray) else strings  # Python str: faster to walk
+    digests = b"".join([blake(str(s).encode("utf-8"), digest_size=8).digest() for s in items])
+    return np.frombuffer(digests, dtype="<u8").astype(np.uint64)
 
 
 def uniform(h) -> np.ndarray:
     """Floats in [0, 1) from hashes (53 high bits)."""
     return (np.asarray(h, np.uint64) >> np.uint64(11)).astype(np.float64) * (1.0 / 2 ** 53)
+
+
+def key_order(key: np.ndarray) -> np.ndarray:
+    """np.argsort(key, kind="stable"), by the ~2x faster unstable sort where no two keys are equal."""
+    key = np.asarray(key, np.uint64)
+    order = np.argsort(key)
+    ks = key[order]
+    return np.argsort(key, kind="stable") if len(ks) and bool((ks[1:] == ks[:-1]).any()) else order
