@@ -185,3 +185,13 @@ def test_draw_rounds_match_the_first_version():
         for rounds in (1, 3, 12):
             for x, y in zip(_draw_rounds_oracle(need, draw, rounds), D._draw_rounds(need, draw, rounds)):
                 assert np.array_equal(x, y), (trial, rounds)
+
+
+def test_unit_environment_is_scoped_and_yields_to_the_user(monkeypatch):
+    import os
+    from datagen.pairs.work import unit_environment
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    monkeypatch.setenv("ARROW_DEFAULT_MEMORY_POOL", "jemalloc")
+    with unit_environment():
+        assert os.environ["MALLOC_ARENA_MAX"] == "2" and os.environ["ARROW_DEFAULT_MEMORY_POOL"] == "jemalloc"
+    assert "MALLOC_ARENA_MAX" not in os.environ and os.environ["ARROW_DEFAULT_MEMORY_POOL"] == "jemalloc"

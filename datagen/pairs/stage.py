@@ -32,6 +32,7 @@ from datagen.pairs import units as U
 from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
 from datagen.geometry import OVERLAP_CLASSES
 from datagen.pairs.cuts import KINDS, plan_cuts
+from datagen.pairs.work import unit_environment
 from datagen.pairs.select import merge_stats, pair_params, parse_test_scenes, selection_notes, test_rule
 from datagen.progress import Bar
 from datagen.shards import manifest
@@ -92,7 +93,7 @@ def _remove_tree(folder) -> None:
 
 def _map(fn, units, n_workers, executor, ray_address, label, progress, waves):
     t0 = time.perf_counter()
-    with Bar(label, len(units), enabled=progress and bool(units), transient=True) as bar:
+    with unit_environment(), Bar(label, len(units), enabled=progress and bool(units), transient=True) as bar:
         out = list(ex.map_units(fn, units, n_workers, on_done=lambda r: bar.advance(), executor=executor,
                                 ray_address=ray_address))
     waves[label.split()[-1]] = (len(units), time.perf_counter() - t0)

@@ -7,6 +7,7 @@ by other threads stay in those threads' arenas (a draw unit held ~10 MiB more wi
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
@@ -15,12 +16,24 @@ import pyarrow as pa
 from datagen import DatagenError, storage
 from datagen.pairs.rows import CANDIDATE_COLUMNS
 
-# Processes started from here on (the executor's workers) take the system allocator: with
-# pyarrow's default (mimalloc) a draw unit held ~45 MiB more, and more after each unit it ran.
-# Two glibc arenas: each thread's own arena reserves 64 MiB of address space, which RLIMIT_AS
-# counts (the memory-limit test failed without it). Either can be overridden from the environment.
-os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
-os.environ.setdefault("MALLOC_ARENA_MAX", "2")
+# The pair stage's worker processes take the system allocator: with pyarrow's default (mimalloc)
+# a draw unit held ~45 MiB more, and more after each unit it ran. Two glibc arenas: each thread's
+# own arena reserves 64 MiB of address space, which RLIMIT_AS counts (the memory-limit test failed
+# without it). Either can be overridden from the environment.
+UNIT_ENV = {"ARROW_DEFAULT_MEMORY_POOL": "system", "MALLOC_ARENA_MAX": "2"}
+
+
+@contextlib.contextmanager
+def unit_environment():
+    """UNIT_ENV (where not set) for the processes started inside, restored after: the pair
+    stage's workers only, not other stages' processes started later."""
+    added = {k: v for k, v in UNIT_ENV.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
 
 WORK_DIR = "pairs.work"
 RUN_BATCH = 4096  # rows a batch of the runs (shuffle's output)
