@@ -274,7 +274,10 @@ def test_pair_stage_runs_under_a_memory_limit(tmp_path):
     (measured); units of 5,000 views peak at ~260 MiB whatever the catalog size.
     """
     d = write_views_dir(tmp_path / "big", street_views(8000, 10, n_streets=40))
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    # RLIMIT_AS counts address space reserved, not used: the driver runs here with the allocator
+    # settings the stage gives its workers (mimalloc and per-thread arenas reserve far more)
+    from datagen.pairs.work import UNIT_ENV
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", **UNIT_ENV)
     out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(d), str(AS_LIMIT), "5000"], env=env,
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
