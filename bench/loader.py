@@ -197,10 +197,11 @@ _LOADERS: dict = {}
 def loader_rate(root: Path, workers: int, epoch: int) -> float:
     """One epoch of a loader built once per worker count, as a training job uses it (its workers
     start again every epoch; its shared-memory slots are kept). Epoch 0 includes building it."""
-    if workers not in _LOADERS:
-        _LOADERS[workers] = PairLoader(root, batch_size=BATCH, image_size=SIZE, num_workers=workers,
-                                       world_size=1, rank=0, dct_scaling=DCT)
-    ld = _LOADERS[workers]
+    key = (str(root), workers)
+    if key not in _LOADERS:
+        _LOADERS[key] = PairLoader(root, batch_size=BATCH, image_size=SIZE, num_workers=workers,
+                                   world_size=1, rank=0, dct_scaling=DCT)
+    ld = _LOADERS[key]
     ld.set_epoch(epoch)
     t = time.perf_counter()
     n = sum(len(b["pair_id"]) for b in ld)
@@ -285,22 +286,11 @@ def index_comparison(root: Path, n_pairs: int, workers: list[int], repeats: int)
           f"of view shards, no pair tar); built in {time.perf_counter() - t:.1f} s; same loader settings")
     print(f"{'workers':>7} {'shards':>7} {'cpu':>5} {'index':>7} {'cpu':>5} {'ratio':>6} {'cpu ratio':>9}")
     ok = True
-    loaders: dict = {}
     for w in workers:
         runs = {"shards": [], "index": []}
         for r in range(repeats):
             for store in ("shards", "index"):
-                def one(store=store, r=r):
-                    key = (store, w)
-                    if key not in loaders:
-                        loaders[key] = PairLoader(dirs[store], batch_size=BATCH, image_size=SIZE, num_workers=w,
-                                                  world_size=1, rank=0, dct_scaling=DCT)
-                    ld = loaders[key]
-                    ld.set_epoch(r)
-                    t0 = time.perf_counter()
-                    got = sum(len(b["pair_id"]) for b in ld)
-                    return got, time.perf_counter() - t0
-                runs[store].append(measured(one))
+                runs[store].append(measured(loader_rate, dirs[store], w, r))
         best = {k: (max(x[0] for x in v), min(x[1] for x in v)) for k, v in runs.items()}
         ratio = best["index"][0] / best["shards"][0]
         ok &= ratio >= INDEX_GOAL
