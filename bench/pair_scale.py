@@ -71,6 +71,7 @@ def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0
                     "heading_deg": np.repeat(heading, V), "pano_pitch_deg": np.zeros(n),
                     "pano_roll_deg": np.zeros(n), "world_yaw_deg": wy, "east_m": np.repeat(pos[ids, 0], V),
                     "north_m": np.repeat(pos[ids, 1], V), "up_m": np.repeat(pos[ids, 2], V),
+                    "crc32": np.zeros(n, np.int64),  # stand-ins: the index store copies, never checks, it
                     "rotation": pa.ListArray.from_arrays(pa.array(np.arange(0, 9 * n + 1, 9, dtype=np.int32)),
                                                          pa.array(R.reshape(-1)))}
             w.write_table(pa.table({f.name: pa.array(cols[f.name], f.type) if not isinstance(cols[f.name], pa.Array)

@@ -10,6 +10,7 @@ import shutil
 import sys
 import threading
 import warnings
+import zlib
 
 import cv2
 import numpy as np
@@ -39,9 +40,11 @@ def _sample(pid: str, i: int, bgr1=None):
     img1 = bgr1 if bgr1 is not None else rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
     img2 = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
     rot = np.eye(3) if i % 2 else np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
+    jpg1, jpg2 = _jpeg(img1), _jpeg(img2)
     meta = {"pair_id": pid, "rel_yaw_bin": i % 360, "pitch1_bin": (i * 7) % 360, "pitch2_bin": (i * 11) % 360,
-            "rotation": rot.ravel().tolist(), "overlap": ("large", "small", "none")[i % 3], "split": "train"}
-    return pid, {"img1.jpg": _jpeg(img1), "img2.jpg": _jpeg(img2), "json": json.dumps(meta).encode()}
+            "rotation": rot.ravel().tolist(), "overlap": ("large", "small", "none")[i % 3], "split": "train",
+            "view1_crc32": zlib.crc32(jpg1), "view2_crc32": zlib.crc32(jpg2)}
+    return pid, {"img1.jpg": jpg1, "img2.jpg": jpg2, "json": json.dumps(meta).encode()}
 
 
 def make_data(root, sizes=SIZES, red_first=False):
@@ -293,9 +296,9 @@ def test_tar_reader_reads_other_writers(tmp_path, fmt):
                     tar.addfile(ti, io.BytesIO(data))
     with open(path, "rb") as f:
         got = list(tar_samples(f))
-    assert got == samples
+    assert [(k, p) for k, p, _ in got] == samples and not any(bad for _, _, bad in got)
     with open(path, "rb") as f:
-        assert [k for k, _ in tar_samples(f, 1, 2)] == [samples[1][0]]
+        assert [k for k, _, _ in tar_samples(f, 1, 2)] == [samples[1][0]]
     assert sources.scan_shard(str(path)) == (3, None)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) * 3 // 5])  # cut inside a sample
@@ -388,9 +391,11 @@ def test_slots_handed_out_without_copy_never_overwritten(data):
 
 def test_parse_labels_reads_what_pair_writes():
     meta = {"pair_id": "a", "rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": "small",
-            "rotation": [0.5, -1e-3, 2.0, 0, 1, 0, -0.25, 3.5e10, 1], "translation": [1, 2, 3], "view1": "rotation"}
+            "rotation": [0.5, -1e-3, 2.0, 0, 1, 0, -0.25, 3.5e10, 1], "translation": [1, 2, 3], "view1": "rotation",
+            "view1_crc32": 0, "view2_crc32": 4294967295, "pair_run": "0123abcd"}
     want = {"rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": 1,
-            "rotation": [0.5, -1e-3, 2.0, 0.0, 1.0, 0.0, -0.25, 3.5e10, 1.0]}
+            "rotation": [0.5, -1e-3, 2.0, 0.0, 1.0, 0.0, -0.25, 3.5e10, 1.0],
+            "view1_crc32": 0, "view2_crc32": 4294967295, "pair_run": "0123abcd"}
     for text in (json.dumps(meta, separators=(",", ":")), json.dumps(meta, indent=2),
                  json.dumps({**meta, "rel_yaw_bin": 359.0}),  # an integral float is an integer
                  json.dumps({k: meta[k] for k in reversed(list(meta))})):
@@ -443,7 +448,8 @@ def test_bad_labels_skipped_counted_and_named(data, tmp_path, workers):
 
 
 def test_parse_labels_rejects_every_bad_field():
-    good = {"rel_yaw_bin": 3, "pitch1_bin": 0, "pitch2_bin": 359, "overlap": "none", "rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1]}
+    good = {"rel_yaw_bin": 3, "pitch1_bin": 0, "pitch2_bin": 359, "overlap": "none", "rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1],
+            "view1_crc32": 1, "view2_crc32": 2}
     assert decode.parse_labels(json.dumps(good).encode())["overlap"] == 2
     bad = [
         ({"rel_yaw_bin": 360}, "rel_yaw_bin 360"), ({"pitch2_bin": -1}, "pitch2_bin -1"),
@@ -454,13 +460,17 @@ def test_parse_labels_rejects_every_bad_field():
         ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, float("nan")]}, "rotation 9 values"),
         ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1e39]}, "rotation 9 values"),  # inf as float32
         ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, "1"]}, "rotation 9 values"),
+        ({"pair_run": 7}, "pair_run 7: expected a string"),
     ]
     for change, problem in bad:
         with pytest.raises(decode.SampleError, match=re.escape(problem)):
             decode.parse_labels(json.dumps({**good, **change}).encode())
     for text, problem in ((b"NOTJSON!!!" + json.dumps(good).encode(), "not valid"),
                           (json.dumps(good).encode() + b"}", "not valid"), (b"\xff\xfe\x00", "not valid"),
-                          (b"[1, 2]", "a list, not an object"), (b"{}", "lacks rel_yaw_bin")):
+                          (b"[1, 2]", "a list, not an object"), (b"{}", "lacks rel_yaw_bin"),
+                          (b"[" * 100_000 + b"]" * 100_000, "nested too deep"),  # RecursionError in json
+                          (json.dumps({k: v for k, v in good.items() if k != "view2_crc32"}).encode(),
+                           "lacks view2_crc32")):
         with pytest.raises(decode.SampleError, match=problem):
             decode.parse_labels(text)
     with pytest.raises(decode.SampleError, match="undecodable image"):

@@ -185,15 +185,19 @@ def _one_pass(d: Path, **kw) -> tuple[PairLoader, list[str], list[str]]:
     return ld, got, [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
 
 
-@pytest.mark.parametrize("pos,problem", [(0, "img[12].jpg: not a JPEG"), (4, "undecodable image")])
-def test_flipped_header_byte_is_a_counted_bad_sample(stores, tmp_path, pos, problem):
-    """A byte of a view's JPEG header flipped in place (same size: the construction check passes):
-    every pair using that view is skipped, counted and named; the others come through."""
+CRC = r"img[12].jpg: crc32 [0-9a-f]{8}, its manifest records [0-9a-f]{8}: other bytes"
+
+
+@pytest.mark.parametrize("pos,problem", [(0, "img[12].jpg: not a JPEG"), (4, CRC), ("middle", CRC)])
+def test_flipped_byte_is_a_counted_bad_sample(stores, tmp_path, pos, problem):
+    """A byte of a view's JPEG flipped in place (same size: the construction check passes): every
+    pair using that view is skipped, counted and named; the others come through. A byte in the
+    middle of the image still decodes (to other pixels): only the crc32 sees it."""
     d = _copy(stores["index"], tmp_path / "d")
     view, hit = _view_of(d)
     path = d / view["shard"]
     data = bytearray(path.read_bytes())
-    data[view["offset"] + pos] ^= 0xFF
+    data[view["offset"] + (view["size"] // 2 if pos == "middle" else pos)] ^= 0xFF
     path.write_bytes(bytes(data))
     ld, got, msgs = _one_pass(d)
     train = {r["pair_id"] for r in _rows(d) if r["split"] == "train"}
@@ -295,7 +299,7 @@ def test_changed_pairs_parquet_refused(stores, tmp_path):
     doc = json.loads((d / "dataset.json").read_text())
     doc["pair"]["params"].pop("store")
     (d / "dataset.json").write_text(json.dumps(doc))
-    with pytest.raises(DatagenError, match="params.store is None"):
+    with pytest.raises(DatagenError, match="the pair section records the 'shards' store, but .*pairs.parquet has the index"):
         PairLoader(d, num_workers=0)
 
 

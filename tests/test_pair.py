@@ -5,6 +5,7 @@ import csv
 import hashlib
 import json
 import math
+import zlib
 from pathlib import Path
 
 import cv2
@@ -63,7 +64,7 @@ def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, se
             rows.append(dict(view_id=vid, pano_id=p.pano_id, scene_id=p.scene_id, yaw_deg=yaw, pitch_deg=pitch,
                              roll_deg=0.0, fov_deg=90.0, width=size, height=size, heading_deg=p.heading_deg,
                              pano_pitch_deg=0.0, pano_roll_deg=0.0, world_yaw_deg=wy, east_m=p.east_m,
-                             north_m=p.north_m, up_m=p.up_m, rotation=R.reshape(-1).tolist()))
+                             north_m=p.north_m, up_m=p.up_m, rotation=R.reshape(-1).tolist(), crc32=zlib.crc32(jpg)))
             samples.append((vid, {"jpg": jpg, "json": json.dumps({"view_id": vid}).encode()}))
     shards = []
     for s in range(0, len(samples), per_shard):

@@ -54,7 +54,7 @@ def street_views(n_panos: int, views: int, *, n_streets: int = 4, seed: int = 0)
             "heading_deg": heading, "pano_pitch_deg": np.zeros(n), "pano_roll_deg": np.zeros(n),
             "world_yaw_deg": (heading + yaw + 180) % 360 - 180,
             "east_m": np.repeat(xy[:, 0], views), "north_m": np.repeat(xy[:, 1], views),
-            "up_m": np.repeat(rng.normal(0, 0.2, n_panos), views)}
+            "up_m": np.repeat(rng.normal(0, 0.2, n_panos), views), "crc32": np.zeros(n, np.int64)}
 
 
 def write_views_dir(d: Path, views: dict, row_group: int | None = None) -> Path:

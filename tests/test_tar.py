@@ -59,7 +59,7 @@ def test_reader_round_trip_and_ranges(tmp_path):
     write_shard(tmp_path / "a.tar", samples)
     assert read_shard(tmp_path / "a.tar") == samples
     with open(tmp_path / "a.tar", "rb") as f:
-        assert list(tar_samples(f, 2, 4)) == samples[2:4]
+        assert [(k, p) for k, p, bad in tar_samples(f, 2, 4) if bad is None] == samples[2:4]
 
 
 def test_bad_keys_are_refused(tmp_path):

@@ -1,9 +1,10 @@
 """One sample's bytes -> pixels and labels, or SampleError: JPEG decode + resize, label parsing.
 
 Everything a shard can hold that is not a valid pair sample (an undecodable JPEG, JSON that is
-not JSON, a bin outside 0..359, a rotation that is not 9 finite numbers, an unknown overlap
-class) raises SampleError, and only that: the decode stage skips such a sample and counts it,
-while any other exception is a bug in the loader and propagates.
+not JSON or nested too deep, a bin outside 0..359, a rotation that is not 9 finite numbers, an
+unknown overlap class, an image whose crc32 is not the one the JSON records for its view) raises
+SampleError, and only that: the decode stage skips such a sample and counts it, while any other
+exception is a bug in the loader and propagates.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import cv2
 import numpy as np
 
 from datagen.geometry import NUM_BINS, OVERLAP_CLASSES
+from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem
 from datagen.sources.panorama import jpeg_size
 
 BINS = ("rel_yaw_bin", "pitch1_bin", "pitch2_bin")
@@ -87,9 +89,11 @@ def parse_labels(data: bytes) -> dict:
         meta = json.loads(data)
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
         raise SampleError(f"JSON is not valid: {e}") from e
+    except RecursionError:  # nested deeper than the interpreter's limit: no datagen JSON is
+        raise SampleError("JSON is nested too deep") from None
     if type(meta) is not dict:
         raise SampleError(f"JSON is a {type(meta).__name__}, not an object")
-    missing = [k for k in (*BINS, "overlap", "rotation") if k not in meta]
+    missing = [k for k in (*BINS, "overlap", "rotation", *CRC_COLUMNS) if k not in meta]
     if missing:
         raise SampleError(f"JSON lacks {', '.join(missing)}")
     out = {k: _bin(meta[k]) for k in BINS}
@@ -105,13 +109,27 @@ def parse_labels(data: bytes) -> dict:
         rot = meta["rotation"]
         what = f"{len(rot)} values" if isinstance(rot, list) else repr(rot)[:40]
         raise SampleError(f"rotation {what}: expected 9 numbers, finite as float32")
+    for k in CRC_COLUMNS:  # checked against the images by decode_pair
+        out[k] = meta[k]
+    run = meta.get(RUN_COLUMN)
+    if run is not None and type(run) is not str:
+        raise SampleError(f"{RUN_COLUMN} {run!r}: expected a string")
+    out[RUN_COLUMN] = run
     return out
 
 
-def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = True) -> dict:
-    """A sample's labels and both images (BGR, size x size); SampleError for bad data."""
+def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = True, crc: bool = True) -> dict:
+    """A sample's labels and both images (BGR, size x size); SampleError for bad data. With `crc`
+    each image must have the crc32 the JSON records for its view (a pair shard's sample: its images
+    are checked against its own labels; the index store checks where it reads, shards.index)."""
+    labels = parse_labels(parts["json"])
+    if crc:
+        for member, name in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
+            problem = crc_problem(parts[member], labels[name])
+            if problem:
+                raise SampleError(f"{member}: {problem}")
     return {
-        **parse_labels(parts["json"]),
+        **labels,
         "img1": decode_image(parts["img1.jpg"], size, dct),
         "img2": decode_image(parts["img2.jpg"], size, dct),
         "pair_id": key,

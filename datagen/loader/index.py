@@ -16,28 +16,15 @@ from typing import Iterable, Iterator, Sequence
 import pyarrow as pa
 
 from datagen import DatagenError
-from datagen.loader.decode import SampleError
-from datagen.loader.sources import READ_ERRORS, IndexSource, open_pairs
-from datagen.loader.stages import Counters
+from datagen.loader.sources import READ_ERRORS, DatasetChanged, IndexSource, PairRun, check_run, open_pairs
+from datagen.loader.stages import BadSample, Counters
 from datagen.shards.index import INDEX_COLUMNS, ViewReader, pair_samples
 
 CHUNK = 64  # rows converted and read at a time: one batch of ranged reads remotely
 
 
-class ChangedManifest(DatagenError):
+class ChangedManifest(DatasetChanged):
     """pairs.parquet is not the file the plan was made from: stop, never read other rows."""
-
-
-class BadSample(dict):
-    """A sample found bad when read: decoding it raises SampleError, so it takes the decode
-    stage's one bad-data path (skipped, counted, named) at its place in the output order."""
-
-    def __init__(self, problem: str):
-        super().__init__()
-        self.problem = problem
-
-    def __getitem__(self, key):
-        raise SampleError(self.problem)
 
 
 class PairRows:
@@ -96,9 +83,10 @@ def _check_rows(src: IndexSource, cols: dict, rel: str, start: int, row: int) ->
 
 
 def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counters, src: IndexSource,
-                       fallback: Sequence[str] = ()) -> Iterator[tuple[str, str, dict]]:
+                       fallback: Sequence[str] = (), run: PairRun | None = None) -> Iterator[tuple[str, str, dict]]:
     """(where, key, {ext: bytes}) for samples start..stop-1 of each (virtual shard url, start, stop)
-    piece, as read_samples gives them from tars; `where` names the row and the view shards."""
+    piece, as read_samples gives them from tars; `where` names the row and the view shards. A file
+    that cannot be read while dataset.json says the folder was re-paired is DatasetChanged."""
     from datagen.pairs.table import TABLE_COLUMNS
 
     rows = PairRows(src, dict.fromkeys((*TABLE_COLUMNS, *INDEX_COLUMNS)))
@@ -115,11 +103,14 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
                 except ChangedManifest:
                     raise
                 except (*READ_ERRORS, pa.ArrowException) as e:  # pairs.parquet unreadable here: like a corrupt shard
+                    check_run(run)
                     samples = [None] * (b - a)
                     lost.setdefault(src.pairs, [0, f"{type(e).__name__}: {e}"])[0] += b - a
                 else:
                     _check_rows(src, cols, rel, a, row0 + a)
                     samples = pair_samples(cols, reader, TABLE_COLUMNS)
+                if any(s is not None and s.lost for s in samples):
+                    check_run(run)  # a view shard gone because the folder is being re-rendered: stop
                 for i, s in enumerate(samples):
                     if s is None or s.lost:
                         if s is not None:

@@ -34,7 +34,7 @@ from datagen import DatagenError
 from datagen.loader.plan import RAGGED, EpochSpec, batches_per_rank, worker_plan
 from datagen.loader.slots import BufferPool, SlotRing, blob_params, collate, to_tensors
 from datagen.loader.index import read_index_samples
-from datagen.loader.sources import resolve
+from datagen.loader.sources import DatasetChanged, check_run, resolve
 from datagen.loader.stages import Counters, decoded, read_samples, shuffled
 
 log = logging.getLogger(__name__)
@@ -78,13 +78,22 @@ class PairDataset(torch.utils.data.IterableDataset):
 
         pipeline = wds.DataPipeline(
             lambda: iter(plan.pieces),
-            (lambda src: read_index_samples(src, counters, s.index, plan.fallback)) if s.index is not None else
-            (lambda src: read_samples(src, counters, plan.fallback)),
+            (lambda src: read_index_samples(src, counters, s.index, plan.fallback, s.run)) if s.index is not None else
+            (lambda src: read_samples(src, counters, plan.fallback, s.run)),
             lambda src: shuffled(src, plan.out_order, plan.skip),
-            lambda src: decoded(src, s.image_size, counters, s.dct),
+            lambda src: decoded(src, s.image_size, counters, s.dct, crc=s.index is None, run=s.run),
             wds.batched(s.batch_size, collation_fn=batch, partial=False),
         )
-        return iter(pipeline)
+        return iter(pipeline) if info is None else _reported(iter(pipeline))
+
+
+def _reported(batches: Iterator[dict]) -> Iterator[dict]:
+    """A worker's batches; a DatagenError (bad data it cannot skip, the folder re-paired) becomes an
+    item the main process raises as one line (torch would re-raise it with the worker's traceback)."""
+    try:
+        yield from batches
+    except DatagenError as e:
+        yield {"_error": (isinstance(e, DatasetChanged), str(e))}
 
 
 def rank_and_world(rank: int | None, world_size: int | None) -> tuple[int, int]:
@@ -143,7 +152,7 @@ class PairLoader:
         self.stats = {"samples": 0, "batches": 0, "corrupt_shards": 0, "skipped_samples": 0,
                       "padded_samples": 0, "dropped_samples": 0, "bad_samples": 0}
         self._corrupt: set[str] = set()
-        self.shards, corrupt, self.index = resolve(source, split)
+        self.shards, corrupt, self.index, self.run = resolve(source, split)
         for c in corrupt:
             self._note_corrupt(c.url, f"{c.url}: corrupt shard ({c.problem}): skipped, {c.readable} readable "
                                       "sample(s) not used")
@@ -201,7 +210,7 @@ class PairLoader:
                          self._consumed, self.seed, self.shuffle, self.shuffle_buffer, self.rank,
                          self.world_size, max(1, self.num_workers), self.batch_size, self.image_size,
                          self.ragged, self.normalize, "uint8" if self._cuda() else "float32", self.dct_scaling,
-                         self.index)
+                         self.index, self.run)
 
     def _cuda(self) -> bool:
         return self.device is not None and self.device.type == "cuda"
@@ -219,6 +228,7 @@ class PairLoader:
         if self._consumed >= self._nb:  # resumed at the very end of an epoch
             self.epoch, self._consumed = self.epoch + 1, 0
             return
+        check_run(self.run)  # re-paired since the last epoch: stop before mixing
         spec = self._spec()
         if spec.skip_batches == 0:
             self.stats["dropped_samples"] += self.dropped_per_epoch
@@ -235,6 +245,9 @@ class PairLoader:
                                                   collate_fn=_identity))
         try:
             for batch in it:
+                if "_error" in batch:
+                    changed, message = batch["_error"]
+                    raise (DatasetChanged if changed else DatagenError)(message)
                 self._absorb(batch.pop("_stats"))
                 self._consumed += 1
                 self.stats["batches"] += 1

@@ -37,6 +37,7 @@ class EpochSpec:
     planes: str = "float32"  # what the worker writes: "float32" (final) or "uint8" (for a CUDA device)
     dct: bool = True  # decode_image's DCT scaling
     index: object = None  # sources.IndexSource: the urls are an index store's virtual shards
+    run: object = None  # sources.PairRun: the pair run every sample must come from (a data folder)
 
 
 @dataclass(frozen=True)

@@ -22,10 +22,49 @@ from datagen.shards import manifest
 from datagen.shards.index import INDEX_COLUMNS
 from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_DIR, PAIRS_PARQUET, SPLITS
 from datagen.shards.manifest import check_table_version
-from datagen.shards.tar import TarError, shard_name, split_name, tar_members
+from datagen.shards.tar import TarError, shard_name, tar_samples
 
 # What a shard that cannot be read raises (storage turns remote errors into OSError/DatagenError).
 READ_ERRORS = (OSError, TarError, DatagenError)
+
+
+class DatasetChanged(DatagenError):
+    """The folder is not the dataset the loader was built on (re-paired, pairs.parquet replaced):
+    stop, never mix the two in one epoch."""
+
+
+@dataclass(frozen=True)
+class PairRun:
+    """The pair run a folder's loader was built on (dataset.json `pair.run`): every sample carries
+    its run's token and is checked against it; so is dataset.json when a shard cannot be read."""
+    folder: str
+    token: str | None  # None: the folder has no dataset.json (nothing recorded to check against)
+
+
+def check_run(run: PairRun | None) -> None:
+    """DatasetChanged unless dataset.json still records run.token as a finished pair run."""
+    if run is None or run.token is None:
+        return
+    try:
+        section = manifest.read_dataset(run.folder).get("pair")
+    except DatagenError as e:  # gone, or unreadable mid-replacement
+        raise DatasetChanged(f"{run.folder}: dataset.json changed while this loader read it ({e}); build a "
+                             "new PairLoader") from None
+    section = section if isinstance(section, dict) else {}
+    now, status = section.get("run"), section.get("status", "complete")
+    if now != run.token or status != "complete":
+        raise DatasetChanged(f"{run.folder}: re-paired while this loader read it (pair run {run.token} -> "
+                             f"{now} {status}); one epoch would mix two datasets: build a new PairLoader")
+
+
+def folder_run(folder: str) -> tuple[dict, PairRun]:
+    """dataset.json and the PairRun of a data folder; an unfinished pair stage is refused."""
+    doc = manifest.check_finished(folder, "pair", what="the loader")
+    token = (doc.get("pair") or {}).get("run") if doc else None
+    if doc and not isinstance(token, str):
+        raise DatagenError(f"{storage.join(folder, DATASET_JSON)}: the pair section records no run token; "
+                           "rerun `datagen pair`")
+    return doc, PairRun(os.fspath(folder), token)
 
 
 @dataclass(frozen=True)
@@ -77,17 +116,19 @@ def open_pairs(path: str, ranged: bool = False):
         raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
 
 
-def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | None]:
+def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | None, PairRun]:
     """The shards of `split` and their sample counts, from DIR/pairs.parquet; every shard it names
     must be there (checked with one listing per shard folder, where the storage can list). For an
-    index-store folder, the virtual shards and the IndexSource (see index_shards)."""
+    index-store folder, the virtual shards and the IndexSource (see index_shards). A folder whose
+    dataset.json records an unfinished pair stage is refused."""
     import pyarrow as pa
 
     path = storage.join(folder, PAIRS_PARQUET)
     pf = open_pairs(path)
     check_table_version(path, pf.schema_arrow.empty_table(), kind="pairs")
+    doc, run = folder_run(folder)
     if "view1_offset" in pf.schema_arrow.names:
-        return index_shards(folder, split, pf)
+        return (*index_shards(folder, split, pf, doc), run)
     try:
         table = pf.read(columns=["split", "shard", "index"], use_threads=False)
     except (OSError, pa.ArrowException, KeyError) as e:
@@ -101,12 +142,13 @@ def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | N
         raise DatagenError(f"{path}: no pairs in split {split!r} (splits: {', '.join(sorted(set(splits)))})")
     out = []
     for sh in sorted(counts):
+        storage.check_relpath(sh, "shard", path)
         idx = sorted(counts[sh])
         if idx != list(range(len(idx))):
             raise DatagenError(f"{path}: shard {sh}: indices are not 0..{len(idx) - 1}")
         out.append(Shard(storage.join(folder, sh), len(idx)))
     check_present(folder, sorted(counts), path)
-    return out, None
+    return out, None, run
 
 
 def _split_counts(section: dict, where: str) -> tuple[dict[str, int], int]:
@@ -117,7 +159,7 @@ def _split_counts(section: dict, where: str) -> tuple[dict[str, int], int]:
         raise DatagenError(f"{where}: pair section lacks counts or params.shard_size ({e})") from e
 
 
-def index_shards(folder: str, split: str, pf) -> tuple[list[Shard], IndexSource]:
+def index_shards(folder: str, split: str, pf, doc: dict) -> tuple[list[Shard], IndexSource]:
     """An index-store folder's virtual shards, planned as the pair stage plans them (rows train then
     test, each in position order; shard k of a split holds positions k*shard_size...) from
     dataset.json's counts, so nothing reads all of pairs.parquet: its row count and the rows of its
@@ -127,16 +169,13 @@ def index_shards(folder: str, split: str, pf) -> tuple[list[Shard], IndexSource]
     from datagen.pairs.table import TABLE_COLUMNS  # the sample JSON's columns
 
     path, where = storage.join(folder, PAIRS_PARQUET), storage.join(folder, DATASET_JSON)
-    doc = manifest.read_dataset(folder)
     section = doc.get("pair")
     if not isinstance(section, dict):
         raise DatagenError(f"{where}: no pair section, but {path} is an index store's (view offsets)")
-    unfinished = manifest.unfinished_stage(doc, "pair")
-    if unfinished:
-        raise DatagenError(f"{where}: {unfinished}")
     if (section.get("params") or {}).get("store") != "index":
-        raise DatagenError(f"{where}: pair params.store is {(section.get('params') or {}).get('store')!r}, but "
-                           f"{path} has the index store's columns; rerun `datagen pair`")
+        store = (section.get("params") or {}).get("store", "shards")
+        raise DatagenError(f"{where}: the pair section records the {store!r} store, but {path} has the index "
+                           "store's columns; rerun `datagen pair`")
     missing = [c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c not in pf.schema_arrow.names]
     if missing:
         raise DatagenError(f"{path}: missing column(s) {', '.join(missing)}")
@@ -198,7 +237,7 @@ def check_view_shards(folder: str, records, where: str) -> dict[str, int]:
     sizes: dict[str, int] = {}
     for r in records:
         try:
-            sizes[str(r["path"])] = int(r["size"])
+            sizes[storage.check_relpath(r["path"], "view shard", where)] = int(r["size"])
         except (KeyError, TypeError, ValueError) as e:
             raise DatagenError(f"{where}: view shard record {r!r} lacks path or size") from e
     by_dir: dict[str, list[str]] = {}
@@ -254,44 +293,35 @@ def expand_urls(source: str | os.PathLike | Sequence) -> list[str]:
 
 
 def scan_shard(url: str) -> tuple[int, str | None]:
-    """(complete samples, problem or None) from a header walk (data is seeked over where it can be)."""
-    n, key, exts = 0, None, set()
+    """(complete samples, problem or None) from a header walk (data is seeked over where it can be):
+    the first sample that is not whole (a member missing, repeated or interleaved) ends the count."""
+    n = 0
     try:
         with storage.open_stream(url) as f:
-            for m in tar_members(f):
-                k, ext = split_name(m.name) if m.is_file else (None, None)
-                if k is None:
-                    continue
-                if k != key:
-                    if key is not None:
-                        if missing_members(exts):
-                            return n, f"sample {key} lacks {missing_members(exts)}"
-                        n += 1
-                    key, exts = k, set()
-                exts.add(ext.lower())
+            for key, parts, problem in tar_samples(f, read=False):
+                problem = problem or (missing_members(parts) and f"sample {key} lacks {missing_members(parts)}")
+                if problem:
+                    return n, problem
+                n += 1
     except READ_ERRORS as e:
         return n, f"{type(e).__name__}: {e}"
-    if key is not None:
-        if missing_members(exts):
-            return n, f"sample {key} lacks {missing_members(exts)}"
-        n += 1
     return n, None
 
 
-def resolve(source, split: str) -> tuple[list[Shard], list[Corrupt], IndexSource | None]:
-    """The shards of `source` with their counts, those left out as corrupt (count 0 in the plan), and
-    for an index-store folder where its samples are.
+def resolve(source, split: str) -> tuple[list[Shard], list[Corrupt], IndexSource | None, PairRun | None]:
+    """The shards of `source` with their counts, those left out as corrupt (count 0 in the plan),
+    for an index-store folder where its samples are, and for a folder its pair run.
 
     A string without a brace and not ending in .tar is a data folder (local, file:// or a URL)."""
     if isinstance(source, Mapping):
-        return [Shard(os.fspath(u), int(n)) for u, n in source.items()], [], None
+        return [Shard(os.fspath(u), int(n)) for u, n in source.items()], [], None, None
     if isinstance(source, (str, os.PathLike)):
         s = os.fspath(source)
         if "{" not in s and not s.endswith(".tar"):
             if not storage.is_url(s) and not storage.path(s).is_dir():
                 raise DatagenError(f"{s}: not a data folder or a shard path")
-            shards, index = folder_shards(s, split)
-            return shards, [], index
+            shards, index, run = folder_shards(s, split)
+            return shards, [], index, run
     urls = expand_urls(source)
     if not urls:
         raise DatagenError(f"{source}: no shards")
@@ -302,4 +332,4 @@ def resolve(source, split: str) -> tuple[list[Shard], list[Corrupt], IndexSource
             corrupt.append(Corrupt(u, n, problem))
             n = 0
         shards.append(Shard(u, n))
-    return shards, corrupt, None
+    return shards, corrupt, None, None

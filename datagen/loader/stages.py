@@ -15,7 +15,7 @@ import numpy as np
 
 from datagen import DatagenError, storage
 from datagen.loader import decode
-from datagen.loader.sources import READ_ERRORS, missing_members
+from datagen.loader.sources import READ_ERRORS, DatasetChanged, PairRun, check_run, missing_members
 from datagen.shards.tar import tar_samples
 
 
@@ -35,20 +35,37 @@ class Counters:
         return out
 
 
+class BadSample(dict):
+    """A sample found bad when read (members that are not one whole sample; an index-store view
+    that is not its JPEG): decoding it raises SampleError, so it takes the decode stage's one
+    bad-data path (skipped, counted, named) at its place in the output order."""
+
+    def __init__(self, problem: str):
+        super().__init__()
+        self.problem = problem
+
+    def __getitem__(self, key):
+        raise decode.SampleError(self.problem)
+
+
 def read_samples(pieces: Iterable[tuple[str, int, int]], counters: Counters,
-                 fallback: Sequence[str] = ()) -> Iterator[tuple[str, str, dict]]:
+                 fallback: Sequence[str] = (), run: PairRun | None = None) -> Iterator[tuple[str, str, dict]]:
     """(shard url, key, {ext: bytes}) for samples start..stop-1 of each (url, start, stop) piece:
-    exactly sum(stop - start) of them; lost ones (corrupt shard) become repeats of a good one."""
+    exactly sum(stop - start) of them. Members that do not form one whole sample (a part missing,
+    repeated, or interleaved with another key's) give a BadSample; samples lost to a corrupt shard
+    become repeats of a good one, unless dataset.json says the folder was re-paired meanwhile
+    (`run`): then DatasetChanged."""
     last, pending = None, 0
     for url, start, stop in pieces:
-        good, problem = 0, None
+        given, problem = 0, None
         try:
             with storage.open_stream(url) as f:
-                for key, parts in tar_samples(f, start, stop):
-                    if missing_members(parts):
-                        problem = f"sample {key} lacks {missing_members(parts)}"
+                for key, parts, bad in tar_samples(f, start, stop):
+                    given += 1
+                    bad = bad or (missing_members(parts) and f"lacks {missing_members(parts)}")
+                    if bad:
+                        yield url, key, BadSample(bad)
                         continue
-                    good += 1
                     last = (url, key, parts)
                     yield last
                     for _ in range(pending):
@@ -57,7 +74,8 @@ def read_samples(pieces: Iterable[tuple[str, int, int]], counters: Counters,
                     pending = 0
         except READ_ERRORS as e:  # an unreadable shard: skip, count, keep the batch count
             problem = f"{type(e).__name__}: {e}"
-        lost = (stop - start) - good
+            check_run(run)  # gone because the folder is being re-paired: stop instead
+        lost = (stop - start) - given
         if lost:
             problem = problem or "truncated"
             counters.add("skipped_samples", lost)
@@ -81,7 +99,7 @@ def _first_sample(urls: Sequence[str]) -> tuple[str, str, dict]:
     for url in urls:
         try:
             with storage.open_stream(url) as f:
-                found = next(((url, k, p) for k, p in tar_samples(f) if not missing_members(p)), None)
+                found = next(((url, k, p) for k, p, bad in tar_samples(f) if not (bad or missing_members(p))), None)
         except READ_ERRORS:
             found = None
         if found is not None:
@@ -107,15 +125,22 @@ def shuffled(items: Iterable[Any], order: Sequence[int], skip: int = 0) -> Itera
         raise RuntimeError(f"shuffle got {i} items, expected {len(order)}")
 
 
+_UNSET = object()
+
+
 def decoded(samples: Iterable[tuple[str, str, dict]], size: int, counters: Counters,
-            dct: bool = True) -> Iterator[dict]:
+            dct: bool = True, crc: bool = True, run: PairRun | None = None) -> Iterator[dict]:
     """Decoded samples; one whose data is bad (decode.SampleError: undecodable image, invalid JSON
-    or labels) is replaced by the previous good one, counted and named. Any other error is a bug
-    and propagates."""
+    or labels, with `crc` an image whose crc32 is not the one its JSON records) is replaced by the
+    previous good one, counted and named. Any other error is a bug and propagates.
+
+    Every sample must carry the pair run's token `run.token` (without one, the first sample's):
+    another is DatasetChanged, the folder re-paired under the loader."""
     last, pending = None, 0
+    want = run.token if run is not None and run.token is not None else _UNSET
     for url, key, parts in samples:
         try:
-            out = decode.decode_pair(key, parts, size, dct)
+            out = decode.decode_pair(key, parts, size, dct, crc)
         except decode.SampleError as e:
             counters.add("bad_samples")
             counters.add("skipped_samples")
@@ -126,6 +151,13 @@ def decoded(samples: Iterable[tuple[str, str, dict]], size: int, counters: Count
             else:
                 yield last
             continue
+        got = out.pop("pair_run")
+        if want is _UNSET:
+            want = got
+        elif got != want:
+            where = f"{run.folder} was re-paired while this loader read it" if run else "the shards mix pair runs"
+            raise DatasetChanged(f"{url}: sample {key} is from pair run {got!r}, the loader's is {want!r}: {where}; "
+                                 "one epoch would mix two datasets: build a new PairLoader")
         last = out
         yield out
         for _ in range(pending):

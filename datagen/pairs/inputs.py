@@ -23,6 +23,7 @@ def check_view_shards(data_dir, shards: list[str], render: dict, workers: int = 
     """
     recorded = {s.get("path"): s for s in render.get("shards", []) if isinstance(s, dict)}
     for rel in shards:
+        storage.check_relpath(rel, "view shard", storage.join(data_dir, "views.parquet"))
         path = storage.join(data_dir, rel)
         rec = recorded.get(rel)
         if rec is None or rec.get("size") is None or not rec.get("sha256"):

@@ -11,14 +11,17 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.pairs.ids import ViewIds
 from datagen.pairs.labels import LABEL_COLUMNS, numeric_labels, overlap_codes, view_positions, view_rotations
 from datagen.pairs.select import Candidates
+from datagen.shards.index import CRC_COLUMNS
 from datagen.shards.layout import SPLITS
 
 INTERNAL = ("_key", "_split", "_kind", "_cls", "_src1", "_off1", "_size1", "_src2", "_off2", "_size2")
-CANDIDATE_COLUMNS = (*(n for n in LABEL_COLUMNS if n != "pair_id"), *INTERNAL)  # Labeller.batch's, in order
+# Labeller.batch's, in order: the labels, the views' crc32 (pairs.parquet columns), the internal ones
+CANDIDATE_COLUMNS = (*(n for n in LABEL_COLUMNS if n != "pair_id"), *CRC_COLUMNS, *INTERNAL)
 LABEL_ROWS = 16384  # candidates labelled at once
 # the numeric view columns labels and selection read (the string ones stay Arrow)
 NUMERIC_VIEW_COLUMNS = ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
@@ -44,6 +47,10 @@ class Labeller:
         self.col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
         self.scenes = pa.array(ids.scenes, pa.string())
         self.off, self.size = (table.column(n).to_numpy().astype(np.int64) for n in ("offset", "size"))
+        crc = table.column("crc32")
+        if crc.null_count:
+            raise DatagenError(f"views.parquet: {crc.null_count} view(s) have no crc32; rerun datagen render")
+        self.crc = crc.to_numpy().astype(np.int64)
 
     def batch(self, c: Candidates, lo: int, hi: int) -> pa.RecordBatch:
         """Rows lo..hi of the candidates; their overlap class also goes into c.cls."""
@@ -74,6 +81,8 @@ class Labeller:
                 out[name] = pa.array(num[name].astype(np.int64, copy=False))
             else:
                 out[name] = pa.array(num[name].astype(np.float64, copy=False))
+        for name, rows in zip(CRC_COLUMNS, (v1, v2)):
+            out[name] = pa.array(self.crc.take(rows))
         out["_key"] = pa.array(c.key[lo:hi], pa.uint64())
         out["_split"], out["_kind"], out["_cls"] = (pa.array(x.astype(np.int8)) for x in (split, kind, cls))
         for j, rows in (("1", v1), ("2", v2)):

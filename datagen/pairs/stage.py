@@ -76,6 +76,7 @@ class PairSummary:
 UNIT_VIEWS = 40_000       # views per pairing unit (core), ~0.5M candidate pairs at the defaults
 BUCKET_PAIRS = 500_000    # candidate pairs per shuffle bucket
 STORES = ("shards", "index")
+STORE_DEFAULT = {"store": "shards"}  # params record the store only when it is not the default
 INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
 
 
@@ -120,7 +121,7 @@ def _shard_plan(n_split: dict, runs_n: list, data_dir, shard_size: int):
 PARQUET_ROWS = 65536  # rows per row group of pairs.parquet: fixed, so its bytes never depend on the buckets
 
 
-def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) -> dict:
+def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str, run: str) -> dict:
     """Stream the runs into one pairs.parquet (train then test), one row group at a time."""
     from datagen import FORMAT_VERSION
     meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
@@ -129,7 +130,7 @@ def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) ->
     with storage.atomic_write(path) as f:
         for _, split, lo, slices in _shard_plan(n_split, runs_n, data_dir, PARQUET_ROWS):
             rows = U.read_rows(slices)
-            t = U.final_columns(rows, split, lo, shard_size, PAIRS_DIR)
+            t = U.final_columns(rows, split, lo, shard_size, PAIRS_DIR, run)
             if store == "index":
                 for j in "12":
                     t = t.append_column(f"view{j}_shard", rows.column(f"_src{j}"))
@@ -141,7 +142,7 @@ def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) ->
                 writer = pq.ParquetWriter(f, t.schema.with_metadata(meta), compression="zstd")
             writer.write_table(t.replace_schema_metadata(meta), row_group_size=PARQUET_ROWS)
         if writer is None:  # no pair at all: an empty table of the same columns
-            empty = U.final_columns(_empty_labels(), "train", 0, shard_size, PAIRS_DIR)
+            empty = U.final_columns(_empty_labels(), "train", 0, shard_size, PAIRS_DIR, run)
             writer = pq.ParquetWriter(f, empty.schema.with_metadata(meta), compression="zstd")
             writer.write_table(empty.replace_schema_metadata(meta))
         writer.close()
@@ -151,11 +152,12 @@ def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str) ->
 
 def _empty_labels() -> pa.Table:
     from datagen.pairs.labels import LABEL_COLUMNS
+    from datagen.shards.index import CRC_COLUMNS
     cols = {}
-    for n in LABEL_COLUMNS:
+    for n in (*LABEL_COLUMNS, *CRC_COLUMNS):
         if n in ("rotation", "translation"):
             cols[n] = pa.array([], pa.list_(pa.float64()))
-        elif n.endswith("_bin"):
+        elif n.endswith(("_bin", "_crc32")):
             cols[n] = pa.array([], pa.int64())
         elif n.endswith(("_deg", "_m")):
             cols[n] = pa.array([], pa.float64())
@@ -223,12 +225,14 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
               "seed": int(seed), "views_sha256": sha256_file(views_path)}
     if store != "shards":
         params["store"] = store
+    # in every row and sample, so a reader sees a re-pair under it; the store moves bytes, not samples
+    token = manifest.run_token(params, ignore=("store",))
     old = doc.get("pair")
     existing = [f"{PAIRS_DIR}/{n}" for n in listdir(data_dir / PAIRS_DIR) if n.endswith(".tar")]
-    same_plan = isinstance(old, dict) and not manifest.param_differences(old.get("params", {}), params)
+    same_plan = isinstance(old, dict) and not manifest.param_differences(old.get("params", {}), params, STORE_DEFAULT)
     if not same_plan and (old or existing or (data_dir / PAIRS_PARQUET).exists()):
         if not overwrite:
-            what = ("; ".join(manifest.param_differences(old.get("params", {}), params)[:3])
+            what = ("; ".join(manifest.param_differences(old.get("params", {}), params, STORE_DEFAULT)[:3])
                     if isinstance(old, dict) else "pair shards of unknown origin")
             raise DatagenError(f"{data_dir}: already holds different pair data ({what}); "
                                "pass --overwrite to replace it")
@@ -296,7 +300,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                 done[rel] = {"path": rel, "count": sum(h - l for _, l, h in slices), "size": path.stat().st_size,
                              "sha256": sha256_file(path)}
                 continue
-        todo.append((str(data_dir), rel, split, lo, int(shard_size), PAIRS_DIR, slices))
+        todo.append((str(data_dir), rel, split, lo, int(shard_size), PAIRS_DIR, token, slices))
     # before anything changes: the view shards these pair shards copy from are as rendered
     used: set = set()
     if store == "index" or (todo and len(todo) == len(plan)):  # every view shard any pair points at
@@ -313,15 +317,15 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     for folder in (data_dir, data_dir / PAIRS_DIR):  # a killed run's temporaries: never merged
         remove_temporaries(folder)
     # mark the plan before writing, so an interrupted run's complete shards count on rerun
-    manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "shards": []})
+    manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "run": token, "shards": []})
     for r in _map(U.write_shard_unit, todo, label="pair shards", **run):
         done[r["path"]] = r
 
     t1 = time.perf_counter()
-    counts_out = _write_pairs_parquet(data_dir / PAIRS_PARQUET, runs_n, str(data_dir), int(shard_size), store)
+    counts_out = _write_pairs_parquet(data_dir / PAIRS_PARQUET, runs_n, str(data_dir), int(shard_size), store, token)
     waves["parquet"] = (1, time.perf_counter() - t1)
     shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel if rel in done]
-    section = {"status": "complete", "params": params, "counts": counts_out, "test_scenes": sorted(test_list),
+    section = {"status": "complete", "params": params, "run": token, "counts": counts_out, "test_scenes": sorted(test_list),
                "notes": notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards}
     if store == "index":  # what the loader checks the view shards against before reading them by offset
         section["planned_shards"] = len(shard_rel)

@@ -12,20 +12,22 @@ from typing import Mapping
 import numpy as np
 import pyarrow as pa
 
+from datagen import DatagenError, storage
 from datagen import geometry as geo
-from datagen import storage
 from datagen.pairs.labels import LABEL_COLUMNS, pair_labels
 from datagen.pairs.select import Selection
-from datagen.shards.index import sample_jsons
+from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem, sample_jsons
 from datagen.shards.layout import PAIRS_DIR, SPLITS
 from datagen.shards.tar import shard_name, write_shard
 
-TABLE_COLUMNS = (*LABEL_COLUMNS, "shard", "index")
+# pairs.parquet's columns and every sample's JSON: the labels, where the pair goes, its views' checksums
+# and the pair run's token.
+TABLE_COLUMNS = (*LABEL_COLUMNS, "shard", "index", *CRC_COLUMNS, RUN_COLUMN)
 
 
-def build_pairs(views, sel: Selection, *, shard_size: int, seed: int) -> dict[str, np.ndarray]:
+def build_pairs(views, sel: Selection, *, shard_size: int, seed: int, run: str = "") -> dict[str, np.ndarray]:
     """Label rows in final order (the selection's: train then test, each by order key), with
-    pair_id/shard/index."""
+    pair_id/shard/index, the views' crc32 and the run token."""
     parts = [(split, np.flatnonzero(sel.split == code)) for code, split in enumerate(SPLITS)]
     order = np.concatenate([p[1] for p in parts]).astype(np.int64)
     rows = pair_labels(views, sel.view1[order], sel.view2[order])
@@ -42,6 +44,9 @@ def build_pairs(views, sel: Selection, *, shard_size: int, seed: int) -> dict[st
     rows["shard"] = np.concatenate(shard).astype(str)
     rows["index"] = np.concatenate(index).astype(np.int64)
     rows["_row1"], rows["_row2"] = sel.view1[order], sel.view2[order]
+    for j in "12":
+        rows[f"view{j}_crc32"] = np.asarray(views["crc32"], np.int64)[rows[f"_row{j}"]]
+    rows[RUN_COLUMN] = np.full(len(order), run)
     return rows
 
 
@@ -102,9 +107,15 @@ def write_pair_shard(unit: tuple) -> dict:
             wanted.setdefault(src, []).append((off, size))
     got = {src: storage.read_ranges(storage.join(data_dir, src), r) for src, r in sorted(wanted.items())}
     src = {j: (cols[f"_src{j}"].tolist(), cols[f"_off{j}"].tolist(), cols[f"_size{j}"].tolist()) for j in "12"}
+    crc = {j: cols[f"view{j}_crc32"].tolist() for j in "12"}
     out = []
     for k, (pair_id, js) in enumerate(zip(cols["pair_id"].tolist(), sample_jsons(cols, TABLE_COLUMNS))):
         img = [got[src[j][0][k]][(src[j][1][k], src[j][2][k])] for j in "12"]
+        for j, data in zip("12", img):  # the driver hashed the view shards; this names the very view
+            problem = crc_problem(data, crc[j][k])
+            if problem:
+                raise DatagenError(f"{storage.join(data_dir, src[j][0][k])}: view {cols[f'view{j}'][k]} at offset "
+                                   f"{src[j][1][k]}: {problem}; rerun datagen render")
         out.append((pair_id, {"img1.jpg": img[0], "img2.jpg": img[1], "json": js}))
     info = write_shard(storage.join(data_dir, rel), out)
     return {"path": rel, "count": info.count, "size": info.size, "sha256": info.sha256}

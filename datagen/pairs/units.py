@@ -33,11 +33,12 @@ from datagen.pairs.select import cell_counts, unit_candidates
 from datagen.pairs.table import TABLE_COLUMNS, write_pair_shard
 from datagen.pairs.work import (COMPACT, RUN_BATCH, WORK_DIR, Readers, Runs, one_chunk, open_batches,  # noqa: F401
                                 peak_rss, unit_result, work_path, write_batches)
+from datagen.shards.index import RUN_COLUMN
 from datagen.shards.layout import VIEW_COLUMNS
 from datagen.shards.manifest import check_view_columns
 
 PART_COLUMNS = (*VIEW_COLUMNS, "scene_id")
-DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "_core")
+DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "crc32", "_core")
 FINE_BITS = 3  # a shuffle holds one of its bucket's 2**FINE_BITS key ranges of label rows at a time
 HOLD_ROWS = 4096  # a shuffle holds up to max(this, a fine range's rows) test rows, else reads them again
 
@@ -274,8 +275,9 @@ def read_rows(slices) -> pa.Table:
     return pa.Table.from_batches(parts) if parts else None
 
 
-def final_columns(table: pa.Table, split: str, pos0: int, shard_size: int, pairs_dir: str) -> pa.Table:
-    """The pairs.parquet columns of rows of one split starting at position pos0."""
+def final_columns(table: pa.Table, split: str, pos0: int, shard_size: int, pairs_dir: str, run: str) -> pa.Table:
+    """The pairs.parquet columns of rows of one split starting at position pos0 (`run`: the token
+    of this pair run, in every row)."""
     from datagen.shards.tar import shard_name
     k = np.arange(pos0, pos0 + table.num_rows)
     pid = pa.array([f"{split}-{i:08d}" for i in k.tolist()], pa.string())
@@ -283,15 +285,17 @@ def final_columns(table: pa.Table, split: str, pos0: int, shard_size: int, pairs
                                                                             k[-1] // shard_size + 1)]) \
         if len(k) else np.zeros(0, str)
     shard = take_str(names, k // shard_size - (k[0] // shard_size if len(k) else 0))
-    cols = {"pair_id": pid, "shard": shard, "index": pa.array(k % shard_size, pa.int64())}
+    cols = {"pair_id": pid, "shard": shard, "index": pa.array(k % shard_size, pa.int64()),
+            RUN_COLUMN: pa.array([run] * len(k), pa.string())}
     return pa.table({n: cols[n] if n in cols else table.column(n) for n in TABLE_COLUMNS})
 
 
 def write_shard_unit(unit: tuple) -> dict:
-    """(data dir, shard relpath, split, first position, shard size, pairs dir, run slices): one pair shard."""
-    data_dir, rel, split, pos0, shard_size, pairs_dir, slices = unit
+    """(data dir, shard relpath, split, first position, shard size, pairs dir, run token, run slices):
+    one pair shard."""
+    data_dir, rel, split, pos0, shard_size, pairs_dir, run, slices = unit
     table = read_rows(slices)
-    cols = numpy_columns(final_columns(table, split, pos0, shard_size, pairs_dir))
+    cols = numpy_columns(final_columns(table, split, pos0, shard_size, pairs_dir, run))
     for j in "12":
         cols[f"_src{j}"] = table.column(f"_src{j}").to_numpy(zero_copy_only=False).astype(str)
         cols[f"_off{j}"] = table.column(f"_off{j}").to_numpy()

@@ -5,18 +5,28 @@ The pair index store (`datagen pair --store index`) writes no pair tar: pairs.pa
 INDEX_COLUMNS, and a reader builds each sample from it. The JSON comes from sample_jsons, the one
 writer of a pair sample's JSON (the pair-shard writer uses it too), so both stores give the same
 bytes. The JPEGs are read by offset (storage.RangeReader: os.pread through a few open files
-locally, batched ranged requests remotely) and checked: inside the view shard's recorded size,
-starting FF D8 FF and ending FF D9. A failed check is the data's fault (`bad`); a view shard that
-cannot be read is `lost`.
+locally, batched ranged requests remotely) and checked: a path inside the folder, inside the view
+shard's recorded size, starting FF D8 FF and ending FF D9, and its zlib.crc32 the one the row
+records (`view{1,2}_crc32`, copied from views.parquet when the pairs were drawn). A failed check is
+the data's fault (`bad`); a view shard that cannot be read is `lost`. ViewReader is the one reader
+of views by offset: the loader's index store, export, preview and the SIFT baseline read through it.
 """
 from __future__ import annotations
 
 import json
+import math
+import zlib
 from typing import Mapping, NamedTuple, Sequence
 
 from datagen import DatagenError, storage
 
 INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
+# A pair's two views' checksums: in pairs.parquet and in every sample's JSON (both stores), so a
+# sample's images can be checked wherever they were read from.
+CRC_COLUMNS = ("view1_crc32", "view2_crc32")
+# The pair run's token (dataset.json `pair.run`) in every row and sample: a reader that meets another
+# one knows the folder was re-paired under it (datagen.loader stops).
+RUN_COLUMN = "pair_run"
 IMAGE_MEMBERS = ("img1.jpg", "img2.jpg")
 
 
@@ -27,12 +37,50 @@ def _values(v) -> list:
     return v.tolist() if hasattr(v, "tolist") else v.to_pylist()
 
 
-def sample_jsons(cols: Mapping[str, Sequence], names: Sequence[str]) -> list[bytes]:
+def sample_jsons(cols: Mapping[str, Sequence], names: Sequence[str], *, strict: bool = True) -> list:
     """Each row's JSON: the columns `names`, in that order, compact, UTF-8 (numpy or pyarrow columns;
-    values converted to Python once per column)."""
+    values converted to Python once per column). Not `strict` (rows read back from a file): a row
+    that cannot be JSON (a NaN or null label) is its problem as a str instead of bytes."""
     lists = [_values(cols[name]) for name in names]  # floats, ints, str; rotation/translation as lists
     dumps = json.JSONEncoder(ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode
-    return [dumps(dict(zip(names, values))).encode("utf-8") for values in zip(*lists)]
+    if strict:
+        return [dumps(dict(zip(names, values))).encode("utf-8") for values in zip(*lists)]
+    out = []
+    for values in zip(*lists):
+        row = dict(zip(names, values))
+        try:
+            out.append(dumps(row).encode("utf-8"))
+        except (ValueError, TypeError) as e:  # NaN/inf: "Out of range float values are not JSON compliant"
+            out.append(f"its row cannot be a sample's JSON ({_not_json(row) or e})")
+    return out
+
+
+def _not_json(row: dict) -> str | None:
+    """The first column of `row` holding a non-finite number."""
+    for name, v in row.items():
+        for x in (v if isinstance(v, list) else [v]):
+            if isinstance(x, float) and not math.isfinite(x):
+                return f"{name} holds {x}"
+    return None
+
+
+def crc_problem(data: bytes, want) -> str | None:
+    """Why `data` is not the view whose checksum is `want` (zlib.crc32), or None."""
+    if type(want) is not int or not 0 <= want < 1 << 32:
+        return f"no valid crc32 recorded for it ({want!r})"
+    got = zlib.crc32(data)
+    if got != want:
+        return f"crc32 {got:08x}, its manifest records {want:08x}: other bytes than the view it names"
+    return None
+
+
+def ref_problem(rel, off, size) -> str | None:
+    """Why (view shard relpath, offset, size) from a manifest row cannot be read, or None."""
+    if not isinstance(rel, str) or not rel or any(storage.name_problem(p) for p in rel.split("/")):
+        return f"view shard {rel!r} is not a path inside the dataset folder"
+    if type(off) is not int or type(size) is not int:
+        return f"offset {off!r} and size {size!r} are not integers"
+    return None
 
 
 def jpeg_problem(data: bytes) -> str | None:
@@ -78,15 +126,20 @@ class ViewReader:
     def url(self, rel: str) -> str:
         u = self._urls.get(rel)
         if u is None:
+            storage.check_relpath(rel, "view shard", f"{self.folder}: a manifest row")
             u = self._urls[rel] = storage.join(self.folder, rel)
         return u
 
-    def read(self, refs: Sequence[tuple[str, int, int]]) -> list[tuple[bytes, str | None, DatagenError | None]]:
-        """(bytes, bad, lost) for each (relpath, offset, size): bytes b"" unless the read and the
-        checks passed."""
+    def read(self, refs: Sequence[tuple[str, int, int, int]]) -> list[tuple[bytes, str | None, DatagenError | None]]:
+        """(bytes, bad, lost) for each (relpath, offset, size, crc32): bytes b"" unless the read and
+        every check passed (a path inside the folder, inside the shard, a whole JPEG, the crc32)."""
         out: list = [None] * len(refs)
         todo, where = [], []
-        for i, (rel, off, size) in enumerate(refs):
+        for i, (rel, off, size, _) in enumerate(refs):
+            problem = ref_problem(rel, off, size)
+            if problem:
+                out[i] = (b"", problem, None)
+                continue
             if self.sizes is not None:
                 total = self.sizes.get(rel)
                 if total is None:
@@ -101,26 +154,30 @@ class ViewReader:
             if isinstance(data, DatagenError):
                 out[i] = (b"", None, data)
             else:
-                problem = jpeg_problem(data)
+                problem = jpeg_problem(data) or crc_problem(data, refs[i][3])
                 out[i] = (b"", problem, None) if problem else (data, None, None)
         return out
 
 
 def pair_samples(cols: Mapping[str, Sequence], reader: ViewReader, names: Sequence[str]) -> list[IndexSample]:
-    """The samples of rows of pairs.parquet (`cols`: the columns `names` of the JSON, pair_id and
-    INDEX_COLUMNS; numpy, pyarrow or lists), in row order."""
+    """The samples of rows of pairs.parquet (`cols`: the columns `names` of the JSON, pair_id,
+    INDEX_COLUMNS and CRC_COLUMNS; numpy, pyarrow or lists), in row order. A row whose values cannot
+    be read (a null offset or shard, a NaN label: a hand-edited file) is a bad sample."""
     keys = _values(cols["pair_id"])
-    jsons = sample_jsons(cols, names)
-    refs = {j: list(zip(*(_values(cols[f"view{j}_{c}"]) for c in ("shard", "offset", "size")))) for j in "12"}
+    jsons = sample_jsons(cols, names, strict=False)
+    refs = {j: list(zip(*(_values(cols[f"view{j}_{c}"]) for c in ("shard", "offset", "size", "crc32"))))
+            for j in "12"}
     n = len(keys)
     got = reader.read(refs["1"] + refs["2"])
     out = []
     for i in range(n):
         views = (got[i], got[n + i])
-        where = ", ".join(f"img{j} {rel}@{off}+{size}" for j, (rel, off, size) in
+        where = ", ".join(f"img{j} {rel}@{off}+{size}" for j, (rel, off, size, _) in
                           (("1", refs["1"][i]), ("2", refs["2"][i])))
-        bad = "; ".join(f"{m}: {v[1]}" for m, v in zip(IMAGE_MEMBERS, views) if v[1]) or None
+        bad = [f"{m}: {v[1]}" for m, v in zip(IMAGE_MEMBERS, views) if v[1]]
+        if isinstance(jsons[i], str):
+            bad.append(jsons[i])
         lost = next(((reader.url(refs[j][i][0]), str(v[2])) for j, v in zip("12", views) if v[2]), None)
-        parts = {"img1.jpg": views[0][0], "img2.jpg": views[1][0], "json": jsons[i]}
-        out.append(IndexSample(keys[i], parts, where, bad, lost))
+        parts = {"img1.jpg": views[0][0], "img2.jpg": views[1][0], "json": jsons[i] if not bad else b""}
+        out.append(IndexSample(keys[i], parts, where, "; ".join(bad) or None, lost))
     return out

@@ -5,6 +5,7 @@
     DIR/views/views-NNNNNN.tar  view shards: <view_id>.jpg + <view_id>.json
     DIR/parts/views-NNNNNN.parquet   the view rows of one render unit (merged into views.parquet)
     DIR/views.parquet           one row per view (VIEW_SCHEMA), with each JPEG's offset/size in its shard
+                                and its crc32
     DIR/pairs/{train,test}-NNNNNN.tar   pair shards: <pair_id>.img1.jpg, .img2.jpg, .json
     DIR/pairs.parquet           one row per pair (labels, split, shard)
 
@@ -27,12 +28,15 @@ VIEW_SCHEMA = pa.schema([
     ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
     ("world_yaw_deg", pa.float64()), ("east_m", pa.float64()), ("north_m", pa.float64()),
     ("up_m", pa.float64()), ("rotation", pa.list_(pa.float64())),
+    ("crc32", pa.int64()),
 ])
-# The per-view JSON member holds every column except where the JPEG sits (not known inside the tar).
-VIEW_JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in ("shard", "offset", "size")]
+# Where a view's JPEG sits and its checksum (zlib.crc32 of its bytes): what a reader by offset checks.
+VIEW_PLACE = ("shard", "offset", "size", "crc32")
+# The per-view JSON member holds every other column (the place is not known inside the tar).
+VIEW_JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in VIEW_PLACE]
 # What the pair stage reads of views.parquet.
 VIEW_COLUMNS = ("view_id", "pano_id", "yaw_deg", "pitch_deg", "roll_deg", "shard", "offset", "size",
-                "heading_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
+                "heading_deg", "world_yaw_deg", "east_m", "north_m", "up_m", "crc32")
 
 PANORAMA_SCHEMA = pa.schema([
     ("pano_id", pa.string()), ("pano_key", pa.string()), ("scene_id", pa.string()),

@@ -7,6 +7,7 @@ its own section and keeps the others.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -19,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError, __version__
-from datagen.storage import atomic_write, exists, is_url, read_bytes
+from datagen.storage import atomic_write, check_relpath, exists, is_http, is_url, read_bytes
 from datagen.storage import path as _storage_path
 from datagen.shards.layout import DATASET_JSON, VIEW_COLUMNS, VIEWS_KIND, VIEWS_PARQUET
 
@@ -115,11 +116,30 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
         f.write(json_bytes(obj, indent=2) + b"\n")
 
 
-def read_json(path: str | os.PathLike) -> Any:
+def read_json(path: str | os.PathLike, data: bytes | None = None) -> Any:
     try:
-        return json.loads(read_bytes(path))
+        return json.loads(read_bytes(path) if data is None else data)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatagenError(f"{path}: not valid JSON: {e}") from e
+    except RecursionError:
+        raise DatagenError(f"{path}: not a datagen JSON file (nested too deep)") from None
+
+
+def _read_if_there(path) -> bytes | None:
+    """The file's bytes, or None when there is none (http(s) too: 404, without fsspec)."""
+    if is_http(path):
+        import urllib.error
+        import urllib.request
+        try:
+            with urllib.request.urlopen(os.fspath(path), timeout=60) as r:
+                return r.read()
+        except urllib.error.HTTPError as e:
+            if e.code == 404:
+                return None
+            raise DatagenError(f"{path}: cannot read: HTTP {e.code}") from e
+        except OSError as e:
+            raise DatagenError(f"{path}: cannot read: {e}") from e
+    return read_bytes(path) if exists(path) else None
 
 
 # --- dataset.json ---
@@ -131,11 +151,12 @@ def dataset_path(data_dir: str | os.PathLike) -> Path:
 def read_dataset(data_dir: str | os.PathLike, *, required: str | None = None) -> dict:
     """DIR/dataset.json, version-checked; {} when absent (unless `required` names a section)."""
     path = dataset_path(data_dir)
-    if not exists(path):
+    data = _read_if_there(path)
+    if data is None:
         if required:
             raise DatagenError(f"{path}: does not exist (run `datagen {required}` first)")
         return {}
-    doc = read_json(path)
+    doc = read_json(path, data)
     if not isinstance(doc, dict):
         raise DatagenError(f"{path}: not a datagen dataset.json")
     version = doc.get("format_version")
@@ -175,14 +196,34 @@ def update_dataset(data_dir: str | os.PathLike, section: str, content: Mapping[s
     return out
 
 
-def param_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
-    """'key: old -> new' for every key whose value differs (JSON-normalised)."""
-    old_c, new_c = _clean(dict(old)), _clean(dict(new))
+def param_differences(old: Mapping[str, Any], new: Mapping[str, Any],
+                      defaults: Mapping[str, Any] | None = None) -> list[str]:
+    """'key: old -> new' for every key whose value differs (JSON-normalised); a key absent from one
+    side takes its value from `defaults` (what a stage does not record)."""
+    old_c, new_c = _clean({**(defaults or {}), **old}), _clean({**(defaults or {}), **new})
     diffs = []
     for k in sorted(set(old_c) | set(new_c)):
         if old_c.get(k) != new_c.get(k):
             diffs.append(f"{k}: {old_c.get(k)!r} -> {new_c.get(k)!r}")
     return diffs
+
+
+def run_token(params: Mapping[str, Any], ignore: tuple[str, ...] = ()) -> str:
+    """A stage run's token: derived from everything that fixes its samples (its params, which hold
+    the seed and the sha256 of its input, except `ignore`), so runs that write the same samples share
+    it and a re-run with other data does not. Recorded in dataset.json and in every row and sample."""
+    return hashlib.sha256(json_bytes({k: v for k, v in params.items() if k not in ignore})).hexdigest()[:16]
+
+
+def check_finished(data_dir: str | os.PathLike, stage: str, *, what: str) -> dict:
+    """dataset.json when its `stage` finished (or {} when there is no dataset.json: nothing recorded
+    to check against), else a DatagenError: `what` must not read an unfinished stage's outputs."""
+    doc = read_dataset(data_dir)
+    if doc:
+        why = unfinished_stage(doc, stage)
+        if why:
+            raise DatagenError(f"{dataset_path(data_dir)}: {why}; {what} reads only a finished one")
+    return doc
 
 
 # --- the views manifest, as the pair stage and the tools read it ---
@@ -194,6 +235,9 @@ def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
         raise DatagenError(f"{path}: does not exist (run `datagen render` first)")
     read_dataset(data_dir)  # version check of dataset.json when present
     table = read_table(path, kind=VIEWS_KIND, required=list(VIEW_COLUMNS))
+    for name in ("shard", "offset", "size", "crc32"):  # where each JPEG is, and what it must be
+        if table.column(name).null_count:
+            raise DatagenError(f"{path}: {table.column(name).null_count} view(s) have no {name}; rerun datagen render")
     views = {}
     for name in table.column_names:
         if name == "rotation":
@@ -205,6 +249,8 @@ def read_views(data_dir: str | os.PathLike) -> dict[str, np.ndarray]:
         else:
             views[name] = col.to_numpy(zero_copy_only=False)
     check_view_columns(path, views)
+    for rel in np.unique(views["shard"]):
+        check_relpath(str(rel), "view shard", str(path))
     return views
 
 

@@ -1,11 +1,13 @@
 """The one tar writer and the one tar reader of WebDataset shards.
 
 A sample is a key (no dots or slashes) and members {extension: bytes}; the tar holds `<key>.<ext>`.
-The writer builds USTAR headers directly (mode 644, no owner, mtime 0: the same samples give the same
-bytes, exactly what Python's tarfile would write) and hands the pieces to one gathered write; tarfile's
-addfile costs ~10x more per member. The reader walks headers without tarfile (~90 us a header there),
+The writer builds USTAR headers directly (mode 644, no owner, mtime 0; a name over 100 characters or
+not ASCII gets a pax extended header first: the same samples give the same bytes, exactly what Python's
+tarfile writes in its PAX format) and hands the pieces to one gathered write; tarfile's addfile costs
+~10x more per member. The reader walks headers without tarfile (~90 us a header there),
 seeking over data it is not asked for; it reads what webdataset shards hold (ustar, GNU long names, pax
-paths) and raises TarError on anything cut short or damaged.
+paths) and raises TarError on anything cut short or damaged; tar_samples never merges members that do
+not form whole samples.
 """
 from __future__ import annotations
 
@@ -61,22 +63,49 @@ def _header_template() -> tuple[bytearray, int]:
 
 
 _HEADER, _HEADER_SUM = _header_template()
+_PAX_NAME = b"././@PaxHeader"  # what tarfile (and star) call a pax extended header
 
 
-def ustar_header(name: str, size: int) -> bytes:
-    n = name.encode("utf-8")
-    if len(n) > 100 or size >= 8 ** 11:
-        raise ValueError(f"member {name!r} needs a long-name or large-file header")
+def _header(name: bytes, size: int, kind: bytes = b"0", mode: bytes = b"0000644\0") -> bytes:
     h = bytearray(_HEADER)
-    h[0:len(n)] = n
+    h[0:len(name)] = name
     sz = b"%011o\0" % size
     h[124:136] = sz
-    h[148:156] = b"%06o\0 " % (_HEADER_SUM + sum(n) + sum(sz))
+    check = _HEADER_SUM + sum(name) + sum(sz)  # the template's sum, its checksum field as spaces
+    if kind != b"0" or mode != b"0000644\0":
+        h[100:108], h[156:157] = mode, kind
+        check += sum(mode) - sum(_HEADER[100:108]) + kind[0] - _HEADER[156]
+    h[148:156] = b"%06o\0 " % check
     return bytes(h)
 
 
+def _pax_record(key: str, value: str) -> bytes:
+    """One pax record, "<length> key=value\n", its length counting its own digits."""
+    body = f" {key}={value}\n".encode("utf-8")
+    n = len(body)
+    while len(str(n)) + len(body) != n:
+        n = len(str(n)) + len(body)
+    return str(n).encode() + body
+
+
+def ustar_header(name: str, size: int) -> bytes:
+    """The header(s) of one member: a plain USTAR header, preceded by a pax extended header holding
+    the whole name when it is longer than 100 bytes or not ASCII (as tarfile's PAX format writes it;
+    GNU tar, tarfile and webdataset read it)."""
+    if size >= 8 ** 11:
+        raise ValueError(f"member {name!r} needs a large-file header")
+    n = name.encode("utf-8")
+    if len(name) <= 100 and n.isascii():
+        return _header(n, size)
+    rec = _pax_record("path", name)
+    pax = _header(_PAX_NAME, len(rec), b"x", b"0000000\0") + rec + bytes(-len(rec) % BLOCK)
+    return pax + _header(name.encode("ascii", "replace")[:100], size)
+
+
 def tar_pieces(samples: list[tuple[str, dict[str, bytes]]]) -> tuple[list, int, dict[str, dict[str, Member]]]:
-    """The tar as a list of buffers (headers, data, padding, end), its size, and each member's place."""
+    """The tar as a list of buffers (headers, data, padding, end), its size, and each member's place.
+    A key may not hold '.' or '/' (WebDataset's rule) and each member name must be usable as a file
+    name (storage.check_name: what a `tar -x` of the shard creates)."""
     pieces: list = []
     members: dict[str, dict[str, Member]] = {}
     total = 0
@@ -88,14 +117,15 @@ def tar_pieces(samples: list[tuple[str, dict[str, bytes]]]) -> tuple[list, int, 
         members[key] = {}
         for ext, data in parts.items():
             size = len(data)
-            name = f"{key}.{ext}"
-            pieces.append(ustar_header(name, size))
+            name = storage.check_name(f"{key}.{ext}", "tar member", "shard")
+            head = ustar_header(name, size)
+            pieces.append(head)
             pieces.append(data)
-            members[key][ext] = Member(name, total + BLOCK, size)
+            members[key][ext] = Member(name, total + len(head), size)
             pad = -size % BLOCK
             if pad:
                 pieces.append(_ZEROS[:pad])
-            total += BLOCK + size + pad
+            total += len(head) + size + pad
     end = 2 * BLOCK  # two zero blocks, then padding to a whole record (as tarfile writes)
     end += -(total + end) % RECORD
     pieces.append(bytes(end))
@@ -241,30 +271,54 @@ def split_name(name: str) -> tuple[str | None, str | None]:
     return (name[:dot], name[dot + 1:]) if dot > base else (None, None)
 
 
-def tar_samples(stream, start: int = 0, stop: int | None = None) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """(key, {ext: bytes}) for samples start..stop-1 of a tar; earlier samples' data is skipped."""
-    key, parts, index = None, None, -1
+class Sample(NamedTuple):
+    key: str
+    parts: dict  # {extension (lower case): bytes, or the member's size when not read}
+    problem: str | None  # why these members are not one whole sample, or None
+
+
+def tar_samples(stream, start: int = 0, stop: int | None = None, read: bool = True) -> Iterator[Sample]:
+    """Samples start..stop-1 of a tar (earlier samples' data is skipped; `read=False` skips every
+    member's data and gives sizes).
+
+    A sample is a run of consecutive members with one key. Members that do not form whole samples
+    are never merged: a run whose key already had a run (its members interleaved with another
+    key's) or that holds an extension twice is yielded with a `problem`, so a reader counts it as
+    bad instead of pairing one sample's labels with another's image. (Which members a sample needs
+    is the reader's business: loader.sources.missing_members.)"""
+    key, parts, problem, index, seen = None, None, None, -1, set()
     for m in tar_members(stream):
         k, ext = split_name(m.name) if m.is_file else (None, None)
         if k is None:
             continue
         if k != key:
             if parts is not None:
-                yield key, parts
-            key, index = k, index + 1
+                yield Sample(key, parts, problem)
+            key, index, problem = k, index + 1, None
+            if k in seen:
+                problem = f"members of {k} are not together (interleaved with another sample's)"
+            seen.add(k)
             if stop is not None and index >= stop:
                 return
             parts = {} if index >= start else None
         if parts is not None:
-            parts[ext.lower()] = m.read()
+            ext = ext.lower()
+            if ext in parts:
+                problem = problem or f"{k}.{ext} appears twice"
+            parts[ext] = m.read() if read else m.size
     if parts is not None:
-        yield key, parts
+        yield Sample(key, parts, problem)
 
 
 def read_shard(path: str | os.PathLike) -> list[tuple[str, dict[str, bytes]]]:
-    """All samples of a shard, in order (for tools and tests; training streams through the loader)."""
+    """All samples of a shard, in order (for tools and tests; training streams through the loader).
+    Members that do not form whole samples are a DatagenError naming the sample."""
     try:
         with storage.open_read(path) as f:
-            return list(tar_samples(f))
+            samples = list(tar_samples(f))
     except (TarError, OSError) as e:
         raise DatagenError(f"{path}: unreadable shard: {e}") from e
+    bad = next((s for s in samples if s.problem), None)
+    if bad is not None:
+        raise DatagenError(f"{path}: damaged shard: {bad.problem}")
+    return [(s.key, s.parts) for s in samples]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import posixpath
+import re
 from pathlib import Path
 
 from datagen import DatagenError
@@ -67,6 +68,50 @@ def is_http(path: str | os.PathLike) -> bool:
     """An http(s) URL: streamed by open_stream, and cannot be listed."""
     s = os.fspath(path)
     return "://" in s and s.split("://", 1)[0].lower() in ("http", "https")
+
+
+NAME_MAX = 255  # bytes in one file name on common file systems (ext4, xfs, APFS)
+_SEPARATOR = re.compile(r"[/\\]")
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def name_problem(name) -> str | None:
+    """Why `name` cannot be one path component of a file datagen reads or writes, or None: it must be
+    a non-empty string, not '.' or '..', without '/', '\\' or control characters (NUL included),
+    at most NAME_MAX bytes in UTF-8."""
+    if not isinstance(name, str):
+        return f"a {type(name).__name__}, not a string"
+    if name in ("", ".", ".."):
+        return "empty" if not name else "a reference to a folder"
+    if _SEPARATOR.search(name):
+        return "holds a path separator"
+    if _CONTROL.search(name):
+        return "holds a control character"
+    if len(name) > NAME_MAX // 4 and len(name.encode("utf-8", "surrogatepass")) > NAME_MAX:
+        return f"longer than {NAME_MAX} bytes"
+    return None
+
+
+def check_name(name, what: str, where: str) -> str:
+    """`name` (an id from a manifest, catalog or option) as one path component, or a DatagenError
+    naming the file it came from: the one check every id that becomes a file or folder name passes."""
+    why = name_problem(name)
+    if why:
+        raise DatagenError(f"{where}: {what} {name!r} cannot be a file name ({why})")
+    return name
+
+
+def check_relpath(rel, what: str, where: str) -> str:
+    """A path relative to a dataset folder read from a manifest (a shard's `views/views-000001.tar`):
+    '/'-separated components that each pass check_name, so it cannot leave the folder."""
+    if not isinstance(rel, str) or not rel:
+        raise DatagenError(f"{where}: {what} {rel!r} is not a path inside the dataset folder")
+    for part in rel.split("/"):
+        why = name_problem(part)
+        if why:
+            raise DatagenError(f"{where}: {what} {rel!r} is not a path inside the dataset folder "
+                               f"(component {part!r}: {why})")
+    return rel
 
 
 def check_output_path(value: str | os.PathLike | None, option: str) -> str:

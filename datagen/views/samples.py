@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 
 import numpy as np
 
@@ -80,7 +81,8 @@ class ViewJson:
 
 def render_panorama(p: Panorama, data: bytes, params: dict, allow_small: bool = False):
     """Decode `data` (the panorama's file) once, cut every view; returns the samples
-    [(view_id, {"jpg", "json"})] and the manifest columns of its views (without shard/offset/size)."""
+    [(view_id, {"jpg", "json"})] and the manifest columns of its views (crc32: zlib.crc32 of each
+    JPEG; without shard/offset/size)."""
     import cv2
 
     size, fov, n = params["size"], params["fov"], params["views_per_pano"]
@@ -101,15 +103,17 @@ def render_panorama(p: Panorama, data: bytes, params: dict, allow_small: bool = 
     enc = [int(cv2.IMWRITE_JPEG_QUALITY), int(params["quality"])]
     render, imencode = sampler.render, cv2.imencode
     tilt = {"heading_deg": p.heading_deg, "pano_pitch_deg": p.pano_pitch_deg, "pano_roll_deg": p.pano_roll_deg}
-    samples = []
+    samples, crcs = [], []
     for k, vid in enumerate(ids):
         ok, jpg = imencode(".jpg", render(yaw_l[k], pitch_l[k], 0.0, **tilt), enc)
         if not ok:  # pragma: no cover - cv2 fails only on invalid arrays
             raise DatagenError(f"{p.path}: JPEG encoding failed for view {vid}")
-        samples.append((vid, {"jpg": jpg.tobytes(),
-                              "json": meta.encode(vid, yaw_l[k], pitch_l[k], world_l[k], rot_l[k])}))
+        data = jpg.tobytes()
+        crcs.append(zlib.crc32(data))  # what every reader by offset checks the bytes it got against
+        samples.append((vid, {"jpg": data, "json": meta.encode(vid, yaw_l[k], pitch_l[k], world_l[k], rot_l[k])}))
     columns = {name: [const[name]] * n for name in const}
-    columns.update(view_id=ids, yaw_deg=yaw_l, pitch_deg=pitch_l, world_yaw_deg=world_l, rotation=rot_l)
+    columns.update(view_id=ids, yaw_deg=yaw_l, pitch_deg=pitch_l, world_yaw_deg=world_l, rotation=rot_l,
+                   crc32=crcs)
     return samples, columns
 
 
