@@ -22,8 +22,9 @@ import pyarrow.parquet as pq
 from datagen import DatagenError, storage
 from datagen import geometry as geo
 from datagen.evaluate import GROUPS, metrics_table, pair_errors
+from datagen.shards.index import CRC_COLUMNS, crc_problem
 from datagen.shards.layout import PAIR_MEMBERS, PAIRS_PARQUET
-from datagen.shards.manifest import read_table
+from datagen.shards.manifest import check_finished, read_table
 from datagen.shards.tar import read_shard
 
 RATIO = 0.75
@@ -123,12 +124,29 @@ def estimate_rotation(img1: np.ndarray, img2: np.ndarray, K: np.ndarray, *, tran
 
 # --- over a data folder ---
 
+def _sample_meta(where: str, parts: dict) -> dict:
+    """A pair shard sample's JSON, its images checked against the crc32s it records; one line else."""
+    try:
+        meta = json.loads(parts["json"])
+    except (ValueError, RecursionError) as e:
+        raise DatagenError(f"{where}: its JSON is not valid ({type(e).__name__})") from None
+    if not isinstance(meta, dict):
+        raise DatagenError(f"{where}: its JSON is not an object")
+    for member, name in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
+        problem = crc_problem(parts[member], meta.get(name))
+        if problem:
+            raise DatagenError(f"{where}: {member}: {problem}")
+    return meta
+
+
 def read_pairs(data, split: str = "test"):
-    """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order."""
+    """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order, each image
+    checked (its crc32); a finished pair stage only."""
     data = os.fspath(data)
     path = storage.join(data, PAIRS_PARQUET)
     if not storage.exists(path):
         raise DatagenError(f"{path}: no pairs manifest (run `datagen pair` first)")
+    check_finished(data, "pair", what="the baseline")
     if "view1_offset" in pq.read_schema(storage.open_read(path) if storage.is_url(path) else path).names:
         yield from _index_pairs(data, path, split)
         return
@@ -137,10 +155,11 @@ def read_pairs(data, split: str = "test"):
     if not shards:
         raise DatagenError(f"{path}: no {split} pairs")
     for rel in shards:
-        sp = storage.join(data, rel)
+        sp = storage.join(data, storage.check_relpath(rel, "shard", path))
         for key, p in read_shard(sp):
-            if set(PAIR_MEMBERS) <= set(p):
-                yield json.loads(p["json"]), p["img1.jpg"], p["img2.jpg"]
+            if not set(PAIR_MEMBERS) <= set(p):
+                raise DatagenError(f"{sp}: sample {key} lacks {', '.join(m for m in PAIR_MEMBERS if m not in p)}")
+            yield _sample_meta(f"{sp}: sample {key}", p), p["img1.jpg"], p["img2.jpg"]
 
 
 def _index_pairs(data: str, path: str, split: str, chunk: int = 256):

@@ -192,7 +192,7 @@ app.add_typer(export_app, name="export")
 
 @export_app.command("extremerotation")
 def export_extremerotation_cmd(
-    data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet (after `datagen pair`)."),
+    data_dir: str = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet (after `datagen pair`)."),
     dest: str = typer.Option(..., "--dest", help="Output folder: {train,test}_pair_rotation.npy, <pano_id>/*.jpg."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an export already in --dest."),
 ) -> None:
@@ -205,8 +205,8 @@ def export_extremerotation_cmd(
 
 @app.command()
 def stats(
-    data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),
-    png: Optional[Path] = typer.Option(None, "--png", help="Histogram image (default DIR/stats.png)."),
+    data_dir: str = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),
+    png: Optional[str] = typer.Option(None, "--png", help="Histogram image (default DIR/stats.png)."),
     no_png: bool = typer.Option(False, "--no-png", help="Print the counts only."),
 ) -> None:
     """Pair counts per split, kind and overlap class; histograms of the labels as a PNG."""
@@ -218,8 +218,8 @@ def stats(
 
 @app.command()
 def preview(
-    data_dir: Path = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),
-    out: Path = typer.Option(Path("preview.png"), "--out", help="PNG to write."),
+    data_dir: str = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),
+    out: str = typer.Option("preview.png", "--out", help="PNG to write."),
     n: int = typer.Option(4, "--n", help="Pairs to show (same- and cross-panorama alternate)."),
     seed: int = typer.Option(0, "--seed", help="Which pairs are picked."),
     pair_id: Optional[list[str]] = typer.Option(None, "--pair-id", help="Show these pairs instead (repeatable)."),

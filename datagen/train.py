@@ -141,6 +141,33 @@ class Run:
         return self.out / METRICS
 
 
+def _kind_ok(value, default) -> bool:
+    """`value` has the type the option's default has (an int counts for a float; bool is not a number)."""
+    if default is None:  # epochs, steps: unset or a count
+        return value is None or (type(value) is int and value >= 0)
+    if isinstance(default, bool):
+        return type(value) is bool
+    if isinstance(default, int):
+        return type(value) is int
+    if isinstance(default, float):
+        return type(value) in (int, float) and math.isfinite(value)
+    return type(value) is type(default)
+
+
+def check_resume_state(path, state: dict) -> None:
+    """A checkpoint's step, epoch, RNG state and options are of the types this code writes, or a
+    one-line DatagenError (a hand-edited or foreign checkpoint must not crash deep inside)."""
+    for k in ("step", "epoch"):
+        if type(state[k]) is not int or state[k] < 0:
+            raise DatagenError(f"{path}: {k} {state[k]!r} is not a count; not a checkpoint datagen wrote")
+    if not isinstance(state["rng"], torch.Tensor) or state["rng"].dtype != torch.uint8:
+        raise DatagenError(f"{path}: rng is not a byte tensor; not a checkpoint datagen wrote")
+    for k, v in state["config"].items():
+        if k in DEFAULTS and not _kind_ok(v, DEFAULTS[k]):
+            want = "a count or null" if DEFAULTS[k] is None else f"a {type(DEFAULTS[k]).__name__}"
+            raise DatagenError(f"{path}: option {k} is {v!r}, expected {want}; not a checkpoint datagen wrote")
+
+
 def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
              preset: str | None = None) -> tuple[dict, dict | None]:
     """The run's options (a resumed run's own, overridden by those given; a new run's from DEFAULTS,
@@ -153,6 +180,7 @@ def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
     state = None
     if resume:
         state = load_checkpoint(ckpt_path, keys=RESUME_KEYS)
+        check_resume_state(ckpt_path, state)
         if preset:
             raise DatagenError(f"{out}: --preset sets up a new run; a resumed run keeps its own options")
         # An option added since the run was saved takes the value the run trained with (LEGACY),
@@ -195,12 +223,16 @@ def _total_steps(cfg: dict, loader, data) -> int:
 
 def _restore(run: Run, state: dict) -> None:
     """Put model, optimiser, RNG and loader back where the checkpoint left them."""
-    run.model.load_state_dict(state["model"])
-    run.optim.load_state_dict(state["optimizer"])
-    run.sched.load_state_dict(state["scheduler"])
-    run.scaler.load_state_dict(state["scaler"])
+    try:
+        run.model.load_state_dict(state["model"])
+        run.optim.load_state_dict(state["optimizer"])
+        run.sched.load_state_dict(state["scheduler"])
+        run.scaler.load_state_dict(state["scaler"])
+        torch.set_rng_state(state["rng"])
+    except (RuntimeError, ValueError, TypeError, KeyError, AttributeError) as e:
+        first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
+        raise DatagenError(f"{run.checkpoint_path}: does not fit this run ({first})") from None
     run.step, run.epoch, run.resumed = state["step"], state["epoch"], True
-    torch.set_rng_state(state["rng"])
     loader = run.loader
     if state.get("loader") is not None and hasattr(loader, "load_state_dict"):
         loader_state = state["loader"]

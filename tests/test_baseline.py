@@ -1,4 +1,5 @@
 import json
+import zlib
 
 import cv2
 import numpy as np
@@ -71,6 +72,7 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
                 "rel_yaw_deg": y, "pitch1_deg": p1, "pitch2_deg": p2}
         imgs = {"img1.jpg": enc(img1) if img1 is not None else blank,
                 "img2.jpg": enc(img2) if img2 is not None else blank}
+        meta.update(view1_crc32=zlib.crc32(imgs["img1.jpg"]), view2_crc32=zlib.crc32(imgs["img2.jpg"]))
         samples.append((f"p{k}", {**imgs, "json": json.dumps(meta).encode()}))
         rows.append({"pair_id": f"p{k}", "split": "test", "shard": "pairs/test-000000.tar"})
     write_shard(tmp_path / "pairs" / "test-000000.tar", samples)
@@ -91,6 +93,11 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
     assert json.loads((tmp_path / "sift.json").read_text())["counts"]["all"]["failure"] == 1
     with pytest.raises(DatagenError, match="no train pairs"):
         sift_baseline(tmp_path, split="train")
+    # another pair's picture under p1's labels: the crc32 its JSON records says so, one line
+    samples[1][1]["img1.jpg"] = samples[0][1]["img1.jpg"]
+    write_shard(tmp_path / "pairs" / "test-000000.tar", samples)
+    with pytest.raises(DatagenError, match=r"test-000000.tar: sample p1: img1.jpg: crc32 [0-9a-f]{8}, its manifest"):
+        sift_baseline(tmp_path)
 
 
 def test_essential_matrix_branch_recovers_rotation_with_translation():

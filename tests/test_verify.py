@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import json
+import re
+import zlib
 import shutil
 import subprocess
 import sys
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -84,7 +87,11 @@ def test_flipped_byte(ds):
     data[row["offset"] + row["size"] // 2] ^= 0x01
     p.write_bytes(bytes(data))
     r = verify_dataset(ds)
-    assert r.problems == ["views/views-000000.tar: corrupt: sha256 differs from the one recorded at write time"]
+    assert r.problems[0] == "views/views-000000.tar: corrupt: sha256 differs from the one recorded at write time"
+    # the crc32 names the very view (the sha256 only the shard)
+    assert len(r.problems) == 2 and re.fullmatch(rf"views/views-000000.tar: {row['view_id']}.jpg: crc32 [0-9a-f]{{8}}, "
+                                                 r"its manifest records [0-9a-f]{8}: other bytes than the view it names",
+                                                 r.problems[1])
 
 
 def test_manifest_row_without_its_sample(ds):
@@ -116,7 +123,7 @@ def test_extra_shard_and_stale_temporary(ds):
 
 
 def test_deep_decodes(ds):
-    """A JPEG with intact markers and a matching checksum that does not decode: only --deep sees it."""
+    """A JPEG with intact markers and matching checksums that does not decode: only --deep sees it."""
     rel = "views/views-000000.tar"
     samples = read_shard(ds / rel)
     key, parts = samples[0]
@@ -124,6 +131,11 @@ def test_deep_decodes(ds):
     parts["jpg"] = jpg[:2] + bytes(len(jpg) - 4) + jpg[-2:]  # same size: offsets still agree
     info = write_shard(ds / rel, samples)
     _rerecord(ds, "render", rel, info)
+    assert any(f"{key}.jpg: crc32" in p for p in verify_dataset(ds).problems)
+    t = pq.read_table(ds / "views.parquet")  # its crc32 recorded too
+    crc = [zlib.crc32(parts["jpg"]) if v == key else c for v, c in zip(t["view_id"].to_pylist(), t["crc32"].to_pylist())]
+    pq.write_table(t.set_column(t.schema.get_field_index("crc32"), "crc32", pa.array(crc, pa.int64())),
+                   ds / "views.parquet")
     assert verify_dataset(ds).ok
     r = verify_dataset(ds, deep=True)
     assert r.problems == [f"{rel}: {key}.jpg: JPEG does not decode"]

@@ -197,6 +197,8 @@ class PairLoader:
         return {"epoch": self.epoch, "batches": self._consumed, **self._fingerprint()}
 
     def load_state_dict(self, d: Mapping[str, Any]) -> None:
+        if not isinstance(d, Mapping) or any(type(d.get(k)) is not int for k in ("epoch", "batches")):
+            raise DatagenError(f"loader state {str(d)[:80]!r} is not one PairLoader.state_dict() wrote")
         diff = [f"{k}: saved {d.get(k)!r}, now {v!r}" for k, v in self._fingerprint().items() if d.get(k) != v]
         if diff:
             raise DatagenError("loader state does not match this loader (" + "; ".join(diff) + ")")

@@ -2,6 +2,9 @@
 
 A crop's footprint is its border pixels sent through the camera (geometry.intrinsics), rotated
 into the panorama frame (geometry.camera_to_panorama) and mapped to equirectangular pixels.
+The crops are read by offset and checked (shards.index.ViewReader: a whole JPEG, its crc32), and
+a panorama whose file changed since render (its sha256 in panoramas.parquet) is refused: the
+footprints would be drawn on another picture.
 """
 from __future__ import annotations
 
@@ -14,9 +17,11 @@ from datagen import DatagenError, seeding
 from datagen import geometry as geo
 from datagen.pairs.select import stream
 from datagen.shards import manifest
+from datagen.shards.index import CRC_COLUMNS, ViewReader
 from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, PANORAMAS_KIND, PANORAMAS_PARQUET
 from datagen.shards.manifest import read_views
-from datagen.storage import atomic_write, read_ranges
+from datagen.sources.panorama import content_sha256, read_file
+from datagen.storage import atomic_write, local_folder
 
 COLOURS = ((0, 200, 255), (255, 80, 200))  # BGR: view 1 amber, view 2 magenta
 ROW_H = 256
@@ -60,12 +65,13 @@ def draw_footprint(img: np.ndarray, u: np.ndarray, v: np.ndarray, colour, thickn
                      colour, thickness, cv2.LINE_AA)
 
 
-def panorama_paths(data_dir: Path) -> dict[str, str]:
-    """pano_id -> image path, from DIR/panoramas.parquet or the catalog recorded in dataset.json."""
+def panorama_paths(data_dir: Path) -> dict[str, tuple[str, str | None]]:
+    """pano_id -> (image path, sha256 at render or None), from DIR/panoramas.parquet, else the
+    catalog recorded in dataset.json (no sha256 there)."""
     table = data_dir / PANORAMAS_PARQUET
     if table.exists():
-        t = manifest.read_table(table, kind=PANORAMAS_KIND, required=["pano_id", "path"]).to_pydict()
-        return dict(zip(t["pano_id"], t["path"]))
+        t = manifest.read_table(table, kind=PANORAMAS_KIND, required=["pano_id", "path", "sha256"]).to_pydict()
+        return {pid: (path, sha) for pid, path, sha in zip(t["pano_id"], t["path"], t["sha256"])}
     render = manifest.read_dataset(data_dir).get("render") or {}
     src = (render.get("catalog") or {}).get("path")
     if not src:
@@ -73,7 +79,7 @@ def panorama_paths(data_dir: Path) -> dict[str, str]:
     from datagen.sources.catalog import load_catalog
     kind = (render.get("catalog") or {}).get("kind")
     cat = load_catalog(None if kind == "embedded" else src)
-    return {p.pano_id: p.path for p in cat.panoramas}
+    return {p.pano_id: (p.path, None) for p in cat.panoramas}
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
@@ -102,13 +108,14 @@ def choose_pairs(pairs: dict, n: int, seed: int) -> list[int]:
 def preview_pairs(data_dir, out, *, n: int = 4, seed: int = 0, pair_ids: list[str] | None = None) -> str:
     """Write a PNG with one row per pair: crop 1, crop 2, panorama(s) with both footprints."""
     seed = seeding.check_seed(seed)
-    data_dir = Path(data_dir)
+    data_dir, out = local_folder(data_dir, "DIR", "preview"), local_folder(out, "--out", "preview")
     if n < 1:
         raise DatagenError(f"--n must be >= 1 (got {n})")
     path = data_dir / PAIRS_PARQUET
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
-    pairs = manifest.read_table(path, kind=PAIRS_KIND).to_pydict()
+    doc = manifest.check_finished(data_dir, "pair", what="preview")
+    pairs = manifest.read_table(path, kind=PAIRS_KIND, required=list(CRC_COLUMNS)).to_pydict()
     if not pairs["pair_id"]:
         raise DatagenError(f"{path}: holds no pairs")
     if pair_ids:
@@ -128,19 +135,38 @@ def preview_pairs(data_dir, out, *, n: int = 4, seed: int = 0, pair_ids: list[st
         if pid not in panos:
             if pid not in paths:
                 raise DatagenError(f"{data_dir}: no panorama file recorded for {pid!r}")
-            img = cv2.imread(paths[pid], cv2.IMREAD_COLOR)
+            file, sha = paths[pid]
+            data = read_file(file)
+            if sha is not None and content_sha256(data) != sha:
+                raise DatagenError(f"{file}: panorama {pid!r} changed since render (its sha256 differs from "
+                                   f"{data_dir / PANORAMAS_PARQUET}'s): the crops would be drawn on another "
+                                   "picture; rerun datagen render")
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             if img is None:
-                raise DatagenError(f"{paths[pid]}: cannot read panorama image")
+                raise DatagenError(f"{file}: cannot read panorama image")
             panos[pid] = cv2.resize(img, (2 * ROW_H, ROW_H), interpolation=cv2.INTER_AREA)
         return panos[pid].copy()
 
+    sizes = {r["path"]: int(r["size"]) for r in (doc.get("render") or {}).get("shards", [])} or None
     rows = []
     for k in chosen:
-        vrows = [{c: views[c][row_of[pairs[f"view{j}"][k]]] for c in views} for j in (1, 2)]
+        vrows = []
+        for j in (1, 2):
+            vid = pairs[f"view{j}"][k]
+            if vid not in row_of:
+                raise DatagenError(f"{path}: view {vid!r} is not in views.parquet (re-run `datagen pair`)")
+            vrows.append({c: views[c][row_of[vid]] for c in views})
+            if int(vrows[-1]["crc32"]) != pairs[f"view{j}_crc32"][k]:
+                raise DatagenError(f"{path}: view {vid!r} is not the one views.parquet holds (crc32 differs): "
+                                   "the views changed since pairing; rerun `datagen pair`")
         crops = []
         for j, v in enumerate(vrows):
-            data = read_ranges(str(data_dir / v["shard"]), [(int(v["offset"]), int(v["size"]))])
-            img = cv2.imdecode(np.frombuffer(next(iter(data.values())), np.uint8), cv2.IMREAD_COLOR)
+            ref = (str(v["shard"]), int(v["offset"]), int(v["size"]), int(v["crc32"]))
+            with ViewReader(data_dir, sizes) as reader:
+                data, bad, lost = reader.read([ref])[0]
+            if bad or lost:
+                raise DatagenError(f"{data_dir / ref[0]}: view {v['view_id']} at offset {ref[1]}: {bad or lost}")
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             if img is None:
                 raise DatagenError(f"{data_dir / v['shard']}: view {v['view_id']} is not a readable JPEG")
             img = _fit(img, ROW_H)

@@ -16,7 +16,7 @@ from datagen import geometry as geo
 from datagen.pairs.table import count_pairs
 from datagen.shards import manifest
 from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, SPLITS
-from datagen.storage import atomic_write
+from datagen.storage import atomic_write, local_folder
 
 SPLIT_COLOURS = {"train": (200, 120, 40), "test": (40, 140, 240)}  # BGR
 
@@ -45,10 +45,12 @@ class Stats:
 
 
 def read_pair_table(data_dir) -> dict:
-    """The pairs.parquet columns the counts and histograms need, as numpy arrays."""
+    """The pairs.parquet columns the counts and histograms need, as numpy arrays (of a finished pair
+    stage: one whose dataset.json says `writing` may have shards of two runs)."""
     path = Path(data_dir) / PAIRS_PARQUET
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
+    manifest.check_finished(data_dir, "pair", what="stats")
     cols = ["split", "pano1", "pano2", "overlap", "rel_yaw_deg", "pitch1_deg", "pitch2_deg", "angle_deg",
             "translation_m"]
     t = manifest.read_table(path, kind=PAIRS_KIND, required=cols, columns=cols)
@@ -115,10 +117,11 @@ def stats_image(p: dict) -> np.ndarray:
 
 def dataset_stats(data_dir, *, png: str | Path | None = None, write_png: bool = True) -> Stats:
     """Counts per split/kind/overlap; writes the histogram PNG (default DIR/stats.png)."""
+    data_dir = local_folder(data_dir, "DIR", "stats")
     p = read_pair_table(data_dir)
     stats = Stats(str(data_dir), count_pairs(p))
     if write_png:
-        target = Path(png) if png else Path(data_dir) / "stats.png"
+        target = local_folder(png, "--png", "stats") if png else data_dir / "stats.png"
         ok, buf = cv2.imencode(".png", stats_image(p))
         if not ok:
             raise DatagenError(f"{target}: PNG encoding failed")

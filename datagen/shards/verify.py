@@ -3,7 +3,8 @@
 Opens every shard under views/ and pairs/ and checks it against views.parquet / pairs.parquet and
 the per-shard records in dataset.json (size, sample count, sha256 taken at write time): every
 manifest row has its sample, at the recorded offset and size, every member starts and ends like a
-JPEG, and no shard is missing, extra, truncated or altered. `deep` also decodes every image.
+JPEG and has its crc32 (views.parquet's for a view, its sample JSON's for a pair's image), and no
+shard is missing, extra, truncated or altered. `deep` also decodes every image.
 Works on local folders and fsspec URLs alike.
 """
 from __future__ import annotations
@@ -19,6 +20,7 @@ import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError
 from datagen import storage
+from datagen.shards.index import CRC_COLUMNS, crc_problem
 from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_PARQUET, VIEWS_PARQUET
 from datagen.shards import manifest
 from datagen.shards.manifest import check_table_version
@@ -143,15 +145,17 @@ def _check_jpeg(report: Report, rel: str, name: str, jpg: bytes, deep: bool, hw)
         report.bad(rel, f"{name}: {why}")
 
 
-def _check_json(report: Report, rel: str, name: str, blob: bytes, field: str, want: str) -> None:
-    """A sample's JSON member must parse and name its own sample."""
+def _check_json(report: Report, rel: str, name: str, blob: bytes, field: str, want: str) -> dict | None:
+    """A sample's JSON member must parse and name its own sample; the object, or None."""
     try:
-        got = json.loads(blob).get(field)
-    except ValueError:
+        meta = json.loads(blob)
+    except (ValueError, RecursionError):
         report.bad(rel, f"{name} is not valid JSON")
-        return
+        return None
+    got = meta.get(field) if isinstance(meta, dict) else None
     if got != want:
         report.bad(rel, f"{name} names {field.split('_')[0]} {got!r}")
+    return meta if isinstance(meta, dict) else None
 
 
 def _extra_members(report: Report, rel: str, order, listed: set, manifest_name: str) -> None:
@@ -200,6 +204,7 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> dict:
         return {}
     t = _table(path, "views").to_pydict()
     ids = t["view_id"]
+    crcs = t.get("crc32") or [None] * len(ids)
     for rel, rows, (data, members, order) in _shards(report, root, "views", t, records, deep):
         listed = set()
         for k in rows:
@@ -215,6 +220,9 @@ def _verify_views(report: Report, root: str, doc: dict, deep: bool) -> dict:
                 report.bad(rel, f"{name}: at offset {off} size {size}, manifest says "
                                 f"offset {t['offset'][k]} size {t['size'][k]}")
             _check_jpeg(report, rel, name, data[off:off + size], deep, (t["height"][k], t["width"][k]))
+            why = crc_problem(data[off:off + size], crcs[k])
+            if why:
+                report.bad(rel, f"{name}: {why}")
             meta = members.get(f"{vid}.json")
             if meta is None:
                 report.bad(rel, f"{vid}.json missing")
@@ -237,18 +245,21 @@ def _verify_index(report: Report, root: str, doc: dict, t: dict, views: dict) ->
         if now is None or (now.get("size"), now.get("sha256")) != (rec.get("size"), rec.get("sha256")):
             report.bad(rec.get("path", "?"), "view shard changed since pairing (dataset.json's render and "
                                              "pair sections disagree): the pairs' offsets may point at other bytes")
-    where = {v: (sh, off, n) for v, sh, off, n in zip(views.get("view_id", []), views.get("shard", []),
-                                                       views.get("offset", []), views.get("size", []))}
+    where = {v: (sh, off, n, c) for v, sh, off, n, c in zip(views.get("view_id", []), views.get("shard", []),
+                                                             views.get("offset", []), views.get("size", []),
+                                                             views.get("crc32", []))}
     bad = 0
     for j in "12":
-        cols = (t["pair_id"], t[f"view{j}"], t[f"view{j}_shard"], t[f"view{j}_offset"], t[f"view{j}_size"])
+        cols = (t["pair_id"], t[f"view{j}"], t[f"view{j}_shard"], t[f"view{j}_offset"], t[f"view{j}_size"],
+                t.get(f"view{j}_crc32") or [None] * len(t["pair_id"]))
         for pid, vid, *ref in zip(*cols):
             w = where.get(vid)
             if w is not None and w != tuple(ref):
                 bad += 1
                 if bad <= 5:
-                    report.bad(PAIRS_PARQUET, f"{pid}: view{j} {vid} at {ref[0]} offset {ref[1]} size {ref[2]}, "
-                                              f"views.parquet says {w[0]} offset {w[1]} size {w[2]}")
+                    report.bad(PAIRS_PARQUET, f"{pid}: view{j} {vid} at {ref[0]} offset {ref[1]} size {ref[2]} "
+                                              f"crc32 {ref[3]}, views.parquet says {w[0]} offset {w[1]} size {w[2]} "
+                                              f"crc32 {w[3]}")
     if bad > 5:
         report.bad(PAIRS_PARQUET, f"{bad} view references in all disagree with views.parquet")
     report.samples += len(t["pair_id"])
@@ -293,16 +304,22 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, views: dict)
             report.samples += 1
             if idx >= len(keys) or keys[idx] != pid:
                 report.bad(rel, f"{pid}: not at index {idx} of the shard")
+            blobs = {}
             for n in names:
                 if n not in members:
                     report.bad(rel, f"{n} missing")
                     continue
                 off, size = members[n]
-                blob = data[off:off + size]
+                blobs[n] = blob = data[off:off + size]
                 if n.endswith(".jpg"):
                     _check_jpeg(report, rel, n, blob, deep, None)
-                else:
-                    _check_json(report, rel, n, blob, "pair_id", pid)
+            meta = _check_json(report, rel, f"{pid}.json", blobs[f"{pid}.json"], "pair_id", pid) \
+                if f"{pid}.json" in blobs else None
+            for ext, crc in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
+                if meta is not None and f"{pid}.{ext}" in blobs:
+                    why = crc_problem(blobs[f"{pid}.{ext}"], meta.get(crc))
+                    if why:
+                        report.bad(rel, f"{pid}.{ext}: {why}")
         _extra_members(report, rel, order, listed, PAIRS_PARQUET)
 
 
@@ -310,6 +327,7 @@ def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
     """Check every shard of DIR against its manifests; the Report lists what is wrong."""
     root = os.fspath(data_dir)
     if not storage.is_url(root):
+        root = str(storage.local_path(root))  # file:// too
         if not os.path.isdir(root):
             raise DatagenError(f"{root}: not a folder")
     report = Report(root)
@@ -318,7 +336,7 @@ def verify_dataset(data_dir: str | os.PathLike, deep: bool = False) -> Report:
     if storage.exists(ds):
         try:
             doc = json.loads(storage.read_bytes(ds))
-        except (ValueError, UnicodeDecodeError) as e:
+        except (ValueError, UnicodeDecodeError, RecursionError) as e:
             report.bad(DATASET_JSON, f"not valid JSON: {e}")
         if doc and doc.get("format_version") != FORMAT_VERSION:
             raise DatagenError(f"{ds}: written by format version {doc.get('format_version')}, "

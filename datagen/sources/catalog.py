@@ -72,6 +72,10 @@ class Catalog:
                 "positions": self.positions, "origin": self.origin, "sha256": self.fingerprint()}
 
 
+VIEW_DIGITS = 8  # view numbers in a view id (views.samples.view_ids: 4, more for > 10**4 views)
+MAX_KEY_BYTES = storage.NAME_MAX - len(f"_{'0' * VIEW_DIGITS}.json")
+
+
 def pano_key(pano_id: str) -> str:
     """A key-safe form of a pano id (WebDataset keys: no dots, no slashes)."""
     return _KEY_UNSAFE.sub("-", pano_id).strip("-")
@@ -287,6 +291,10 @@ def _from_rows(src: str, base: Path, kind: str, table: tuple[list[str], list[dic
         key = pano_key(pid)
         if not key:
             raise DatagenError(f"{where_row}: pano_id {pid!r} has no letters or digits to build view ids from")
+        too_long = storage.name_problem(f"{key}_{'0' * VIEW_DIGITS}.json")  # the longest view file name
+        if too_long:
+            raise DatagenError(f"{where_row}: pano_id {pid!r} is too long to name its views' files ({too_long}): "
+                               f"at most {MAX_KEY_BYTES} bytes once made key-safe")
         if key in keys:
             raise DatagenError(f"{src}: pano ids {keys[key]!r} and {pid!r} both become key {key!r} "
                                f"once made key-safe (letters, digits, '_', '-'); rename one")

@@ -114,6 +114,16 @@ def check_relpath(rel, what: str, where: str) -> str:
     return rel
 
 
+def local_folder(value: str | os.PathLike, option: str, command: str) -> Path:
+    """A command's local path argument (plain or file://) as a Path; other URLs are refused with
+    one line (`command` reads and writes local files only)."""
+    s = check_output_path(value, option)
+    if is_url(s):
+        raise DatagenError(f"{option} {s}: datagen {command} works on local folders (a path or file://), "
+                           "not URLs")
+    return local_path(s)
+
+
 def check_output_path(value: str | os.PathLike | None, option: str) -> str:
     """A path given for a command-line option, refused when empty or only whitespace (it would mean
     the current folder). Returns it unchanged; usable for input options too."""
