@@ -181,3 +181,14 @@ def test_sift_baseline_reads_the_index_store(stores):
     pa_, pb = {}, {}
     assert sift_baseline(shards, per_pair=pa_) == sift_baseline(index, per_pair=pb)
     assert str(pa_) == str(pb)
+
+
+def test_store_change_refusal_names_both_stores(stores, tmp_path):
+    """Re-pairing a shard-store folder as an index store without --overwrite: the one-line refusal
+    names the stores ('shards' -> 'index'), not None (the shard store records no `store`)."""
+    d = Path(shutil.copytree(stores[0], tmp_path / "d"))
+    r = cli(*PAIR[:1], d, *PAIR[1:], "--store", "index", check=False)
+    assert r.returncode == 2 and "already holds different pair data (store: 'shards' -> 'index')" in r.stderr, r.stderr
+    d = Path(shutil.copytree(stores[1], tmp_path / "i"))
+    r = cli(*PAIR[:1], d, *PAIR[1:], check=False)
+    assert r.returncode == 2 and "(store: 'index' -> 'shards')" in r.stderr, r.stderr

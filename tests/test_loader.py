@@ -510,3 +510,108 @@ def test_bug_in_decode_propagates(data, monkeypatch, workers):
     ld = PairLoader(data, batch_size=4, image_size=16, num_workers=workers, world_size=1)
     with pytest.raises(TypeError, match="a bug, not bad data"):
         list(ld)
+
+
+def _own_images(data) -> dict:
+    """pair_id -> (img1, img2) tensors as the loader gives them for the undamaged folder: the oracle
+    for 'every sample has its own pictures'."""
+    ld = PairLoader(data, batch_size=1, image_size=32, shuffle=False, num_workers=0, world_size=1, ragged="pad")
+    return {b["pair_id"][0]: (b["img1"][0].clone(), b["img2"][0].clone()) for b in ld}
+
+
+def _check_own(batches, own) -> list[str]:
+    got = []
+    for b in batches:
+        for i, pid in enumerate(b["pair_id"]):
+            assert torch.equal(b["img1"][i], own[pid][0]) and torch.equal(b["img2"][i], own[pid][1]), pid
+            got.append(pid)
+    return got
+
+
+def _raw_shard(path, members) -> None:
+    """A tar of these (name, bytes) members in this order (another writer, or a damaged one)."""
+    import io
+    import tarfile
+
+    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for name, blob in members:
+            ti = tarfile.TarInfo(name)
+            ti.size = len(blob)
+            tar.addfile(ti, io.BytesIO(blob))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_another_samples_picture_is_a_counted_bad_sample(data, tmp_path, workers):
+    """p0010's img1 replaced by p0011's (a valid JPEG, the shard rewritten whole): the crc32 its JSON
+    records for view 1 says it is not its picture, so it is skipped, counted and named."""
+    own = _own_images(data)
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    shard = root / "pairs" / "train-000001.tar"
+    samples = dict(read_shard(shard))
+    samples["p0010"] = {**samples["p0010"], "img1.jpg": samples["p0011"]["img1.jpg"]}
+    write_shard(shard, list(samples.items()))
+    ld = PairLoader(root, batch_size=4, image_size=32, num_workers=workers, world_size=1, ragged="pad")
+    with pytest.warns(RuntimeWarning, match=r"train-000001.tar: sample p0010: img1.jpg: crc32 [0-9a-f]{8}, its manifest "
+                                            r"records [0-9a-f]{8}: other bytes than the view it names"):
+        got = _check_own(list(ld), own)
+    assert "p0010" not in got and set(got) == ALL - {"p0010"}
+    assert ld.stats["bad_samples"] == 1
+
+
+@pytest.mark.parametrize("case", ["repeated", "interleaved", "missing"])
+def test_members_that_are_not_whole_samples_are_counted_bad(data, tmp_path, case):
+    """A shard whose members do not form whole samples (webdataset itself raises): p0002 given p0003's
+    picture as a second img1, p0002's and p0003's members interleaved, or p0002's json missing. No
+    sample is assembled from two; the broken ones are counted and named."""
+    own = _own_images(data)
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    shard = root / "pairs" / "train-000000.tar"
+    samples = read_shard(shard)
+    members = [(f"{k}.{e}", b) for k, p in samples for e, b in p.items()]
+    i2, i3 = (next(i for i, (n, _) in enumerate(members) if n.startswith(k)) for k in ("p0002.", "p0003."))
+    if case == "repeated":  # p0003's img1 written under p0002's name
+        members[i3] = ("p0002.img1.jpg", members[i3][1])
+        bad = {"p0002": "p0002.img1.jpg appears twice", "p0003": "lacks img1.jpg"}
+    elif case == "interleaved":
+        members[i2:i3 + 3] = [members[i2], members[i3], members[i2 + 1], members[i2 + 2], members[i3 + 1],
+                              members[i3 + 2]]
+        bad = {"p0002": "members of p0002 are not together", "p0003": "members of p0003 are not together"}
+    else:
+        del members[i2 + 2]
+        bad = {"p0002": "lacks json"}
+    _raw_shard(shard, members)
+    ld = PairLoader(root, batch_size=4, image_size=32, shuffle=False, num_workers=0, world_size=1, ragged="pad")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = _check_own(list(ld), own)
+    messages = [str(w.message) for w in caught]
+    assert not set(bad) & set(got) and ld.stats["bad_samples"] >= len(bad)
+    for key, problem in bad.items():
+        assert any(f"train-000000.tar: sample {key}: {problem}" in m for m in messages), (key, messages)
+
+
+def test_deeply_nested_json_is_a_counted_bad_sample(data, tmp_path):
+    """json.loads raises RecursionError, not ValueError, on deep nesting: still bad data."""
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    _rewrite_json(root / "pairs" / "train-000002.tar", "p0021", lambda m: b"[" * 200_000 + b"]" * 200_000)
+    ld = PairLoader(root, batch_size=4, image_size=32, num_workers=1, world_size=1, ragged="pad")
+    with pytest.warns(RuntimeWarning, match="train-000002.tar: sample p0021: JSON is nested too deep"):
+        got = set(flat(ids(ld)))
+    assert got == ALL - {"p0021"} and ld.stats["bad_samples"] == 1
+
+
+def test_unfinished_pair_stage_refused(data, tmp_path):
+    """dataset.json says the pair stage is still writing (killed between its shards and pairs.parquet):
+    the shards may be of two runs; the loader, like the index store's, refuses with one line."""
+    from datagen import FORMAT_VERSION
+
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    (root / "dataset.json").write_text(json.dumps({"format_version": FORMAT_VERSION,
+                                                   "pair": {"status": "writing", "run": "x"}}))
+    with pytest.raises(DatagenError, match=r"dataset.json: the pair stage did not finish \(status 'writing'\); "
+                                           r"rerun `datagen pair`; the loader reads only a finished one"):
+        PairLoader(root, num_workers=0)

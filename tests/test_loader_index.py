@@ -332,3 +332,68 @@ def test_s3(stores, bucket):
     storage.remove(storage.join(base, "views", "views-000000.tar"))
     with pytest.raises(DatagenError, match="views-000000.tar: named in .*, but not there"):
         PairLoader(base, **kw)
+
+
+def test_same_markers_other_picture_is_a_counted_bad_sample(stores, tmp_path):
+    """A view's bytes replaced in place by another view's, cut to its size and ended with FF D9: the
+    size and the JPEG markers still agree, the picture is not the view's. The crc32 the row records
+    (from views.parquet) says so."""
+    d = _copy(stores["index"], tmp_path / "d")
+    view, hit = _view_of(d)
+    views = pq.read_table(d / "views.parquet").to_pylist()
+    other = next(v for v in views if v["size"] > view["size"] and v["view_id"] != view["view_id"])
+    with open(d / other["shard"], "rb") as f:
+        f.seek(other["offset"])
+        fake = f.read(view["size"] - 2) + b"\xff\xd9"
+    data = bytearray((d / view["shard"]).read_bytes())
+    data[view["offset"]:view["offset"] + view["size"]] = fake
+    (d / view["shard"]).write_bytes(bytes(data))
+    ld, got, msgs = _one_pass(d)
+    assert not set(hit) & set(got) and ld.stats["bad_samples"] == len(hit) > 0
+    assert all(any(f"sample {pid}: " in m and re.search(CRC, m) for m in msgs) for pid in hit)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_hand_edited_rows_are_counted_bad_samples(stores, tmp_path, workers):
+    """pairs.parquet edited by hand: a null offset, a null view shard, a NaN in a rotation, a view
+    shard path that leaves the folder. Each is a counted, named bad sample, not a traceback."""
+    d = _copy(stores["index"], tmp_path / "d")
+    rows = _rows(d)
+    train = [i for i, r in enumerate(rows) if r["split"] == "train"]
+    edits = {train[2]: ("view1_offset", None, "offset None"), train[9]: ("view2_shard", None, "view shard None"),
+             train[15]: ("rotation", None, "rotation holds nan"),
+             train[30]: ("view1_shard", "../render/views/views-000000.tar", "not a path inside the dataset folder")}
+    for i, (col, value, _) in edits.items():
+        if col == "rotation":
+            rows[i]["rotation"] = [float("nan")] + rows[i]["rotation"][1:]
+        else:
+            rows[i][col] = value
+    _rewrite(d, rows)
+    ld, got, msgs = _one_pass(d, num_workers=workers)
+    assert ld.stats["bad_samples"] == len(edits) and len(got) == len(train)
+    for i, (_, _, problem) in edits.items():
+        pid = rows[i]["pair_id"]
+        assert pid not in got and any(f"sample {pid}: " in m and problem in m for m in msgs), (pid, msgs)
+
+
+def test_stops_with_one_line_when_repaired_under_it(stores, tmp_path):
+    """The index store's rows carry the pair run's token: pairs.parquet replaced by a pairing with
+    another seed (same row count, same shard plan) is seen at the first row read."""
+    d = _copy(stores["index"], tmp_path / "d")
+    ld = PairLoader(d, batch_size=4, image_size=32, num_workers=2, world_size=1)
+    first = next(iter(ld))
+    assert len(first["pair_id"]) == 4
+    rows = _rows(d)
+    for r in rows:  # what a re-pair writes into the same layout: other labels, its own token
+        r["pair_run"], r["rel_yaw_bin"] = "0123456789abcdef", (r["rel_yaw_bin"] + 90) % 360
+    import pyarrow as pa
+    meta = pq.ParquetFile(d / "pairs.parquet").metadata
+    groups = [meta.row_group(g).num_rows for g in range(meta.num_row_groups)]
+    schema = pq.read_schema(d / "pairs.parquet")
+    with pq.ParquetWriter(d / "pairs.parquet", schema) as w:  # the same row groups: only the rows say it
+        for g, n in enumerate(groups):
+            w.write_table(pa.Table.from_pylist(rows[sum(groups[:g]):sum(groups[:g]) + n], schema=schema))
+    with pytest.raises(DatagenError, match=r"is from pair run '0123456789abcdef', the loader's is '[0-9a-f]{16}': .* "
+                                           r"was re-paired while this loader read it") as e:
+        list(ld)
+    assert "\n" not in str(e.value)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 import shutil
 import sys
 from pathlib import Path
@@ -70,6 +71,7 @@ def test_manifest_points_at_the_jpeg_bytes_and_json_matches(tmp_path, panos):
     for v in views:
         data = read_range(out / v["shard"], v["offset"], v["size"])
         assert data == members[v["view_id"]]["jpg"]
+        assert v["crc32"] == zlib.crc32(data)  # the checksum every reader by offset checks
         assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (64, 64, 3)
         meta = json.loads(members[v["view_id"]]["json"])
         assert list(meta) == VIEW_JSON_FIELDS
@@ -489,3 +491,46 @@ def test_view_json_is_byte_for_byte_json_dumps():
                               view["rotation"]) == want
     with pytest.raises(ValueError, match="heading_deg"):
         ViewJson({**const, "heading_deg": math.nan})  # NaN is null only for a missing position
+
+
+def test_long_panorama_names_render_pair_and_load(tmp_path, panos):
+    """Panorama names past tar's 100-byte ustar field (the view members get pax headers): render,
+    pair and the loader work; GNU tar and Python's tarfile list the members. A name too long for
+    the views' file names is refused before any shard is written."""
+    import subprocess
+    import tarfile
+
+    from datagen.loader import PairLoader
+    from datagen.pairs.stage import pair_dataset
+
+    long = tmp_path / "long"
+    long.mkdir()
+    names = {}
+    for i, p in enumerate(sorted(panos.glob("*.jpg"))):
+        name = f"{p.stem}_" + "x" * (110 + 20 * i)
+        shutil.copy(p, long / f"{name}.jpg")
+        names[name] = p.stem
+    out = tmp_path / "o"
+    render_dataset(long, out, workers=2, panos_per_shard=1, **SMALL)
+    views = manifest.read_table(out / "views.parquet").to_pylist()
+    assert {v["pano_id"] for v in views} == set(names) and max(len(v["view_id"]) for v in views) > 150
+    for shard in sorted((out / "views").glob("*.tar")):
+        with tarfile.open(shard) as tar:
+            tf_names = tar.getnames()
+        if shutil.which("tar"):
+            assert subprocess.run(["tar", "-tf", str(shard)], capture_output=True, text=True,
+                                  check=True).stdout.split() == tf_names
+        assert {n.rsplit(".", 1)[0] for n in tf_names} == {v["view_id"] for v in views if v["shard"] in str(shard)}
+    for v in views:
+        assert zlib.crc32(read_range(out / v["shard"], v["offset"], v["size"])) == v["crc32"]
+    pair_dataset(out, pairs_per_pano=4, test_pairs=2, test_scenes=next(iter(names)), shard_size=5, workers=1,
+                 progress=False)
+    ld = PairLoader(out, batch_size=2, image_size=32, num_workers=0, world_size=1, ragged="pad")
+    assert sum(len(b["pair_id"]) for b in ld) >= ld.num_samples > 0 and ld.stats["bad_samples"] == 0
+    too_long = tmp_path / "too_long"
+    too_long.mkdir()
+    shutil.copy(next(panos.glob("*.jpg")), too_long / f"{'y' * 250}.jpg")
+    res = CliRunner().invoke(app, ["render", "--panoramas", str(too_long), "--out", str(tmp_path / "t"),
+                                   "--views-per-pano", "2", "--size", "32"])
+    assert res.exit_code == 2 and "is too long to name its views' files (longer than 255 bytes)" in res.output
+    assert not list((tmp_path / "t").rglob("*.tar"))

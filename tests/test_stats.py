@@ -92,3 +92,76 @@ def test_stats_counts_equal_the_pair_stage_record(paired):
     s = dataset_stats(paired, write_png=False)
     assert s.counts == manifest.read_dataset(paired)["pair"]["counts"]
     assert sum(n for kinds in s.counts.values() for ov in kinds.values() for n in ov.values()) == len(recs)
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """A real render (panoramas.parquet records each panorama's sha256) and its pairs; the
+    panoramas are copies the tests may change."""
+    from conftest import sample_dir
+    from datagen.views.render import render_dataset
+
+    root = tmp_path_factory.mktemp("pv")
+    panos = root / "panos"
+    panos.mkdir()
+    for name in ("interior", "city"):
+        img = cv2.imread(str(sample_dir() / f"{name}.jpg"))
+        cv2.imwrite(str(panos / f"{name}.jpg"), cv2.resize(img, (256, 128), interpolation=cv2.INTER_AREA))
+    render_dataset(panos, root / "d", views_per_pano=6, size=48, workers=1, progress=False)
+    pair_dataset(root / "d", pairs_per_pano=6, test_pairs=2, test_scenes="city", shard_size=10, workers=1,
+                 progress=False)
+    return root
+
+
+def test_preview_refuses_a_panorama_changed_since_render(rendered, tmp_path):
+    """The footprints would be drawn on another picture: refused with one line naming the file."""
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(rendered / "d", d)
+    res = CliRunner().invoke(app, ["preview", str(d), "--out", str(tmp_path / "ok.png"), "--n", "2"])
+    assert res.exit_code == 0, res.output
+    pano = rendered / "panos" / "interior.jpg"
+    saved = pano.read_bytes()
+    try:
+        img = cv2.imread(str(pano))
+        cv2.imwrite(str(pano), cv2.flip(img, 1))  # the same size, another picture
+        res = CliRunner().invoke(app, ["preview", str(d), "--out", str(tmp_path / "p.png"), "--n", "2"])
+    finally:
+        pano.write_bytes(saved)
+    assert res.exit_code == 2 and "interior.jpg: panorama 'interior' changed since render" in res.output, res.output
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_preview_checks_the_crops_it_reads(rendered, tmp_path):
+    """One byte changed inside a view's JPEG (it still decodes): the crc32 refuses it."""
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(rendered / "d", d)
+    pair = pq.read_table(d / "pairs.parquet").to_pylist()[0]
+    v = next(r for r in pq.read_table(d / "views.parquet").to_pylist() if r["view_id"] == pair["view1"])
+    data = bytearray((d / v["shard"]).read_bytes())
+    data[v["offset"] + v["size"] // 2] ^= 0x04
+    (d / v["shard"]).write_bytes(bytes(data))
+    res = CliRunner().invoke(app, ["preview", str(d), "--out", str(tmp_path / "p.png"), "--pair-id", pair["pair_id"]])
+    assert res.exit_code == 2 and f"view {v['view_id']} at offset {v['offset']}: crc32" in res.output, res.output
+
+
+def test_stats_and_preview_take_file_urls_and_refuse_an_unfinished_pair_stage(rendered, tmp_path):
+    import json
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(rendered / "d", d)
+    for cmd in (["stats", f"file://{d}", "--png", f"file://{tmp_path / 's.png'}"],
+                ["preview", f"file://{d}", "--out", f"file://{tmp_path / 'p.png'}", "--n", "1"]):
+        res = CliRunner().invoke(app, cmd)
+        assert res.exit_code == 0, res.output
+    assert (tmp_path / "s.png").exists() and (tmp_path / "p.png").exists()
+    doc = json.loads((d / "dataset.json").read_text())
+    doc["pair"]["status"] = "writing"
+    (d / "dataset.json").write_text(json.dumps(doc))
+    for cmd in (["stats", str(d)], ["preview", str(d), "--out", str(tmp_path / "q.png")]):
+        res = CliRunner().invoke(app, cmd)
+        assert res.exit_code == 2 and "the pair stage did not finish (status 'writing')" in res.output, res.output

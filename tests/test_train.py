@@ -389,3 +389,39 @@ def test_resuming_a_run_saved_before_the_reference_options_keeps_its_old_setting
     train(None, run, loader=TinyLoader(), resume=True, checkpoint_every=0)
     cfg = json.loads((run / "config.json").read_text())
     assert (cfg["lr_schedule"], cfg["beta1"], cfg["beta2"], cfg["encoder_pass"]) == ("half", 0.5, 0.9, "joint")
+
+
+ONE_STEP = dict(steps=2, image_size=64, log_every=1, checkpoint_every=0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def one_step_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "r"
+    train(None, out, loader=TinyLoader(), stop_after=1, **ONE_STEP)
+    return out
+
+
+@pytest.mark.parametrize("edit,problem", [
+    (lambda s: s.update(step="1"), "step '1' is not a count"),
+    (lambda s: s.update(epoch=None), "epoch None is not a count"),
+    (lambda s: s["config"].update(image_size="64"), "option image_size is '64', expected a int"),
+    (lambda s: s["config"].update(lr=[5e-4]), r"option lr is \[0.0005\], expected a float"),
+    (lambda s: s["config"].update(skips=1), "option skips is 1, expected a bool"),
+    (lambda s: s.update(rng=[1, 2]), "rng is not a byte tensor"),
+    (lambda s: s["optimizer"].update(param_groups=[]), "does not fit this run"),
+])
+def test_resume_from_a_checkpoint_with_wrong_types_is_one_line(one_step_run, tmp_path, edit, problem):
+    """A hand-edited or foreign checkpoint.pt whose step, epoch, options or optimiser state are not
+    what datagen writes: `train --resume` stops with one line, not a traceback from deep inside."""
+    import shutil
+
+    from datagen.model.checkpoint import save_checkpoint
+
+    shutil.copytree(one_step_run, tmp_path / "r")
+    path = tmp_path / "r" / "checkpoint.pt"
+    state = load_checkpoint(path, keys=())
+    edit(state)
+    save_checkpoint(path, state)
+    with pytest.raises(DatagenError, match=problem) as e:
+        train(None, tmp_path / "r", loader=TinyLoader(), resume=True, **ONE_STEP)
+    assert "\n" not in str(e.value) and "checkpoint.pt" in str(e.value)

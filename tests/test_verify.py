@@ -185,3 +185,11 @@ def test_render_only_dataset_needs_no_pair_section(built, tmp_path):
     (d / "dataset.json").write_text(json.dumps(doc))
     r = verify_dataset(d)
     assert r.ok, str(r)
+
+
+def test_file_url(ds):
+    """file:// is a local folder, as for pair, eval and the loader."""
+    assert verify_dataset(f"file://{ds}").ok
+    cmd = [sys.executable, "-c", "from datagen.cli import app; app()", "verify", f"file://{ds}"]
+    ok = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0 and ok.stdout.startswith("OK:"), ok.stdout + ok.stderr

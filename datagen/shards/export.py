@@ -59,10 +59,14 @@ def _check_dest(dest, record: dict, overwrite: bool) -> None:
                            "another --dest, or pass --overwrite to replace it")
 
 
-@locks.locks_output("dest", command="export", option="--dest")
 def export_extremerotation(data_dir, dest, *, overwrite: bool = False) -> ExportSummary:
     """Write DEST/{train,test}_pair_rotation.npy and DEST/<pano_id>/<view_id>.jpg from DIR's pairs."""
     data_dir, dest = storage.local_folder(data_dir, "DIR", "export"), storage.local_folder(dest, "--dest", "export")
+    return _export(data_dir, dest, overwrite)
+
+
+@locks.locks_output("dest", command="export", option="--dest")
+def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
     pairs_path = data_dir / PAIRS_PARQUET
     if not pairs_path.exists():
         raise DatagenError(f"{pairs_path}: does not exist (run `datagen pair` first)")
