@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import warnings
 import json
+import zlib
 import multiprocessing as mp
 import os
 import platform
@@ -47,7 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datagen.loader import PairLoader  # noqa: E402
 from datagen.loader.decode import decode_image, parse_labels  # noqa: E402
 from datagen.loader.slots import blob_params, normalise, planes  # noqa: E402
-from datagen.pairs.labels import LABEL_COLUMNS  # noqa: E402
+from datagen.pairs.table import TABLE_COLUMNS  # noqa: E402
+from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem  # noqa: E402
 from datagen.shards.manifest import write_table  # noqa: E402
 from datagen.shards.tar import write_shard  # noqa: E402
 
@@ -85,11 +87,15 @@ def render_views(per_pano: int, seed: int = 0) -> list[bytes]:
     return out
 
 
-def pair_json(pid: str, i: int, rng, shard: int, index: int) -> bytes:
+def pair_json(pid: str, i: int, rng, shard: int, index: int, jpg1: bytes, jpg2: bytes) -> bytes:
     """A sample JSON like `datagen pair` writes: every pairs.parquet column, compact separators."""
     meta = {}
-    for name in (*LABEL_COLUMNS, "shard", "index"):
-        if name == "pair_id":
+    for name in TABLE_COLUMNS:
+        if name in CRC_COLUMNS:
+            meta[name] = zlib.crc32(jpg1 if name == CRC_COLUMNS[0] else jpg2)
+        elif name == RUN_COLUMN:
+            meta[name] = "0123456789abcdef"
+        elif name == "pair_id":
             meta[name] = pid
         elif name in ("rotation", "translation"):
             meta[name] = rng.normal(size=9 if name == "rotation" else 3).tolist()
@@ -120,7 +126,7 @@ def build(root: Path, n_pairs: int, shard_size: int = 300, seed: int = 0):
     for i in range(n_pairs):
         a, b = rng.choice(len(views), 2, replace=False)
         pid = f"pair{i:06d}"
-        js = pair_json(pid, i, rng, shard, len(samples))
+        js = pair_json(pid, i, rng, shard, len(samples), views[a], views[b])
         pairs.append((views[a], views[b]))
         samples.append((pid, {"img1.jpg": views[a], "img2.jpg": views[b], "json": js}))
         rows.append({"pair_id": pid, "split": "train", "shard": f"pairs/train-{shard:06d}.tar",
@@ -218,6 +224,21 @@ def labels_us(root: Path, repeats: int = 5) -> float:
             parse_labels(js)
         best = min(best, (time.process_time() - t) / len(texts) * 1e6)
     return best
+
+
+def checksum_us(pairs, repeats: int = 5) -> tuple[float, float]:
+    """(CPU us per pair, MB/s) of the loader's image check: crc_problem (zlib.crc32 and the compare)
+    on both JPEGs of every pair, best of `repeats`."""
+    want = [(zlib.crc32(a), zlib.crc32(b)) for a, b in pairs]
+    mb = sum(len(a) + len(b) for a, b in pairs) / 1e6
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.process_time()
+        for (a, b), (ca, cb) in zip(pairs, want):
+            if crc_problem(a, ca) or crc_problem(b, cb):
+                raise AssertionError("crc32 mismatch in the bench's own pairs")
+        best = min(best, time.process_time() - t)
+    return best / len(pairs) * 1e6, mb / best
 
 
 # --- naive: one file per image, map-style ---
@@ -408,6 +429,10 @@ def main():
         lab = labels_us(tmp)
         print(f"labels: parse_labels (json.loads + checks) {lab:.1f} us per pair = {lab / best['loader'][1]:.1%} of "
               f"the loader's CPU per pair ({w} workers)")
+        crc, rate = checksum_us(pairs)
+        print(f"checksum: crc32 of both JPEGs + compare {crc:.1f} us per pair ({rate:.0f} MB/s) = "
+              f"{crc / best['loader'][1]:.1%} of the loader's CPU per pair ({w} workers); the index store checks "
+              "the same bytes once, where it reads them")
         print(f"{'PASS' if ok_raw else 'MISS'}: loader >= {GOAL:.0%} of the decode+resize-only floor at every "
               "worker count (the issue's definition of the floor)")
         if args.index:

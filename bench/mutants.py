@@ -38,6 +38,8 @@ PACKAGE = "datagen"
 RENDER_TESTS = ("tests/test_perspective.py", "tests/test_nona.py")
 LABEL_TESTS = ("tests/test_geometry.py", "tests/test_pair.py")
 INDEX_TESTS = ("tests/test_loader_index.py",)
+LOADER_TESTS = ("tests/test_loader.py",)
+EXPORT_TESTS = ("tests/test_export.py",)
 
 
 @dataclass(frozen=True)
@@ -190,6 +192,52 @@ MUTANTS = [
     m("index-lost-not-counted", "a sample lost to an unreadable view shard is repeated but not counted",
       [('                        counters.add("skipped_samples")\n                        if last is None:',
         '                        if last is None:')], INDEX_TESTS),
+    # --- issue 16: every reader checks what it reads (crc32), whole samples, names, one dataset version ---
+    m("crc-compare-off", "crc_problem never reports a mismatch (every reader's checksum compare turned off)",
+      [("    got = zlib.crc32(data)\n    if got != want:", "    got = zlib.crc32(data)\n    if False:")],
+      (*LOADER_TESTS, *INDEX_TESTS, *EXPORT_TESTS)),
+    m("loader-crc-off", "the shard store's loader does not check a sample's images against its JSON's crc32",
+      [("problem = crc_problem(parts[member], labels[name])", "problem = None")], LOADER_TESTS),
+    m("index-crc-off", "ViewReader (index store, export, preview, baseline) checks markers but not the crc32",
+      [("problem = jpeg_problem(data) or crc_problem(data, refs[i][3])", "problem = jpeg_problem(data)")],
+      (*INDEX_TESTS, *EXPORT_TESTS)),
+    m("pair-copy-crc-off", "the pair-shard writer copies a view whose bytes are not its crc32",
+      [("problem = crc_problem(data, crc[j][k])", "problem = None")], ("tests/test_pair.py",)),
+    m("export-pair-crc-unchecked", "export takes a pair row whose view crc32 is not views.parquet's",
+      [('if pairs[f"pano{n}"][k] != pano or pairs[f"view{n}_crc32"][k] != int(views["crc32"][i]):',
+        'if pairs[f"pano{n}"][k] != pano:')], EXPORT_TESTS),
+    m("export-id-unchecked", "export makes a file of a view id without the name check",
+      [('storage.check_name(f"{vid}.jpg", "view id", where)', "pass")], EXPORT_TESTS),
+    m("name-check-no-separator", "the one name checker lets path separators through",
+      [("if _SEPARATOR.search(name):", "if False:")], (*EXPORT_TESTS, "tests/test_tar.py")),
+    m("index-relpath-unchecked", "a view shard path from a pairs.parquet row is read without the path check",
+      [('if not isinstance(rel, str) or not rel or any(storage.name_problem(p) for p in rel.split("/")):',
+        'if not isinstance(rel, str) or not rel:')], INDEX_TESTS),
+    m("export-dest-unchecked", "export writes into a --dest holding another export or foreign files",
+      [("_check_dest(dest, record, overwrite)", "pass")], EXPORT_TESTS),
+    m("export-resume-trusts-files", "a resumed export keeps an image already there without checking its content",
+      [("and zlib.crc32(target.read_bytes()) == ref[3]:", ":")], EXPORT_TESTS),
+    m("preview-panorama-unchecked", "preview draws on a panorama whose sha256 changed since render",
+      [("if sha is not None and content_sha256(data) != sha:", "if False:")], ("tests/test_stats.py",)),
+    m("tar-interleaved-unchecked", "the tar reader merges a key's members interleaved with another key's",
+      [("if k in seen:", "if False:")], ("tests/test_tar.py", *LOADER_TESTS)),
+    m("tar-repeated-unchecked", "the tar reader lets a repeated member overwrite the first (another sample's image)",
+      [("if ext in parts:", "if False:")], ("tests/test_tar.py", *LOADER_TESTS)),
+    m("tar-long-names-truncated", "the tar writer puts a long name in the 100-byte ustar field without a pax header",
+      [("if len(name) <= 100 and n.isascii():", "if n.isascii():"),
+       ("h[0:len(name)] = name", "h[0:100] = name[:100]")], ("tests/test_tar.py",)),
+    m("run-token-unchecked", "the loader takes samples of another pair run (the folder re-paired under it)",
+      [("elif got != want:", "elif False:")], ("tests/test_concurrent_repair.py", *INDEX_TESTS)),
+    m("loader-writing-status-unchecked", "the shard-store loader reads a folder whose pair stage is still writing",
+      [('doc = manifest.check_finished(folder, "pair", what="the loader")', "doc = manifest.read_dataset(folder)")],
+      LOADER_TESTS),
+    m("json-recursion-uncaught", "a deeply nested sample JSON raises RecursionError out of the loader",
+      [("except RecursionError:  # nested deeper", "except ZeroDivisionError:  # nested deeper")], LOADER_TESTS),
+    m("index-bad-row-raises", "a hand-edited index row (NaN label) raises from the JSON writer",
+      [("jsons = sample_jsons(cols, names, strict=False)", "jsons = sample_jsons(cols, names)")], INDEX_TESTS),
+    m("resume-types-unchecked", "train --resume takes a checkpoint's step/epoch/options of the wrong type",
+      [("check_resume_state(ckpt_path, state)", "pass")],
+      ("tests/test_train.py::test_resume_from_a_checkpoint_with_wrong_types_is_one_line",)),
 ]
 
 

@@ -189,3 +189,20 @@ def test_export_file_url_and_unfinished_pair_stage(paired, tmp_path):
     assert res.exit_code == 2 and "the pair stage did not finish (status 'writing')" in res.output
     res = _export(d, "--dest", "s3://bucket/er")
     assert res.exit_code == 2 and "works on local folders" in res.output
+
+
+def test_export_refuses_pairs_of_other_views(paired, tmp_path):
+    """A pair row whose view crc32 is not views.parquet's (the views were re-rendered after pairing):
+    its labels describe other pictures; refused with one line."""
+    import pyarrow as pa
+
+    from datagen.shards import manifest
+
+    d = _copy(paired, tmp_path / "d")
+    t = manifest.read_table(d / "pairs.parquet")
+    crc = t.column("view2_crc32").to_pylist()
+    crc[3] = (crc[3] + 1) % 2**32
+    manifest.write_table(d / "pairs.parquet", t.set_column(t.schema.get_field_index("view2_crc32"), "view2_crc32",
+                                                           pa.array(crc, pa.int64())), kind="pairs")
+    res = _export(d, "--dest", tmp_path / "er")
+    assert res.exit_code == 2 and "is not the one views.parquet holds (panorama or crc32 differs)" in res.output

@@ -538,3 +538,19 @@ def test_more_pairs_per_pano_than_there_are_is_noted(tmp_path):
     cross = [n for n in sel.notes if n.startswith("--cross-pairs-per-pano")]
     assert len(cross) == 1 and f"possible of" in cross[0] and f"{len(sel)} drawn" in cross[0]
     assert 0 < len(sel) <= 3 * k * k  # street(3): 3 panorama pairs within 10 m
+
+
+def test_view_whose_bytes_are_not_its_crc32_stops_the_pair_shards(tmp_path, street_dir):
+    """views.parquet's crc32 of a view does not describe the bytes at its offset (a hand-edited or
+    mismatched views.parquet; the view shards themselves are as rendered, so their sha256 passes):
+    the pair-shard writer, which reads every view by offset, stops with one line naming the view."""
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(street_dir, d)
+    victim = pq.read_table(d / "views.parquet").column("view_id")[5].as_py()
+    _rewrite_views(d, lambda r: r.update(crc32=(r["crc32"] + 1) % 2**32) if r["view_id"] == victim else None)
+    res = pair_cli(d, "--workers", 1, "--pairs-per-pano", 8, "--test-pairs", 10, "--shard-size", 20)
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and f"view {victim} at offset" in lines[0] and "crc32" in lines[0], res.output
+    assert "rerun datagen render" in lines[0]
