@@ -170,8 +170,9 @@ MUTANTS = [
     m("index-offset-off-by-one", "the index store's view reads start one byte late",
       [("todo.append((self.url(rel), off, size))", "todo.append((self.url(rel), off + 1, size))")], INDEX_TESTS),
     m("index-swaps-images", "the index store's sample holds view 2's JPEG as img1",
-      [('parts = {"img1.jpg": views[0][0], "img2.jpg": views[1][0], "json": jsons[i]}',
-        'parts = {"img1.jpg": views[1][0], "img2.jpg": views[0][0], "json": jsons[i]}')], INDEX_TESTS),
+      [('parts = {"img1.jpg": views[0][0], "img2.jpg": views[1][0], "json": jsons[i] if not bad else b""}',
+        'parts = {"img1.jpg": views[1][0], "img2.jpg": views[0][0], "json": jsons[i] if not bad else b""}')],
+      INDEX_TESTS),
     m("index-test-row0", "the index store's test shards start at row 0 (the train rows not skipped)",
       [("plan.append((s, f\"{PAIRS_DIR}/{shard_name(s, k)}\", row + k * shard_size,",
         "plan.append((s, f\"{PAIRS_DIR}/{shard_name(s, k)}\", k * shard_size,")], INDEX_TESTS),
@@ -225,7 +226,7 @@ MUTANTS = [
       [("if ext in parts:", "if False:")], ("tests/test_tar.py", *LOADER_TESTS)),
     m("tar-long-names-truncated", "the tar writer puts a long name in the 100-byte ustar field without a pax header",
       [("if len(name) <= 100 and n.isascii():", "if n.isascii():"),
-       ("h[0:len(name)] = name", "h[0:100] = name[:100]")], ("tests/test_tar.py",)),
+       ("h[0:len(name)] = name", "h[0:min(len(name), 100)] = name[:100]")], ("tests/test_tar.py",)),
     m("run-token-unchecked", "the loader takes samples of another pair run (the folder re-paired under it)",
       [("elif got != want:", "elif False:")], ("tests/test_concurrent_repair.py", *INDEX_TESTS)),
     m("loader-writing-status-unchecked", "the shard-store loader reads a folder whose pair stage is still writing",
@@ -339,7 +340,7 @@ def caught_by(output: str) -> str:
 def selected_tests(copy: Path, mutant: Mutant, full: bool) -> list[str]:
     if full:
         return ["tests"]
-    present = [t for t in mutant.tests if (copy / t).is_file()]
+    present = [t for t in mutant.tests if (copy / t.split("::")[0]).is_file()]  # a file or one test of it
     return present or ["tests"]  # the owning files moved: the whole suite
 
 

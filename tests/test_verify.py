@@ -193,3 +193,17 @@ def test_file_url(ds):
     cmd = [sys.executable, "-c", "from datagen.cli import app; app()", "verify", f"file://{ds}"]
     ok = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0 and ok.stdout.startswith("OK:"), ok.stdout + ok.stderr
+
+
+def test_shard_paths_outside_the_folder_are_not_read(ds, tmp_path):
+    """A manifest naming a shard outside DIR (a hand-edited views.parquet): reported, never opened."""
+    import pyarrow as pa
+    outside = tmp_path / "outside.tar"
+    outside.write_bytes(b"x" * 10240)
+    t = pq.read_table(ds / "views.parquet")
+    rel = f"../{outside.name}" if outside.parent == ds.parent else "../../outside.tar"
+    shards = t["shard"].to_pylist()
+    shards[0] = rel
+    pq.write_table(t.set_column(t.schema.get_field_index("shard"), "shard", pa.array(shards)), ds / "views.parquet")
+    r = verify_dataset(ds)
+    assert f"{rel}: not a path inside the dataset folder (not read)" in r.problems

@@ -15,6 +15,11 @@ warning naming it, and its lost samples are replaced by repeats of the reader's 
 whatever `ragged` says: dropping them would need the ranks to agree, and every rank must stay at
 `len(loader)` batches.
 
+Every sample's images are checked against the crc32s its JSON records (an index store: where they are
+read), and its pair run's token against the folder's (dataset.json `pair.run`): a folder re-paired
+under the loader stops it with one line (sources.DatasetChanged), never an epoch of two datasets.
+An error a worker raises reaches the caller as one line.
+
 An index-store folder (`datagen pair --store index`: no pair tar) is read through the same plan:
 its virtual shards are pairs.parquet's row ranges, each sample built from a row and the two view
 JPEGs it points at, read by offset (index.py); the batches are those of the copied shards.

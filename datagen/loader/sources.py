@@ -6,6 +6,9 @@ pair tar exists) gives the same virtual shards, planned from dataset.json, each 
 in pairs.parquet, and an IndexSource that tells the workers where to read; its view shards are
 checked against the sizes dataset.json records before anything is read.
 
+A folder's dataset.json, when there, must record a finished pair stage; its `pair.run` token is what
+every sample is checked against (PairRun, check_run).
+
 Every path goes through datagen.storage: local paths and file:// are local files, http(s) is
 streamed, anything else (s3://, gs://, memory://) goes through fsspec.
 """

@@ -325,7 +325,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     counts_out = _write_pairs_parquet(data_dir / PAIRS_PARQUET, runs_n, str(data_dir), int(shard_size), store, token)
     waves["parquet"] = (1, time.perf_counter() - t1)
     shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel if rel in done]
-    section = {"status": "complete", "params": params, "run": token, "counts": counts_out, "test_scenes": sorted(test_list),
+    section = {"status": "complete", "params": params, "run": token, "counts": counts_out,
+               "test_scenes": sorted(test_list),
                "notes": notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards}
     if store == "index":  # what the loader checks the view shards against before reading them by offset
         section["planned_shards"] = len(shard_rel)

@@ -25,6 +25,7 @@ from datagen.storage import path as _storage_path
 from datagen.shards.layout import DATASET_JSON, VIEW_COLUMNS, VIEWS_KIND, VIEWS_PARQUET
 
 VERSION_KEY = b"datagen_format_version"
+REGENERATE = "datagen render --overwrite, then datagen pair"  # version 1 has no checksums to check views by
 KIND_KEY = b"datagen_kind"
 
 
@@ -75,7 +76,7 @@ def check_table_version(path: str | os.PathLike, table: pa.Table, *, kind: str |
         raise DatagenError(f"{path}: not a datagen manifest (no {VERSION_KEY.decode()} in its metadata)")
     if version.decode() != str(FORMAT_VERSION):
         raise DatagenError(f"{path}: written by format version {version.decode()}, "
-                           f"this datagen reads version {FORMAT_VERSION}; regenerate it")
+                           f"this datagen reads version {FORMAT_VERSION}; regenerate it ({REGENERATE})")
     if kind is not None and meta.get(KIND_KEY, b"").decode() != kind:
         raise DatagenError(f"{path}: holds a {meta.get(KIND_KEY, b'?').decode()!s} table, expected {kind}")
 
@@ -162,7 +163,7 @@ def read_dataset(data_dir: str | os.PathLike, *, required: str | None = None) ->
     version = doc.get("format_version")
     if version != FORMAT_VERSION:
         raise DatagenError(f"{path}: written by format version {version}, "
-                           f"this datagen reads version {FORMAT_VERSION}; regenerate it")
+                           f"this datagen reads version {FORMAT_VERSION}; regenerate it ({REGENERATE})")
     if required and not isinstance(doc.get(required), dict):
         raise DatagenError(f"{path}: has no '{required}' section (run `datagen {required}` first)")
     return doc

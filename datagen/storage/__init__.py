@@ -22,6 +22,7 @@ from datagen.storage.urls import (NAME_MAX, check_name, check_output_path, check
 
 __all__ = ["LOCK_NAME", "NAME_MAX", "OBJECT_STORES", "RangeReader", "UrlPath", "atomic_write", "check_name",
            "check_output_path", "check_relpath", "create_exclusive", "exists", "filesystem",
-           "is_http", "is_temporary", "is_url", "join", "list_sizes", "listdir", "local_folder", "local_path", "makedirs", "name_problem", "open_read",
+           "is_http", "is_temporary", "is_url", "join", "list_sizes", "listdir", "local_folder", "local_path",
+           "makedirs", "name_problem", "open_read",
            "open_stream", "path", "read_bytes", "read_range", "read_ranges", "reason", "remove",
            "remove_temporaries", "size", "write_bytes", "write_text"]
