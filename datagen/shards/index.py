@@ -76,8 +76,9 @@ def crc_problem(data: bytes, want) -> str | None:
 
 def ref_problem(rel, off, size) -> str | None:
     """Why (view shard relpath, offset, size) from a manifest row cannot be read, or None."""
-    if not isinstance(rel, str) or not rel or any(storage.name_problem(p) for p in rel.split("/")):
-        return f"view shard {rel!r} is not a path inside the dataset folder"
+    why = storage.relpath_problem(rel)
+    if why:
+        return f"view shard {rel!r} is not a path inside the dataset folder ({why})"
     if type(off) is not int or type(size) is not int:
         return f"offset {off!r} and size {size!r} are not integers"
     return None
@@ -136,9 +137,8 @@ class ViewReader:
         out: list = [None] * len(refs)
         todo, where = [], []
         for i, (rel, off, size, _) in enumerate(refs):
-            problem = ref_problem(rel, off, size)
-            if problem:
-                out[i] = (b"", problem, None)
+            if type(off) is not int or type(size) is not int or (rel not in self._urls and ref_problem(rel, off, size)):
+                out[i] = (b"", ref_problem(rel, off, size), None)  # (a path already read passed the check)
                 continue
             if self.sizes is not None:
                 total = self.sizes.get(rel)

@@ -182,7 +182,7 @@ def _shards(report: Report, root: str, folder: str, t: dict, records: dict, deep
     for rel in sorted(expected):
         rows = rows_by_shard.get(rel, [])
         rec = records.get(rel)
-        if not isinstance(rel, str) or any(storage.name_problem(p) for p in rel.split("/")):
+        if storage.relpath_problem(rel):
             report.bad(str(rel), "not a path inside the dataset folder (not read)")
             continue
         if rel not in on_disk:

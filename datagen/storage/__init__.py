@@ -18,11 +18,12 @@ from datagen.storage.files import (LOCK_NAME, OBJECT_STORES, atomic_write, creat
 from datagen.storage.paths import UrlPath, path
 from datagen.storage.ranges import RangeReader
 from datagen.storage.urls import (NAME_MAX, check_name, check_output_path, check_relpath, filesystem, is_http,
-                                  is_url, join, local_folder, local_path, name_problem, reason)
+                                  is_url, join, local_folder, local_path, name_problem, reason,
+                                  relpath_problem)
 
 __all__ = ["LOCK_NAME", "NAME_MAX", "OBJECT_STORES", "RangeReader", "UrlPath", "atomic_write", "check_name",
            "check_output_path", "check_relpath", "create_exclusive", "exists", "filesystem",
            "is_http", "is_temporary", "is_url", "join", "list_sizes", "listdir", "local_folder", "local_path",
            "makedirs", "name_problem", "open_read",
-           "open_stream", "path", "read_bytes", "read_range", "read_ranges", "reason", "remove",
+           "open_stream", "path", "read_bytes", "read_range", "read_ranges", "reason", "relpath_problem", "remove",
            "remove_temporaries", "size", "write_bytes", "write_text"]

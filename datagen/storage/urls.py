@@ -101,16 +101,24 @@ def check_name(name, what: str, where: str) -> str:
     return name
 
 
-def check_relpath(rel, what: str, where: str) -> str:
-    """A path relative to a dataset folder read from a manifest (a shard's `views/views-000001.tar`):
-    '/'-separated components that each pass check_name, so it cannot leave the folder."""
+def relpath_problem(rel) -> str | None:
+    """Why `rel`, a path relative to a dataset folder read from a manifest (a shard's
+    `views/views-000001.tar`), could leave or miss the folder, or None: it must be '/'-separated
+    components that each pass name_problem."""
     if not isinstance(rel, str) or not rel:
-        raise DatagenError(f"{where}: {what} {rel!r} is not a path inside the dataset folder")
+        return f"a {type(rel).__name__}, not a path" if not isinstance(rel, str) else "empty"
     for part in rel.split("/"):
         why = name_problem(part)
         if why:
-            raise DatagenError(f"{where}: {what} {rel!r} is not a path inside the dataset folder "
-                               f"(component {part!r}: {why})")
+            return f"component {part!r}: {why}"
+    return None
+
+
+def check_relpath(rel, what: str, where: str) -> str:
+    """`rel` (relpath_problem's), or a DatagenError naming the file it came from."""
+    why = relpath_problem(rel)
+    if why:
+        raise DatagenError(f"{where}: {what} {rel!r} is not a path inside the dataset folder ({why})")
     return rel
 
 
