@@ -7,8 +7,8 @@ ground truth `M2 M1^T` (M = geometry.reference_matrix(x, y)) is our `rotation` i
 Images are the view JPEGs, copied byte for byte to `OUT/<pano_id>/<view_id>.jpg`, each read by
 offset and checked (shards.index.ViewReader: inside its shard, a whole JPEG, its crc32).
 
-OUT/datagen-export.json records which dataset the export is of (the sha256 of its pairs.parquet
-and views.parquet). It is written before the first image, so a resumed export knows its own
+OUT/datagen-export.json records which dataset the export is of (its pair run's token, or without a
+dataset.json the sha256 of its pairs.parquet, and the sha256 of its views.parquet). It is written before the first image, so a resumed export knows its own
 files: a --dest holding anything else, or part of an export of another dataset, is refused
 without --overwrite, and an image already there is kept only when its crc32 is the view's.
 """
@@ -81,7 +81,8 @@ def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
     targets = [dest / f"{s}_pair_rotation.npy" for s in ("train", "test")]
     if not overwrite and any(t.exists() for t in targets):
         raise DatagenError(f"{dest}: already holds an export; pass --overwrite to replace it")
-    record = {"format": "extremerotation", "pairs_sha256": sha256_file(pairs_path),
+    run = (doc.get("pair") or {}).get("run")  # the pairs' identity, whichever store holds them
+    record = {"format": "extremerotation", **({"pair_run": run} if run else {"pairs_sha256": sha256_file(pairs_path)}),
               "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
     _check_dest(dest, record, overwrite)
     row_of = {v: i for i, v in enumerate(views["view_id"])}
