@@ -237,7 +237,7 @@ MUTANTS = [
     m("index-bad-row-raises", "a hand-edited index row (NaN label) raises from the JSON writer",
       [("jsons = sample_jsons(cols, names, strict=False)", "jsons = sample_jsons(cols, names)")], INDEX_TESTS),
     m("resume-types-unchecked", "train --resume takes a checkpoint's step/epoch/options of the wrong type",
-      [("check_resume_state(ckpt_path, state)", "pass")],
+      [("check_resume_state(ckpt_path, state, DEFAULTS)", "pass")],
       ("tests/test_train.py::test_resume_from_a_checkpoint_with_wrong_types_is_one_line",)),
 ]
 

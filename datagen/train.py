@@ -28,7 +28,8 @@ from torch import nn
 
 from datagen import DatagenError, storage
 from datagen.model import HEADS, count_parameters, rotation_loss
-from datagen.model.checkpoint import CHECKPOINT, CONFIG, MODEL_KEYS, build_model, load_checkpoint, save_checkpoint
+from datagen.model.checkpoint import (CHECKPOINT, CONFIG, MODEL_KEYS, build_model, check_resume_state, load_checkpoint,
+                                      save_checkpoint)
 from datagen.model.device import amp_dtype, pick_device
 from datagen.model.presets import preset_options
 from datagen.progress import Bar
@@ -141,33 +142,6 @@ class Run:
         return self.out / METRICS
 
 
-def _kind_ok(value, default) -> bool:
-    """`value` has the type the option's default has (an int counts for a float; bool is not a number)."""
-    if default is None:  # epochs, steps: unset or a count
-        return value is None or (type(value) is int and value >= 0)
-    if isinstance(default, bool):
-        return type(value) is bool
-    if isinstance(default, int):
-        return type(value) is int
-    if isinstance(default, float):
-        return type(value) in (int, float) and math.isfinite(value)
-    return type(value) is type(default)
-
-
-def check_resume_state(path, state: dict) -> None:
-    """A checkpoint's step, epoch, RNG state and options are of the types this code writes, or a
-    one-line DatagenError (a hand-edited or foreign checkpoint must not crash deep inside)."""
-    for k in ("step", "epoch"):
-        if type(state[k]) is not int or state[k] < 0:
-            raise DatagenError(f"{path}: {k} {state[k]!r} is not a count; not a checkpoint datagen wrote")
-    if not isinstance(state["rng"], torch.Tensor) or state["rng"].dtype != torch.uint8:
-        raise DatagenError(f"{path}: rng is not a byte tensor; not a checkpoint datagen wrote")
-    for k, v in state["config"].items():
-        if k in DEFAULTS and not _kind_ok(v, DEFAULTS[k]):
-            want = "a count or null" if DEFAULTS[k] is None else f"a {type(DEFAULTS[k]).__name__}"
-            raise DatagenError(f"{path}: option {k} is {v!r}, expected {want}; not a checkpoint datagen wrote")
-
-
 def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
              preset: str | None = None) -> tuple[dict, dict | None]:
     """The run's options (a resumed run's own, overridden by those given; a new run's from DEFAULTS,
@@ -180,7 +154,7 @@ def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
     state = None
     if resume:
         state = load_checkpoint(ckpt_path, keys=RESUME_KEYS)
-        check_resume_state(ckpt_path, state)
+        check_resume_state(ckpt_path, state, DEFAULTS)
         if preset:
             raise DatagenError(f"{out}: --preset sets up a new run; a resumed run keeps its own options")
         # An option added since the run was saved takes the value the run trained with (LEGACY),

@@ -7,6 +7,7 @@ state is checked against that rule when it is saved, so a checkpoint we write is
 from __future__ import annotations
 
 import io
+import math
 import os
 import pickle
 import re
@@ -83,6 +84,34 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu", keys: tuple[str
     if "config" in keys and (not isinstance(state["config"], dict) or "image_size" not in state["config"]):
         raise DatagenError(f"{path}: not a datagen checkpoint (its config has no image_size)")
     return state
+
+
+def _kind_ok(value, default) -> bool:
+    """`value` has the type the option's default has (an int counts for a float; bool is not a number)."""
+    if default is None:  # epochs, steps: unset or a count
+        return value is None or (type(value) is int and value >= 0)
+    if isinstance(default, bool):
+        return type(value) is bool
+    if isinstance(default, int):
+        return type(value) is int
+    if isinstance(default, float):
+        return type(value) in (int, float) and math.isfinite(value)
+    return type(value) is type(default)
+
+
+def check_resume_state(path, state: dict, defaults: dict) -> None:
+    """A checkpoint's step, epoch, RNG state and options (`defaults`: each option's default, whose
+    type it must have) are of the types training writes, or a one-line DatagenError (a hand-edited
+    or foreign checkpoint must not crash deep inside `train --resume`)."""
+    for k in ("step", "epoch"):
+        if type(state[k]) is not int or state[k] < 0:
+            raise DatagenError(f"{path}: {k} {state[k]!r} is not a count; not a checkpoint datagen wrote")
+    if not isinstance(state["rng"], torch.Tensor) or state["rng"].dtype != torch.uint8:
+        raise DatagenError(f"{path}: rng is not a byte tensor; not a checkpoint datagen wrote")
+    for k, v in state["config"].items():
+        if k in defaults and not _kind_ok(v, defaults[k]):
+            want = "a count or null" if defaults[k] is None else f"a {type(defaults[k]).__name__}"
+            raise DatagenError(f"{path}: option {k} is {v!r}, expected {want}; not a checkpoint datagen wrote")
 
 
 def model_from_checkpoint(path: str | os.PathLike, state: dict) -> RotationModel:

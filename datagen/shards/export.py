@@ -7,10 +7,11 @@ ground truth `M2 M1^T` (M = geometry.reference_matrix(x, y)) is our `rotation` i
 Images are the view JPEGs, copied byte for byte to `OUT/<pano_id>/<view_id>.jpg`, each read by
 offset and checked (shards.index.ViewReader: inside its shard, a whole JPEG, its crc32).
 
-OUT/datagen-export.json records which dataset the export is of (its pair run's token, or without a
-dataset.json the sha256 of its pairs.parquet, and the sha256 of its views.parquet). It is written before the first image, so a resumed export knows its own
-files: a --dest holding anything else, or part of an export of another dataset, is refused
-without --overwrite, and an image already there is kept only when its crc32 is the view's.
+OUT/datagen-export.json records which dataset the export is of (its pair run's token, or without
+a dataset.json the sha256 of its pairs.parquet, and the sha256 of its views.parquet). It is
+written before the first image, so a resumed export knows its own files: a --dest holding anything
+else, or part of an export of another dataset, is refused without --overwrite, and an image
+already there is kept only when its crc32 is the view's.
 """
 from __future__ import annotations
 
