@@ -28,7 +28,8 @@ from torch import nn
 
 from datagen import DatagenError, storage
 from datagen.model import HEADS, count_parameters, rotation_loss
-from datagen.model.checkpoint import CHECKPOINT, CONFIG, MODEL_KEYS, build_model, load_checkpoint, save_checkpoint
+from datagen.model.checkpoint import (CHECKPOINT, CONFIG, MODEL_KEYS, build_model, check_resume_state, load_checkpoint,
+                                      save_checkpoint)
 from datagen.model.device import amp_dtype, pick_device
 from datagen.model.presets import preset_options
 from datagen.progress import Bar
@@ -153,6 +154,7 @@ def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
     state = None
     if resume:
         state = load_checkpoint(ckpt_path, keys=RESUME_KEYS)
+        check_resume_state(ckpt_path, state, DEFAULTS)
         if preset:
             raise DatagenError(f"{out}: --preset sets up a new run; a resumed run keeps its own options")
         # An option added since the run was saved takes the value the run trained with (LEGACY),
@@ -195,12 +197,16 @@ def _total_steps(cfg: dict, loader, data) -> int:
 
 def _restore(run: Run, state: dict) -> None:
     """Put model, optimiser, RNG and loader back where the checkpoint left them."""
-    run.model.load_state_dict(state["model"])
-    run.optim.load_state_dict(state["optimizer"])
-    run.sched.load_state_dict(state["scheduler"])
-    run.scaler.load_state_dict(state["scaler"])
+    try:
+        run.model.load_state_dict(state["model"])
+        run.optim.load_state_dict(state["optimizer"])
+        run.sched.load_state_dict(state["scheduler"])
+        run.scaler.load_state_dict(state["scaler"])
+        torch.set_rng_state(state["rng"])
+    except (RuntimeError, ValueError, TypeError, KeyError, AttributeError) as e:
+        first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
+        raise DatagenError(f"{run.checkpoint_path}: does not fit this run ({first})") from None
     run.step, run.epoch, run.resumed = state["step"], state["epoch"], True
-    torch.set_rng_state(state["rng"])
     loader = run.loader
     if state.get("loader") is not None and hasattr(loader, "load_state_dict"):
         loader_state = state["loader"]

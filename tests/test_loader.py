@@ -10,6 +10,7 @@ import shutil
 import sys
 import threading
 import warnings
+import zlib
 
 import cv2
 import numpy as np
@@ -39,9 +40,11 @@ def _sample(pid: str, i: int, bgr1=None):
     img1 = bgr1 if bgr1 is not None else rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
     img2 = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
     rot = np.eye(3) if i % 2 else np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
+    jpg1, jpg2 = _jpeg(img1), _jpeg(img2)
     meta = {"pair_id": pid, "rel_yaw_bin": i % 360, "pitch1_bin": (i * 7) % 360, "pitch2_bin": (i * 11) % 360,
-            "rotation": rot.ravel().tolist(), "overlap": ("large", "small", "none")[i % 3], "split": "train"}
-    return pid, {"img1.jpg": _jpeg(img1), "img2.jpg": _jpeg(img2), "json": json.dumps(meta).encode()}
+            "rotation": rot.ravel().tolist(), "overlap": ("large", "small", "none")[i % 3], "split": "train",
+            "view1_crc32": zlib.crc32(jpg1), "view2_crc32": zlib.crc32(jpg2)}
+    return pid, {"img1.jpg": jpg1, "img2.jpg": jpg2, "json": json.dumps(meta).encode()}
 
 
 def make_data(root, sizes=SIZES, red_first=False):
@@ -293,9 +296,9 @@ def test_tar_reader_reads_other_writers(tmp_path, fmt):
                     tar.addfile(ti, io.BytesIO(data))
     with open(path, "rb") as f:
         got = list(tar_samples(f))
-    assert got == samples
+    assert [(k, p) for k, p, _ in got] == samples and not any(bad for _, _, bad in got)
     with open(path, "rb") as f:
-        assert [k for k, _ in tar_samples(f, 1, 2)] == [samples[1][0]]
+        assert [k for k, _, _ in tar_samples(f, 1, 2)] == [samples[1][0]]
     assert sources.scan_shard(str(path)) == (3, None)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) * 3 // 5])  # cut inside a sample
@@ -388,9 +391,11 @@ def test_slots_handed_out_without_copy_never_overwritten(data):
 
 def test_parse_labels_reads_what_pair_writes():
     meta = {"pair_id": "a", "rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": "small",
-            "rotation": [0.5, -1e-3, 2.0, 0, 1, 0, -0.25, 3.5e10, 1], "translation": [1, 2, 3], "view1": "rotation"}
+            "rotation": [0.5, -1e-3, 2.0, 0, 1, 0, -0.25, 3.5e10, 1], "translation": [1, 2, 3], "view1": "rotation",
+            "view1_crc32": 0, "view2_crc32": 4294967295, "pair_run": "0123abcd"}
     want = {"rel_yaw_bin": 359, "pitch1_bin": 0, "pitch2_bin": 17, "overlap": 1,
-            "rotation": [0.5, -1e-3, 2.0, 0.0, 1.0, 0.0, -0.25, 3.5e10, 1.0]}
+            "rotation": [0.5, -1e-3, 2.0, 0.0, 1.0, 0.0, -0.25, 3.5e10, 1.0],
+            "view1_crc32": 0, "view2_crc32": 4294967295, "pair_run": "0123abcd"}
     for text in (json.dumps(meta, separators=(",", ":")), json.dumps(meta, indent=2),
                  json.dumps({**meta, "rel_yaw_bin": 359.0}),  # an integral float is an integer
                  json.dumps({k: meta[k] for k in reversed(list(meta))})):
@@ -443,7 +448,8 @@ def test_bad_labels_skipped_counted_and_named(data, tmp_path, workers):
 
 
 def test_parse_labels_rejects_every_bad_field():
-    good = {"rel_yaw_bin": 3, "pitch1_bin": 0, "pitch2_bin": 359, "overlap": "none", "rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1]}
+    good = {"rel_yaw_bin": 3, "pitch1_bin": 0, "pitch2_bin": 359, "overlap": "none", "rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1],
+            "view1_crc32": 1, "view2_crc32": 2}
     assert decode.parse_labels(json.dumps(good).encode())["overlap"] == 2
     bad = [
         ({"rel_yaw_bin": 360}, "rel_yaw_bin 360"), ({"pitch2_bin": -1}, "pitch2_bin -1"),
@@ -454,13 +460,17 @@ def test_parse_labels_rejects_every_bad_field():
         ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, float("nan")]}, "rotation 9 values"),
         ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1e39]}, "rotation 9 values"),  # inf as float32
         ({"rotation": [1, 0, 0, 0, 1, 0, 0, 0, "1"]}, "rotation 9 values"),
+        ({"pair_run": 7}, "pair_run 7: expected a string"),
     ]
     for change, problem in bad:
         with pytest.raises(decode.SampleError, match=re.escape(problem)):
             decode.parse_labels(json.dumps({**good, **change}).encode())
     for text, problem in ((b"NOTJSON!!!" + json.dumps(good).encode(), "not valid"),
                           (json.dumps(good).encode() + b"}", "not valid"), (b"\xff\xfe\x00", "not valid"),
-                          (b"[1, 2]", "a list, not an object"), (b"{}", "lacks rel_yaw_bin")):
+                          (b"[1, 2]", "a list, not an object"), (b"{}", "lacks rel_yaw_bin"),
+                          (b"[" * 100_000 + b"]" * 100_000, "nested too deep"),  # RecursionError in json
+                          (json.dumps({k: v for k, v in good.items() if k != "view2_crc32"}).encode(),
+                           "lacks view2_crc32")):
         with pytest.raises(decode.SampleError, match=problem):
             decode.parse_labels(text)
     with pytest.raises(decode.SampleError, match="undecodable image"):
@@ -500,3 +510,108 @@ def test_bug_in_decode_propagates(data, monkeypatch, workers):
     ld = PairLoader(data, batch_size=4, image_size=16, num_workers=workers, world_size=1)
     with pytest.raises(TypeError, match="a bug, not bad data"):
         list(ld)
+
+
+def _own_images(data) -> dict:
+    """pair_id -> (img1, img2) tensors as the loader gives them for the undamaged folder: the oracle
+    for 'every sample has its own pictures'."""
+    ld = PairLoader(data, batch_size=1, image_size=32, shuffle=False, num_workers=0, world_size=1, ragged="pad")
+    return {b["pair_id"][0]: (b["img1"][0].clone(), b["img2"][0].clone()) for b in ld}
+
+
+def _check_own(batches, own) -> list[str]:
+    got = []
+    for b in batches:
+        for i, pid in enumerate(b["pair_id"]):
+            assert torch.equal(b["img1"][i], own[pid][0]) and torch.equal(b["img2"][i], own[pid][1]), pid
+            got.append(pid)
+    return got
+
+
+def _raw_shard(path, members) -> None:
+    """A tar of these (name, bytes) members in this order (another writer, or a damaged one)."""
+    import io
+    import tarfile
+
+    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for name, blob in members:
+            ti = tarfile.TarInfo(name)
+            ti.size = len(blob)
+            tar.addfile(ti, io.BytesIO(blob))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_another_samples_picture_is_a_counted_bad_sample(data, tmp_path, workers):
+    """p0010's img1 replaced by p0011's (a valid JPEG, the shard rewritten whole): the crc32 its JSON
+    records for view 1 says it is not its picture, so it is skipped, counted and named."""
+    own = _own_images(data)
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    shard = root / "pairs" / "train-000001.tar"
+    samples = dict(read_shard(shard))
+    samples["p0010"] = {**samples["p0010"], "img1.jpg": samples["p0011"]["img1.jpg"]}
+    write_shard(shard, list(samples.items()))
+    ld = PairLoader(root, batch_size=4, image_size=32, num_workers=workers, world_size=1, ragged="pad")
+    with pytest.warns(RuntimeWarning, match=r"train-000001.tar: sample p0010: img1.jpg: crc32 [0-9a-f]{8}, its manifest "
+                                            r"records [0-9a-f]{8}: other bytes than the view it names"):
+        got = _check_own(list(ld), own)
+    assert "p0010" not in got and set(got) == ALL - {"p0010"}
+    assert ld.stats["bad_samples"] == 1
+
+
+@pytest.mark.parametrize("case", ["repeated", "interleaved", "missing"])
+def test_members_that_are_not_whole_samples_are_counted_bad(data, tmp_path, case):
+    """A shard whose members do not form whole samples (webdataset itself raises): p0002 given p0003's
+    picture as a second img1, p0002's and p0003's members interleaved, or p0002's json missing. No
+    sample is assembled from two; the broken ones are counted and named."""
+    own = _own_images(data)
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    shard = root / "pairs" / "train-000000.tar"
+    samples = read_shard(shard)
+    members = [(f"{k}.{e}", b) for k, p in samples for e, b in p.items()]
+    i2, i3 = (next(i for i, (n, _) in enumerate(members) if n.startswith(k)) for k in ("p0002.", "p0003."))
+    if case == "repeated":  # p0003's img1 written under p0002's name
+        members[i3] = ("p0002.img1.jpg", members[i3][1])
+        bad = {"p0002": "p0002.img1.jpg appears twice", "p0003": "lacks img1.jpg"}
+    elif case == "interleaved":
+        members[i2:i3 + 3] = [members[i2], members[i3], members[i2 + 1], members[i2 + 2], members[i3 + 1],
+                              members[i3 + 2]]
+        bad = {"p0002": "members of p0002 are not together", "p0003": "members of p0003 are not together"}
+    else:
+        del members[i2 + 2]
+        bad = {"p0002": "lacks json"}
+    _raw_shard(shard, members)
+    ld = PairLoader(root, batch_size=4, image_size=32, shuffle=False, num_workers=0, world_size=1, ragged="pad")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = _check_own(list(ld), own)
+    messages = [str(w.message) for w in caught]
+    assert not set(bad) & set(got) and ld.stats["bad_samples"] >= len(bad)
+    for key, problem in bad.items():
+        assert any(f"train-000000.tar: sample {key}: {problem}" in m for m in messages), (key, messages)
+
+
+def test_deeply_nested_json_is_a_counted_bad_sample(data, tmp_path):
+    """json.loads raises RecursionError, not ValueError, on deep nesting: still bad data."""
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    _rewrite_json(root / "pairs" / "train-000002.tar", "p0021", lambda m: b"[" * 200_000 + b"]" * 200_000)
+    ld = PairLoader(root, batch_size=4, image_size=32, num_workers=1, world_size=1, ragged="pad")
+    with pytest.warns(RuntimeWarning, match="train-000002.tar: sample p0021: JSON is nested too deep"):
+        got = set(flat(ids(ld)))
+    assert got == ALL - {"p0021"} and ld.stats["bad_samples"] == 1
+
+
+def test_unfinished_pair_stage_refused(data, tmp_path):
+    """dataset.json says the pair stage is still writing (killed between its shards and pairs.parquet):
+    the shards may be of two runs; the loader, like the index store's, refuses with one line."""
+    from datagen import FORMAT_VERSION
+
+    root = tmp_path / "d"
+    shutil.copytree(data, root)
+    (root / "dataset.json").write_text(json.dumps({"format_version": FORMAT_VERSION,
+                                                   "pair": {"status": "writing", "run": "x"}}))
+    with pytest.raises(DatagenError, match=r"dataset.json: the pair stage did not finish \(status 'writing'\); "
+                                           r"rerun `datagen pair`; the loader reads only a finished one"):
+        PairLoader(root, num_workers=0)

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import json
+import re
+import zlib
 import shutil
 import subprocess
 import sys
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -84,7 +87,11 @@ def test_flipped_byte(ds):
     data[row["offset"] + row["size"] // 2] ^= 0x01
     p.write_bytes(bytes(data))
     r = verify_dataset(ds)
-    assert r.problems == ["views/views-000000.tar: corrupt: sha256 differs from the one recorded at write time"]
+    assert r.problems[0] == "views/views-000000.tar: corrupt: sha256 differs from the one recorded at write time"
+    # the crc32 names the very view (the sha256 only the shard)
+    assert len(r.problems) == 2 and re.fullmatch(rf"views/views-000000.tar: {row['view_id']}.jpg: crc32 [0-9a-f]{{8}}, "
+                                                 r"its manifest records [0-9a-f]{8}: other bytes than the view it names",
+                                                 r.problems[1])
 
 
 def test_manifest_row_without_its_sample(ds):
@@ -116,7 +123,7 @@ def test_extra_shard_and_stale_temporary(ds):
 
 
 def test_deep_decodes(ds):
-    """A JPEG with intact markers and a matching checksum that does not decode: only --deep sees it."""
+    """A JPEG with intact markers and matching checksums that does not decode: only --deep sees it."""
     rel = "views/views-000000.tar"
     samples = read_shard(ds / rel)
     key, parts = samples[0]
@@ -124,6 +131,11 @@ def test_deep_decodes(ds):
     parts["jpg"] = jpg[:2] + bytes(len(jpg) - 4) + jpg[-2:]  # same size: offsets still agree
     info = write_shard(ds / rel, samples)
     _rerecord(ds, "render", rel, info)
+    assert any(f"{key}.jpg: crc32" in p for p in verify_dataset(ds).problems)
+    t = pq.read_table(ds / "views.parquet")  # its crc32 recorded too
+    crc = [zlib.crc32(parts["jpg"]) if v == key else c for v, c in zip(t["view_id"].to_pylist(), t["crc32"].to_pylist())]
+    pq.write_table(t.set_column(t.schema.get_field_index("crc32"), "crc32", pa.array(crc, pa.int64())),
+                   ds / "views.parquet")
     assert verify_dataset(ds).ok
     r = verify_dataset(ds, deep=True)
     assert r.problems == [f"{rel}: {key}.jpg: JPEG does not decode"]
@@ -173,3 +185,25 @@ def test_render_only_dataset_needs_no_pair_section(built, tmp_path):
     (d / "dataset.json").write_text(json.dumps(doc))
     r = verify_dataset(d)
     assert r.ok, str(r)
+
+
+def test_file_url(ds):
+    """file:// is a local folder, as for pair, eval and the loader."""
+    assert verify_dataset(f"file://{ds}").ok
+    cmd = [sys.executable, "-c", "from datagen.cli import app; app()", "verify", f"file://{ds}"]
+    ok = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0 and ok.stdout.startswith("OK:"), ok.stdout + ok.stderr
+
+
+def test_shard_paths_outside_the_folder_are_not_read(ds, tmp_path):
+    """A manifest naming a shard outside DIR (a hand-edited views.parquet): reported, never opened."""
+    import pyarrow as pa
+    outside = tmp_path / "outside.tar"
+    outside.write_bytes(b"x" * 10240)
+    t = pq.read_table(ds / "views.parquet")
+    rel = f"../{outside.name}" if outside.parent == ds.parent else "../../outside.tar"
+    shards = t["shard"].to_pylist()
+    shards[0] = rel
+    pq.write_table(t.set_column(t.schema.get_field_index("shard"), "shard", pa.array(shards)), ds / "views.parquet")
+    r = verify_dataset(ds)
+    assert f"{rel}: not a path inside the dataset folder (not read)" in r.problems

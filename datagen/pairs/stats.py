@@ -19,7 +19,7 @@ from datagen.pairs.table import count_pairs
 from datagen.shards import manifest
 from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, SPLITS
 from datagen.shards.order import order_report
-from datagen.storage import atomic_write
+from datagen.storage import atomic_write, local_folder
 
 SPLIT_COLOURS = {"train": (200, 120, 40), "test": (40, 140, 240)}  # BGR
 
@@ -50,10 +50,12 @@ class Stats:
 
 
 def read_pair_table(data_dir) -> dict:
-    """The pairs.parquet columns the counts and histograms need, as numpy arrays."""
+    """The pairs.parquet columns the counts and histograms need, as numpy arrays (of a finished pair
+    stage: one whose dataset.json says `writing` may have shards of two runs)."""
     path = Path(data_dir) / PAIRS_PARQUET
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
+    manifest.check_finished(data_dir, "pair", what="stats")
     cols = ["split", "pano1", "pano2", "scene1", "overlap", "rel_yaw_deg", "pitch1_deg", "pitch2_deg", "angle_deg",
             "translation_m", "shard"]
     t = manifest.read_table(path, kind=PAIRS_KIND, required=cols, columns=cols)
@@ -120,10 +122,11 @@ def stats_image(p: dict) -> np.ndarray:
 
 def dataset_stats(data_dir, *, png: str | Path | None = None, write_png: bool = True) -> Stats:
     """Counts per split/kind/overlap; writes the histogram PNG (default DIR/stats.png)."""
+    data_dir = local_folder(data_dir, "DIR", "stats")
     p = read_pair_table(data_dir)
     stats = Stats(str(data_dir), count_pairs(p), order=order_report(p))
     if write_png:
-        target = Path(png) if png else Path(data_dir) / "stats.png"
+        target = local_folder(png, "--png", "stats") if png else data_dir / "stats.png"
         ok, buf = cv2.imencode(".png", stats_image(p))
         if not ok:
             raise DatagenError(f"{target}: PNG encoding failed")
