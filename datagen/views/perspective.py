@@ -1,20 +1,26 @@
-"""Equirectangular panorama -> pinhole crop (bilinear), continuous over the seam and the poles.
+"""Equirectangular panorama -> a camera's crop (bilinear), continuous over the seam and the poles.
 
-A `PanoramaSampler` does the per-panorama work once: it picks the pyramid level whose
-resolution matches the crop's (so a fine panorama cannot alias), pads that level by wrapping
-at +-180 deg and across the poles (so bilinear taps never fall off the image), and keeps the
-camera rays. Each `render` then only builds a sampling map for its rotation and remaps.
-Conventions (angles, frames, pixel centres) come from `datagen.geometry`.
+The renderer is "rays of the camera -> rotation -> panorama sample": a camera (`datagen.cameras`:
+pinhole, radial, division, kb, ucm) gives the ray through every pixel centre, the view's rotation
+turns it into the panorama frame, and its longitude and colatitude are sampled. A
+`PanoramaSampler` does the per-panorama work once: it picks, per view, the pyramid level whose
+resolution matches the crop's (so a fine panorama cannot alias), pads that level by wrapping at
++-180 deg and across the poles (so bilinear taps never fall off the image), and keeps each
+camera's rays. Each `render` then only builds a sampling map for its rotation and remaps.
+Pixels outside the camera's valid field get FILL. Conventions (angles, frames, pixel centres)
+come from `datagen.geometry`.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from datagen import DatagenError
 from datagen import geometry as geo
+from datagen.cameras import Camera, Pinhole
 from datagen.sources.panorama import MAX_WIDTH, needed_width
 
 # cv2's atan2 errs by up to ~1.7e-4 rad: sub-0.1-pixel while a level has at most this many
@@ -22,7 +28,9 @@ from datagen.sources.panorama import MAX_WIDTH, needed_width
 FAST_ATAN_MAX_SCALE = 4096 / (2 * math.pi)
 WIDE_MAX_WIDTH = 4096
 STEP = 4  # coarse-map node spacing, crop pixels
-COARSE_TOL = 2.0  # see PanoramaSampler._qmin2
+COARSE_TOL = 2.0  # see PanoramaSampler.sampling_maps (qmin2)
+COARSE_CHECK_TOL = 0.05  # non-planar cameras: largest coarse-map error at the cells' centres, level pixels
+FILL = 0  # the value of pixels whose ray is outside the camera's valid field
 PAD = 2  # bilinear needs one pixel around the image; one more absorbs float round-off
 
 
@@ -78,82 +86,187 @@ def pad_panorama(img: np.ndarray, pad: int = PAD, lead: int | None = None, width
     return out
 
 
-class PanoramaSampler:
-    """Renders pinhole crops of one panorama; build once, call `render` per view."""
+@dataclass
+class _Level:
+    """One pyramid level of the panorama, padded (and widened to two turns when small enough)."""
 
-    def __init__(self, equi: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 90.0):
+    shape: tuple
+    wide: bool
+    src: np.ndarray
+    u0: float  # level longitude -180 deg, in src columns
+    v0: float
+    su: float  # radians -> level pixels
+    sv: float
+
+
+@dataclass
+class _PlanarRays:
+    """A planar camera's rays (x, y, f) through every pixel centre, kept as the x and y planes, and
+    through the coarse grid's nodes; the third coordinate is the focal length, per view."""
+
+    xx: np.ndarray
+    yy: np.ndarray
+    cxx: np.ndarray | None = None
+    cyy: np.ndarray | None = None
+    csize: tuple | None = None
+
+
+@dataclass
+class _Rays:
+    """Any camera's unit rays (float32 planes) through every pixel centre, and which are valid; the
+    coarse grid's nodes and cell centres (for the a-posteriori check of the coarse map)."""
+
+    planes: tuple
+    valid: np.ndarray | None  # None: every pixel valid
+    coarse: tuple | None = None
+    mid: tuple | None = None
+    csize: tuple | None = None
+
+
+class PanoramaSampler:
+    """Renders crops of one panorama; build once, call `render` per view.
+
+    A view is a camera (`datagen.cameras`, default: the pinhole of width x height and horizontal
+    fov_deg) and a rotation: the camera's rays through every pixel centre, turned into the
+    panorama frame, give the longitude and colatitude to sample. Levels and rays are cached, so
+    views that share a camera or a pyramid level share their set-up."""
+
+    def __init__(self, equi: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 90.0,
+                 camera: Camera | None = None):
         equi = np.asarray(equi)
         if equi.ndim not in (2, 3) or equi.shape[0] < 2 or equi.shape[1] != 2 * equi.shape[0]:
             raise DatagenError(f"panorama must be a 2:1 image, got shape {equi.shape}")
         if equi.shape[1] > MAX_WIDTH:
             raise DatagenError(f"panorama wider than {MAX_WIDTH} px ({equi.shape[1]})")
-        if int(width) < 1 or int(height) < 1:
-            raise DatagenError(f"crop size must be positive, got {width}x{height}")
-        self.width, self.height, self.fov_deg = int(width), int(height), _check_fov(fov_deg)
-        level = pyramid_level(equi, needed_width(self.width, self.fov_deg))
-        self.level_shape = level.shape
-        lh, lw = level.shape[:2]
-        # "wide" source: two turns of longitude, so a view's map can be continuous in u (its
-        # centre longitude plus -180..180) without a modulo; only for levels up to 4096 wide.
-        self._wide = lw <= WIDE_MAX_WIDTH
+        if camera is None:
+            if int(width) < 1 or int(height) < 1:
+                raise DatagenError(f"crop size must be positive, got {width}x{height}")
+            camera = Pinhole.from_fov(int(width), int(height), _check_fov(fov_deg))
+            nominal = fov_deg
+        else:
+            nominal = None
+        self.camera = camera
+        self.width, self.height = camera.width, camera.height
+        self.fov_deg = camera_hfov(camera, nominal)
+        self._equi = equi
         # OpenCV's vectorised float-map remap covers 1- and 4-channel 8-bit images but not
         # 3-channel ones (2-3x slower there), so BGR is sampled as BGRA and converted back.
         self._channels = equi.shape[2] if equi.ndim == 3 else 0  # (cv2.resize drops a single channel)
-        self._to_bgr = self._channels == 3 and level.dtype == np.uint8
-        if self._to_bgr:
-            level = cv2.cvtColor(level, cv2.COLOR_BGR2BGRA)
-        elif level.ndim == 3 and self._channels == 1:
-            level = level[:, :, 0]
-        if self._wide:
-            src = pad_panorama(level, PAD, lead=lw // 2 + PAD, width=2 * lw + 2 * PAD)
-        else:
-            src = pad_panorama(level, PAD)
-        self._u0 = (lw // 2 if self._wide else 0) + PAD - 0.5  # level longitude -180 deg, in src columns
-        self._v0 = PAD - 0.5
-        self._src = np.ascontiguousarray(src)
-        # radians -> level pixels
-        self._su = lw / (2.0 * math.pi)
-        self._sv = lh / math.pi
-        self._f = geo.focal_px(self.width, self.fov_deg)
-        # camera rays (x, y, f) through every pixel centre, kept as the x and y planes
-        self._xx, self._yy = self._ray_planes(np.arange(self.width), np.arange(self.height))
-        # coarse grid: nodes every STEP pixels, at camera x = STEP k - 1/2 so that cv2.resize's
-        # half-pixel convention puts pixel x at node coordinate (x + 1/2) / STEP exactly
-        self._coarse = self._wide and min(self.width, self.height) >= 4 * STEP
-        if self._coarse:
-            nx = math.ceil((self.width - 0.5) / STEP) + 1
-            ny = math.ceil((self.height - 0.5) / STEP) + 1
-            self._cxx, self._cyy = self._ray_planes(np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
-            self._cinv = (1.0 / np.sqrt(self._cxx.astype(np.float64) ** 2 + self._cyy ** 2 + self._f ** 2)
-                          ).astype(np.float32)
-            self._csize = (nx * STEP, ny * STEP)
-            # interpolation error ~ STEP^2 |d2u/dx2|, which grows as 1 / (f q)^2 near a pole (q = sine
-            # of a ray's angle to the polar axis); COARSE_TOL is calibrated against a float64
-            # reference so the map stays within 0.1 level pixels (tests/test_perspective.py)
-            self._qmin2 = STEP ** 2 * max(self._su, self._sv) / (COARSE_TOL * self._f ** 2)
+        self._to_bgr = self._channels == 3 and equi.dtype == np.uint8
+        self._levels: dict[int, _Level] = {}
+        self._planar: dict[tuple, _PlanarRays] = {}
+        self._cinv: dict[tuple, np.ndarray] = {}
+        self._rays: dict[Camera, _Rays] = {}
+        self.level_shape = self._level_for(camera, self.fov_deg).shape
         self.coarse_views = 0  # how many renders took the coarse-map path (for tests and benches)
 
-    def _ray_planes(self, cols, rows):
-        xs = (np.asarray(cols, np.float64) - (self.width - 1) / 2.0).astype(np.float32)
-        ys = (np.asarray(rows, np.float64) - (self.height - 1) / 2.0).astype(np.float32)
-        return np.meshgrid(xs, ys)
+    # --- per panorama: pyramid levels ---
+
+    def _level_for(self, camera: Camera, hfov: float | None = None) -> _Level:
+        hfov = camera_hfov(camera) if hfov is None else hfov
+        return self._level(needed_width(camera.width, hfov))
+
+    def _level(self, target_width: int) -> _Level:
+        level = self._levels.get(target_width)
+        if level is not None:
+            return level
+        img = pyramid_level(self._equi, target_width)
+        key = img.shape[1]
+        if key in self._levels:  # another target that picks the same level
+            self._levels[target_width] = self._levels[key]
+            return self._levels[key]
+        lh, lw = img.shape[:2]
+        # "wide" source: two turns of longitude, so a view's map can be continuous in u (its
+        # centre longitude plus -180..180) without a modulo; only for levels up to 4096 wide.
+        wide = lw <= WIDE_MAX_WIDTH
+        if self._to_bgr:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2BGRA)
+        elif img.ndim == 3 and self._channels == 1:
+            img = img[:, :, 0]
+        if wide:
+            src = pad_panorama(img, PAD, lead=lw // 2 + PAD, width=2 * lw + 2 * PAD)
+        else:
+            src = pad_panorama(img, PAD)
+        u0 = (lw // 2 if wide else 0) + PAD - 0.5
+        v0 = PAD - 0.5
+        level = _Level((lh, lw) + self._equi.shape[2:], wide, np.ascontiguousarray(src), u0, v0,
+                       lw / (2.0 * math.pi), lh / math.pi)
+        self._levels[target_width] = self._levels[key] = level
+        return level
+
+    # --- per camera: rays ---
+
+    def _planar_rays(self, camera: Camera) -> _PlanarRays:
+        ratio = camera.fx / camera.fy
+        key = (camera.width, camera.height, camera.cx, camera.cy, ratio)
+        rays = self._planar.get(key)
+        if rays is None:
+            w, h = camera.width, camera.height
+            rays = _PlanarRays(*_ray_planes(camera, np.arange(w), np.arange(h)))
+            # coarse grid: nodes every STEP pixels, at camera x = STEP k - 1/2 so that cv2.resize's
+            # half-pixel convention puts pixel x at node coordinate (x + 1/2) / STEP exactly
+            if min(w, h) >= 4 * STEP:
+                nx = math.ceil((w - 0.5) / STEP) + 1
+                ny = math.ceil((h - 0.5) / STEP) + 1
+                rays.cxx, rays.cyy = _ray_planes(camera, np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
+                rays.csize = (nx * STEP, ny * STEP)
+            self._planar[key] = rays
+        return rays
+
+    def _coarse_inverse_norm(self, rays: _PlanarRays, f: float) -> np.ndarray:
+        key = (id(rays), f)
+        cinv = self._cinv.get(key)
+        if cinv is None:
+            cinv = (1.0 / np.sqrt(rays.cxx.astype(np.float64) ** 2 + rays.cyy ** 2 + f ** 2)).astype(np.float32)
+            if len(self._cinv) > 64:
+                self._cinv.clear()
+            self._cinv[key] = cinv
+        return cinv
+
+    def _general_rays(self, camera: Camera) -> _Rays:
+        rays = self._rays.get(camera)
+        if rays is not None:
+            return rays
+        w, h = camera.width, camera.height
+        full, valid = _unit_planes(camera, *np.meshgrid(np.arange(w, dtype=np.float64),
+                                                         np.arange(h, dtype=np.float64)))
+        rays = _Rays(full, None if valid.all() else valid)
+        if rays.valid is None and min(w, h) >= 4 * STEP:
+            nx = math.ceil((w - 0.5) / STEP) + 1
+            ny = math.ceil((h - 0.5) / STEP) + 1
+            gu, gv = np.meshgrid(np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
+            coarse, cvalid = _unit_planes(camera, gu, gv)
+            mid, mvalid = _unit_planes(camera, gu[:-1, :-1] + STEP / 2, gv[:-1, :-1] + STEP / 2)
+            if cvalid.all() and mvalid.all():
+                rays.coarse, rays.mid, rays.csize = coarse, mid, (nx * STEP, ny * STEP)
+        if len(self._rays) >= 16:  # per-view cameras rarely repeat: keep a few
+            self._rays.pop(next(iter(self._rays)))
+        self._rays[camera] = rays
+        return rays
 
     def rotation(self, yaw_deg, pitch_deg, roll_deg=0.0, heading_deg=0.0, pano_pitch_deg=0.0,
                  pano_roll_deg=0.0) -> np.ndarray:
         """Camera-to-panorama rotation of a view (geometry.camera_to_panorama)."""
         return geo.camera_to_panorama_one(yaw_deg, pitch_deg, roll_deg, heading_deg, pano_pitch_deg, pano_roll_deg)
 
-    def _polar(self, r: np.ndarray, xx: np.ndarray, yy: np.ndarray):
-        """(longitude + pi, colatitude, -d_y) in radians of the rays d = r (xx, yy, f).
+    @staticmethod
+    def _polar(r, xx: np.ndarray, yy: np.ndarray, zz, su: float):
+        """(longitude + pi, colatitude, -d_y) in radians of the rays d = r (xx, yy, zz), zz a plane or,
+        for a planar camera, the focal length.
 
         Longitude + pi = atan2(-d_x, -d_z) lies in [0, 2 pi), jumping only at the back meridian.
         """
-        f = self._f
         (a, b, c), (d, e, g), (h, i, j) = r  # python floats: cheaper to pass to cv2
-        nx = cv2.addWeighted(xx, -a, yy, -b, -c * f)
-        ny = cv2.addWeighted(xx, -d, yy, -e, -g * f)
-        nz = cv2.addWeighted(xx, -h, yy, -i, -j * f)
-        if self._su <= FAST_ATAN_MAX_SCALE:
+        if isinstance(zz, np.ndarray):
+            nx = cv2.scaleAdd(zz, -c, cv2.addWeighted(xx, -a, yy, -b, 0.0))
+            ny = cv2.scaleAdd(zz, -g, cv2.addWeighted(xx, -d, yy, -e, 0.0))
+            nz = cv2.scaleAdd(zz, -j, cv2.addWeighted(xx, -h, yy, -i, 0.0))
+        else:
+            f = zz
+            nx = cv2.addWeighted(xx, -a, yy, -b, -c * f)
+            ny = cv2.addWeighted(xx, -d, yy, -e, -g * f)
+            nz = cv2.addWeighted(xx, -h, yy, -i, -j * f)
+        if su <= FAST_ATAN_MAX_SCALE:
             hyp, lon = cv2.cartToPolar(nz, nx)
             colat = cv2.phase(ny, hyp)
         else:
@@ -163,45 +276,84 @@ class PanoramaSampler:
             colat = np.arctan2(hyp, ny)
         return lon, colat, ny
 
-    def sampling_map(self, rotation: np.ndarray):
-        """(map_x, map_y): float32 cv2.remap coordinates into the padded level for camera->panorama R.
+    def sampling_map(self, rotation: np.ndarray, camera: Camera | None = None):
+        """(map_x, map_y): float32 cv2.remap coordinates into the padded level for camera->panorama R."""
+        map1, map2, _, _ = self.sampling_maps(rotation, camera)
+        return map1, map2
+
+    def sampling_maps(self, rotation: np.ndarray, camera: Camera | None = None, hfov: float | None = None):
+        """(map_x, map_y, valid, level): the remap coordinates into `level`'s padded source for the
+        camera-to-panorama rotation R, and the pixels with a ray (None: all of them).
 
         The view's centre longitude is split off (R = Ry(centre) R'), so that in the wide source
         the map of R' plus a constant offset is continuous over the whole view unless it contains
         its own back meridian. A jump there is a jump of exactly one panorama width, which the
         wrapped padding makes harmless (each pixel reads its own neighbourhood).
         When no pole is near the view, the map is computed on a coarse grid and upsampled
-        bilinearly (cv2.resize); otherwise (and on the fine levels) at every pixel.
+        bilinearly (cv2.resize); otherwise (and on the fine levels) at every pixel. A planar
+        (pinhole) camera decides by a bound on the map's curvature; any other camera by checking
+        the coarse map at the cells' centres.
         """
+        if camera is None:
+            camera, hfov = self.camera, self.fov_deg
+        lvl = self._level_for(camera, hfov)
+        su, sv = lvl.su, lvl.sv
         r = np.asarray(rotation, np.float64).tolist()
-        u0 = self._u0
-        if self._wide:
+        u0 = lvl.u0
+        if lvl.wide:
             centre = math.atan2(r[0][2], r[2][2])
             c, s = math.cos(centre), math.sin(centre)
             r0, r2 = r[0], r[2]
             r = [[c * r0[k] - s * r2[k] for k in range(3)], r[1], [s * r0[k] + c * r2[k] for k in range(3)]]
-            u0 += centre * self._su
-        if self._coarse:
-            lon, colat, ny = self._polar(r, self._cxx, self._cyy)
+            u0 += centre * su
+        v0 = lvl.v0
+        w, h = camera.width, camera.height
+        if camera.PLANAR:
+            rays = self._planar_rays(camera)
+            f = camera.fx
+            if lvl.wide and rays.cxx is not None:
+                lon, colat, ny = self._polar(r, rays.cxx, rays.cyy, f, su)
+                lo, hi, _, _ = cv2.minMaxLoc(lon)
+                ylo, yhi, _, _ = cv2.minMaxLoc(cv2.multiply(ny, self._coarse_inverse_norm(rays, f)))
+                q2 = 1.0 - max(ylo * ylo, yhi * yhi)
+                # interpolation error ~ STEP^2 |d2u/dx2|, which grows as 1 / (f q)^2 near a pole (q = sine
+                # of a ray's angle to the polar axis); COARSE_TOL is calibrated against a float64
+                # reference so the map stays within 0.1 level pixels (tests/test_perspective.py)
+                qmin2 = STEP ** 2 * max(su, sv) / (COARSE_TOL * f ** 2)
+                if hi - lo < math.pi and q2 > qmin2:
+                    return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
+            lon, colat, _ = self._polar(r, rays.xx, rays.yy, f, su)
+            return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), None, lvl)
+        rays = self._general_rays(camera)
+        if lvl.wide and rays.coarse is not None:
+            lon, colat, _ = self._polar(r, *rays.coarse, su)
             lo, hi, _, _ = cv2.minMaxLoc(lon)
-            ylo, yhi, _, _ = cv2.minMaxLoc(cv2.multiply(ny, self._cinv))
-            q2 = 1.0 - max(ylo * ylo, yhi * yhi)
-            if hi - lo < math.pi and q2 > self._qmin2:
-                self.coarse_views += 1
-                o, size = STEP // 2, self._csize
-                rows, cols = slice(o, o + self.height), slice(o, o + self.width)
-                # two single-channel maps remap faster than one two-channel map
-                return (cv2.resize(cv2.addWeighted(lon, self._su, lon, 0.0, u0), size)[rows, cols],
-                        cv2.resize(cv2.addWeighted(colat, self._sv, colat, 0.0, self._v0), size)[rows, cols])
-        lon, colat, _ = self._polar(r, self._xx, self._yy)
-        return (cv2.addWeighted(lon, self._su, lon, 0.0, u0),
-                cv2.addWeighted(colat, self._sv, colat, 0.0, self._v0))
+            if hi - lo < math.pi:
+                mlon, mcolat, _ = self._polar(r, *rays.mid, su)
+                err = max(_centre_error(lon, mlon) * su, _centre_error(colat, mcolat) * sv)
+                if err < COARSE_CHECK_TOL:
+                    return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
+        lon, colat, _ = self._polar(r, *rays.planes, su)
+        return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
+
+    def _coarse_maps(self, lon, colat, su, sv, u0, v0, size, w, h):
+        self.coarse_views += 1
+        o = STEP // 2
+        rows, cols = slice(o, o + h), slice(o, o + w)
+        # two single-channel maps remap faster than one two-channel map
+        return (cv2.resize(cv2.addWeighted(lon, su, lon, 0.0, u0), size)[rows, cols],
+                cv2.resize(cv2.addWeighted(colat, sv, colat, 0.0, v0), size)[rows, cols])
 
     def render(self, yaw_deg, pitch_deg, roll_deg=0.0, *, heading_deg=0.0, pano_pitch_deg=0.0,
-               pano_roll_deg=0.0) -> np.ndarray:
+               pano_roll_deg=0.0, camera: Camera | None = None, hfov_deg: float | None = None) -> np.ndarray:
+        """The view's crop (camera.height, camera.width[, channels]); pixels without a ray (outside
+        the camera's valid field) are FILL. hfov_deg: the camera's horizontal fov if the caller has it
+        (it picks the pyramid level; computed from the camera otherwise)."""
         r = self.rotation(yaw_deg, pitch_deg, roll_deg, heading_deg, pano_pitch_deg, pano_roll_deg)
-        map1, map2 = self.sampling_map(r)
-        out = cv2.remap(self._src, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        map1, map2, valid, lvl = self.sampling_maps(r, camera, hfov_deg)
+        out = cv2.remap(lvl.src, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if valid is not None:
+            out[~valid] = FILL
         if self._to_bgr:
             return cv2.cvtColor(out, cv2.COLOR_BGRA2BGR)
         if out.ndim == 2 and self._channels:
@@ -209,6 +361,37 @@ class PanoramaSampler:
         return out
 
 
-def e2p(equi, yaw_deg, pitch_deg, roll_deg=0.0, fov_deg=90.0, width=256, height=256) -> np.ndarray:
+def _ray_planes(camera: Camera, cols, rows):
+    """A planar camera's (x, y) planes in pixels of the focal length fx: x = u - cx, y = (v - cy) fx / fy."""
+    xs = (np.asarray(cols, np.float64) - camera.cx).astype(np.float32)
+    ys = np.asarray(rows, np.float64) - camera.cy
+    if camera.fy != camera.fx:
+        ys = ys * (camera.fx / camera.fy)
+    return np.meshgrid(xs, ys.astype(np.float32))
+
+
+def _unit_planes(camera: Camera, u: np.ndarray, v: np.ndarray):
+    """Float32 (x, y, z) planes of the camera's unit rays through pixels (u, v), and which are valid
+    (invalid ones hold the optical axis, so every map value stays finite; the crop fills them)."""
+    rays, valid = camera.pixel_to_ray(u, v)
+    rays[~valid] = (0.0, 0.0, 1.0)
+    return tuple(np.ascontiguousarray(rays[..., k], dtype=np.float32) for k in range(3)), valid
+
+
+def _centre_error(nodes: np.ndarray, centres: np.ndarray) -> float:
+    """Largest difference between values at the cells' centres and the mean of each cell's corners
+    (what bilinear upsampling puts there)."""
+    interp = 0.25 * (nodes[:-1, :-1] + nodes[1:, :-1] + nodes[:-1, 1:] + nodes[1:, 1:])
+    return float(np.abs(interp - centres).max())
+
+
+def camera_hfov(camera: Camera, nominal: float | None = None) -> float:
+    """The camera's horizontal fov in degrees (for the pyramid level): `nominal` when the caller
+    knows it exactly (the drawn fov), else computed from the lens."""
+    return float(nominal) if nominal is not None else camera.hfov_deg
+
+
+def e2p(equi, yaw_deg, pitch_deg, roll_deg=0.0, fov_deg=90.0, width=256, height=256,
+        camera: Camera | None = None) -> np.ndarray:
     """One crop (height, width) of a panorama; for many views of one panorama use PanoramaSampler."""
-    return PanoramaSampler(equi, width, height, fov_deg).render(yaw_deg, pitch_deg, roll_deg)
+    return PanoramaSampler(equi, width, height, fov_deg, camera=camera).render(yaw_deg, pitch_deg, roll_deg)

@@ -1,0 +1,429 @@
+"""Lens models: pixel <-> unit ray, both directions, vectorised, float64 (numpy in, numpy out).
+
+Every model here is radially symmetric about the principal point. A pixel (u, v) in OpenCV's index
+convention (pixel (i, j)'s centre at (i, j), as in `geometry.intrinsics`) has normalised image
+coordinates x = (u - cx) / fx, y = (v - cy) / fy; at radius r = hypot(x, y) it sees the ray at
+incidence angle theta from the optical axis (+z) with the same azimuth:
+
+    ray = (sin theta * x / r, sin theta * y / r, cos theta)      (OpenCV camera axes: x right, y down)
+
+A model is its radial profile r = radius(theta) (increasing from radius(0) = 0 with slope 1) and its
+inverse theta(r), both on the model's valid field theta < theta_max (r < r_max = radius(theta_max)):
+
+    pinhole   r = tan theta                                          theta < 90 deg
+    radial    r = t (1 + k1 t^2 + k2 t^4), t = tan theta (Brown)     theta < 90 deg, before the fold dr/dt = 0
+    division  tan theta = r / (1 + k1 r^2) (Fitzgibbon, one param)    k1 <= 0: theta < 180 deg; k1 > 0: r < 1/sqrt(k1)
+    kb        r = theta (1 + k1 th^2 + k2 th^4 + k3 th^6 + k4 th^8)  theta < 180 deg, before the fold (Kannala-Brandt,
+                                                                     OpenCV's fisheye model)
+    ucm       r = sin theta / (xi + cos theta) (unified, Mei/Geyer)   xi <= 1: theta < acos(-xi); xi > 1: theta <
+                                                                     acos(-1/xi), r < 1/sqrt(xi^2 - 1)
+
+Where a direction has no closed form (radial: pixel -> ray; kb: pixel -> ray) it is solved by a
+safeguarded Newton iteration (`solve_monotone`): Newton steps kept inside a bracket that shrinks with
+the residual's sign, bisection whenever a step would leave it. The profile is increasing on the
+valid field, so it converges for every r in [0, r_max) to ~1e-15 relative (60 iterations at most).
+Outside the valid field the result is invalid: `valid` False and the ray (or pixel) NaN. The
+renderer fills such pixels with 0 (black). `division` ray -> pixel is the closed-form root of
+k1 sin(theta) r^2 - cos(theta) r + sin(theta) = 0, `ucm` is closed form both ways.
+
+A new model is one subclass: its PARAMS, `radius`, `theta`, `theta_max` (and `check_params`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import ClassVar
+
+import numpy as np
+
+from datagen import DatagenError
+
+FOV_AXES = ("horizontal", "vertical", "long")
+FOV_KINDS = ("image", "focal")
+NEWTON_MAX_ITERATIONS = 60
+
+
+def solve_monotone(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
+    """x in [0, hi] with g(x) = target, for g increasing on [0, hi] with g(0) = 0 (hi may be inf).
+
+    Safeguarded Newton: each step is taken if it stays inside the current bracket [lo, up], which
+    shrinks with the sign of g(x) - target; otherwise the bracket's midpoint. Targets must lie in
+    [0, g(hi)); the caller masks the others out."""
+    target = np.asarray(target, np.float64)
+    lo = np.zeros_like(target)
+    if math.isfinite(hi):
+        up = np.full_like(target, hi)
+    else:  # an upper bracket by doubling (g grows without bound on an unbounded field)
+        up = np.maximum(target, 1.0)
+        for _ in range(64):
+            short = g(up) < target
+            if not short.any():
+                break
+            up = np.where(short, 2.0 * up, up)
+    x = np.minimum(target, up)  # r = theta to first order for every model
+    for _ in range(NEWTON_MAX_ITERATIONS):
+        res = g(x) - target
+        lo = np.where(res < 0, x, lo)
+        up = np.where(res > 0, x, up)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = x - res / dg(x)
+        inside = (step >= lo) & (step <= up) & np.isfinite(step)
+        new = np.where(res == 0, x, np.where(inside, step, 0.5 * (lo + up)))
+        done = np.abs(new - x) <= 1e-15 * np.abs(x)
+        x = new
+        if done.all():
+            break
+    return x
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A lens model with intrinsics: width x height pixels, focal lengths fx, fy and principal point
+    cx, cy in pixels (OpenCV index convention), and the model's PARAMS (in order) as `params`."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    params: tuple = field(default=())
+
+    model: ClassVar[str] = ""
+    PARAMS: ClassVar[tuple[str, ...]] = ()
+    PLANAR: ClassVar[bool] = False  # rays are (x, y, 1) up to scale: the renderer's fast path
+
+    def __post_init__(self):
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise DatagenError(f"camera {name} must be a positive integer, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        for name in ("fx", "fy", "cx", "cy"):
+            v = float(getattr(self, name))
+            if not math.isfinite(v) or (name in ("fx", "fy") and v <= 0):
+                raise DatagenError(f"camera {name} must be {'positive and ' if name[0] == 'f' else ''}finite, "
+                                   f"got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        params = tuple(float(p) for p in self.params)
+        if len(params) != len(self.PARAMS):
+            raise DatagenError(f"{self.model} camera takes {len(self.PARAMS)} parameter(s) "
+                               f"({', '.join(self.PARAMS) or 'none'}), got {len(params)}")
+        for name, v in zip(self.PARAMS, params):
+            if not math.isfinite(v):
+                raise DatagenError(f"{self.model} camera: {name} must be finite, got {v!r}")
+        object.__setattr__(self, "params", params)
+        self.check_params()
+
+    # --- what a model defines ---
+
+    def check_params(self) -> None:
+        """Refuse parameters the model does not allow (one-line DatagenError)."""
+
+    def radius(self, theta):
+        """Normalised image radius of the ray at incidence angle theta (radians), on the valid field."""
+        raise NotImplementedError
+
+    def theta(self, r):
+        """Incidence angle (radians) of the ray seen at normalised radius r < r_max."""
+        raise NotImplementedError
+
+    @property
+    def theta_max(self) -> float:
+        """The valid field: rays with theta < theta_max (radians) have a pixel."""
+        raise NotImplementedError
+
+    # --- derived ---
+
+    @property
+    def r_max(self) -> float:
+        """The valid field in the image: pixels at normalised radius r < r_max have a ray (may be inf)."""
+        t = self.theta_max
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            r = float(self.radius(np.float64(t)))
+        return r if math.isfinite(r) and r >= 0 else math.inf
+
+    def param(self, name: str) -> float:
+        return self.params[self.PARAMS.index(name)]
+
+    def normalized(self, u, v):
+        return (np.asarray(u, np.float64) - self.cx) / self.fx, (np.asarray(v, np.float64) - self.cy) / self.fy
+
+    def pixel_to_ray(self, u, v):
+        """(rays (..., 3) unit float64, valid (...) bool) through pixels (u, v); invalid rays are NaN."""
+        x, y = self.normalized(u, v)
+        r = np.hypot(x, y)
+        valid = r < self.r_max
+        theta = self.theta(np.where(valid, r, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(r > 0, np.sin(theta) / r, 1.0)  # sin(theta)/r -> 1 at the centre (slope 1)
+        rays = np.stack([x * scale, y * scale, np.cos(theta)], axis=-1)
+        rays[~valid] = np.nan
+        return rays, valid
+
+    def ray_to_pixel(self, rays):
+        """(u, v, valid) of camera-frame directions (..., 3), any length; invalid pixels are NaN."""
+        d = np.asarray(rays, np.float64)
+        X, Y, Z = d[..., 0], d[..., 1], d[..., 2]
+        rho = np.hypot(X, Y)
+        theta = np.arctan2(rho, Z)
+        valid = (theta < self.theta_max) & ((rho > 0) | (Z > 0))
+        r = self.radius(np.where(valid, theta, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(rho > 0, r / rho, 0.0)
+        u = np.where(valid, self.fx * X * scale + self.cx, np.nan)
+        v = np.where(valid, self.fy * Y * scale + self.cy, np.nan)
+        return u, v, valid
+
+    def pixel_rays(self):
+        """(rays (height, width, 3), valid (height, width)) through every pixel centre."""
+        u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
+        return self.pixel_to_ray(u, v)
+
+    def in_image(self, u, v):
+        """Pixels inside the image: u in [-0.5, width - 0.5), v likewise (index convention)."""
+        u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+        return (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
+
+    def _edge_angle(self, du: float, dv: float) -> float:
+        """Incidence angle (radians) of the image edge du, dv pixels from the principal point (clipped
+        to the valid field)."""
+        r = min(math.hypot(du / self.fx, dv / self.fy), self.r_max)
+        return float(self.theta(np.float64(r))) if r < math.inf else self.theta_max
+
+    @property
+    def hfov_deg(self) -> float:
+        """Angle between the rays through the left and right edge midpoints (through cy), degrees."""
+        return math.degrees(self._edge_angle(self.cx + 0.5, 0) + self._edge_angle(self.width - 0.5 - self.cx, 0))
+
+    @property
+    def vfov_deg(self) -> float:
+        """Angle between the rays through the top and bottom edge midpoints (through cx), degrees."""
+        return math.degrees(self._edge_angle(0, self.cy + 0.5) + self._edge_angle(0, self.height - 0.5 - self.cy))
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def resized(self, width: int, height: int) -> "Camera":
+        """The same camera after resizing the image to width x height: pixel edges scale, so the
+        continuous coordinate u + 1/2 scales by width' / width (index convention)."""
+        sx, sy = width / self.width, height / self.height
+        return replace(self, width=int(width), height=int(height), fx=self.fx * sx, fy=self.fy * sy,
+                       cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5)
+
+    def with_focal(self, f: float) -> "Camera":
+        return replace(self, fx=float(f), fy=float(f) * self.fy / self.fx)
+
+    def to_dict(self) -> dict:
+        """The manifest's camera fields (views.parquet)."""
+        return {"camera_model": self.model, "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
+                "camera_params": list(self.params)}
+
+    # --- construction from a field of view ---
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, fov_deg: float, *, axis: str = "horizontal", kind: str = "image",
+                 params=()) -> "Camera":
+        """Square pixels, the principal point at the image centre ((width - 1) / 2, (height - 1) / 2),
+        and the focal length that gives `fov_deg` across the image along `axis` (horizontal: the
+        width, vertical: the height, long: the longer side).
+
+        kind "image": the fov is the angle between the rays through the two edge midpoints on that
+        axis, under this lens (f = (side / 2) / radius(fov / 2)); kind "focal": f is the pinhole
+        focal length of that fov, (side / 2) / tan(fov / 2), whatever the lens (GeoCalib's convention).
+        The two agree for the pinhole."""
+        if axis not in FOV_AXES:
+            raise DatagenError(f"fov axis {axis!r}: use {', '.join(FOV_AXES)}")
+        if kind not in FOV_KINDS:
+            raise DatagenError(f"fov kind {kind!r}: use {', '.join(FOV_KINDS)}")
+        side = {"horizontal": width, "vertical": height, "long": max(width, height)}[axis]
+        probe = cls(width, height, 1.0, 1.0, (width - 1) / 2.0, (height - 1) / 2.0, tuple(params))
+        fov = float(fov_deg)
+        half = np.deg2rad(fov) / 2.0
+        if kind == "focal":
+            if not 0.0 < fov < 180.0:
+                raise DatagenError(f"fov {fov:g} (kind focal) must be in (0, 180) degrees")
+            f = (side / 2.0) / np.tan(half)
+        else:
+            limit = 2.0 * math.degrees(probe.theta_max)
+            if not 0.0 < fov < limit:
+                raise DatagenError(f"fov {fov:g} is outside the {cls.model} camera's valid field "
+                                   f"(0, {limit:.6g}) degrees{probe._describe()}")
+            f = (side / 2.0) / probe.radius(half)
+        return replace(probe, fx=f, fy=f)
+
+    def _describe(self) -> str:
+        return f" with {', '.join(f'{n}={v:g}' for n, v in zip(self.PARAMS, self.params))}" if self.PARAMS else ""
+
+
+class Pinhole(Camera):
+    model = "pinhole"
+    PLANAR = True
+
+    def radius(self, theta):
+        return np.tan(theta)
+
+    def theta(self, r):
+        return np.arctan(r)
+
+    @property
+    def theta_max(self) -> float:
+        return math.pi / 2
+
+    @property
+    def r_max(self) -> float:
+        return math.inf
+
+
+class Radial(Camera):
+    """Brown's radial distortion on the pinhole's image plane: r = t (1 + k1 t^2 + k2 t^4), t = tan theta."""
+    model = "radial"
+    PARAMS = ("k1", "k2")
+
+    def _g(self, t):
+        k1, k2 = self.params
+        t2 = t * t
+        return t * (1.0 + t2 * (k1 + k2 * t2))
+
+    def _dg(self, t):
+        k1, k2 = self.params
+        t2 = t * t
+        return 1.0 + t2 * (3.0 * k1 + 5.0 * k2 * t2)
+
+    @property
+    def t_max(self) -> float:
+        """The fold: the smallest t > 0 where dr/dt = 1 + 3 k1 t^2 + 5 k2 t^4 = 0 (inf if none)."""
+        k1, k2 = self.params
+        return _first_positive_root_sqrt([5.0 * k2, 3.0 * k1, 1.0])
+
+    def radius(self, theta):
+        return self._g(np.tan(theta))
+
+    def theta(self, r):
+        return np.arctan(solve_monotone(self._g, self._dg, r, self.t_max))
+
+    @property
+    def theta_max(self) -> float:
+        return math.atan(self.t_max) if math.isfinite(self.t_max) else math.pi / 2
+
+    @property
+    def r_max(self) -> float:
+        t = self.t_max
+        return float(self._g(t)) if math.isfinite(t) else math.inf
+
+
+class Division(Camera):
+    """Fitzgibbon's one-parameter division model: the ray through normalised (x, y) is (x, y, 1 + k1 r^2)."""
+    model = "division"
+    PARAMS = ("k1",)
+
+    def radius(self, theta):
+        (k,) = self.params
+        s, c = np.sin(theta), np.cos(theta)
+        with np.errstate(invalid="ignore"):
+            return 2.0 * s / (c + np.sqrt(c * c - 4.0 * k * s * s))  # the root on the near branch
+
+    def theta(self, r):
+        (k,) = self.params
+        return np.arctan2(r, 1.0 + k * r * r)
+
+    @property
+    def theta_max(self) -> float:
+        (k,) = self.params
+        return math.atan(0.5 / math.sqrt(k)) if k > 0 else math.pi
+
+    @property
+    def r_max(self) -> float:
+        (k,) = self.params
+        return 1.0 / math.sqrt(k) if k > 0 else math.inf
+
+
+class KannalaBrandt(Camera):
+    """Kannala-Brandt (OpenCV's fisheye): r = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)."""
+    model = "kb"
+    PARAMS = ("k1", "k2", "k3", "k4")
+
+    def _g(self, th):
+        k1, k2, k3, k4 = self.params
+        t2 = th * th
+        return th * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+    def _dg(self, th):
+        k1, k2, k3, k4 = self.params
+        t2 = th * th
+        return 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
+
+    @property
+    def theta_max(self) -> float:
+        k1, k2, k3, k4 = self.params
+        return min(math.pi, _first_positive_root_sqrt([9.0 * k4, 7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]))
+
+    def radius(self, theta):
+        return self._g(theta)
+
+    def theta(self, r):
+        return solve_monotone(self._g, self._dg, r, self.theta_max)
+
+
+class Unified(Camera):
+    """The unified camera model (Mei, Geyer): the ray is projected from a point xi behind the centre."""
+    model = "ucm"
+    PARAMS = ("xi",)
+
+    def check_params(self) -> None:
+        if self.params[0] < 0:
+            raise DatagenError(f"ucm camera: xi must be >= 0, got {self.params[0]:g}")
+
+    def radius(self, theta):
+        (xi,) = self.params
+        return np.sin(theta) / (xi + np.cos(theta))
+
+    def theta(self, r):
+        (xi,) = self.params
+        r2 = r * r
+        with np.errstate(invalid="ignore"):
+            eta = (xi + np.sqrt(1.0 + (1.0 - xi * xi) * r2)) / (1.0 + r2)
+        return np.arctan2(eta * r, eta - xi)
+
+    @property
+    def theta_max(self) -> float:
+        (xi,) = self.params
+        return math.acos(-xi) if xi <= 1.0 else math.acos(-1.0 / xi)
+
+    @property
+    def r_max(self) -> float:
+        (xi,) = self.params
+        return 1.0 / math.sqrt(xi * xi - 1.0) if xi > 1.0 else math.inf
+
+
+def _first_positive_root_sqrt(coeffs) -> float:
+    """sqrt of the smallest positive real root s of the polynomial (highest power first) in s = x^2;
+    inf when it has none."""
+    c = np.trim_zeros(np.asarray(coeffs, np.float64), "f")
+    if len(c) <= 1:
+        return math.inf
+    roots = np.roots(c)
+    real = roots[np.abs(roots.imag) <= 1e-12 * np.maximum(1.0, np.abs(roots.real))].real
+    pos = real[real > 0]
+    return math.sqrt(float(pos.min())) if len(pos) else math.inf
+
+
+CAMERA_MODELS: dict[str, type[Camera]] = {c.model: c for c in (Pinhole, Radial, Division, KannalaBrandt, Unified)}
+
+
+def camera_class(model: str) -> type[Camera]:
+    try:
+        return CAMERA_MODELS[model]
+    except KeyError:
+        raise DatagenError(f"camera model {model!r}: use {', '.join(CAMERA_MODELS)}") from None
+
+
+def camera_from_dict(d: dict) -> Camera:
+    """The camera of a manifest row (the fields `Camera.to_dict` writes, plus width and height)."""
+    cls = camera_class(d["camera_model"])
+    return cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], tuple(d.get("camera_params") or ()))
+
+
+__all__ = ["CAMERA_MODELS", "Camera", "Division", "FOV_AXES", "FOV_KINDS", "KannalaBrandt", "Pinhole", "Radial",
+           "Unified", "camera_class", "camera_from_dict", "solve_monotone"]
