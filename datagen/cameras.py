@@ -180,6 +180,13 @@ class Camera:
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
         return self.pixel_to_ray(u, v)
 
+    def all_pixels_valid(self) -> bool:
+        """Every pixel centre has a ray: the valid field is the disc r < r_max (an ellipse in pixels),
+        so it holds when the four corner pixels are inside (a model that overrides pixel_to_ray with
+        another field must override this too)."""
+        x, y = self.normalized([0.0, self.width - 1.0], [0.0, self.height - 1.0])
+        return bool(np.hypot(np.abs(x).max(), np.abs(y).max()) < self.r_max)
+
     def in_image(self, u, v):
         """Pixels inside the image: u in [-0.5, width - 0.5), v likewise (index convention)."""
         u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)

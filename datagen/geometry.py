@@ -20,6 +20,10 @@ turns clockwise on screen), and a horizontal fov. Its camera-to-frame rotation i
 and the manifests store R = R_c2w.T (world to camera). The relative rotation of a pair is
     R_rel = R2 @ R1.T   (camera-1 coordinates to camera-2 coordinates).
 
+Gravity in a camera is the world's down direction (+y) in camera coordinates, R (0, 1, 0);
+a zero-pitch, zero-roll camera sees it as (0, 1, 0), image down. Lens models (pixel <-> ray) are in
+`datagen.cameras`, with the same pixel convention as `intrinsics` here.
+
 Labels: angles wrap to [-180, 180); bin k of 360 covers [-180 + k, -179 + k) deg.
 Overlap class from the geodesic angle of R_rel: large < 45 <= small <= 90 < none.
 """
@@ -124,6 +128,12 @@ def camera_to_panorama_one(yaw_deg: float, pitch_deg: float, roll_deg: float = 0
     r = _scalar_c2w(float(heading_deg) + float(yaw_deg), float(pitch_deg), float(roll_deg))
     p = _scalar_c2w(float(heading_deg), float(pano_pitch_deg), float(pano_roll_deg))
     return np.array([[sum(p[k][i] * r[k][j] for k in range(3)) for j in range(3)] for i in range(3)])
+
+
+def gravity_in_camera(r_w2c: np.ndarray) -> np.ndarray:
+    """Gravity (world down, +y of the world frame) in camera coordinates: R (0, 1, 0), the middle
+    column of each world-to-camera rotation (..., 3, 3); unit. The world's up is its negative."""
+    return np.asarray(r_w2c, np.float64)[..., :, 1]
 
 
 def relative_rotation(r1_w2c: np.ndarray, r2_w2c: np.ndarray) -> np.ndarray:

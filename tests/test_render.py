@@ -466,26 +466,37 @@ def test_cli_out_in_the_panorama_folder_is_refused(tmp_path, panos):
 
 
 def test_view_json_is_byte_for_byte_json_dumps():
-    """The spliced JSON encoder against the plain one (the stdlib json.dumps of the same dict)."""
-    from datagen.views.samples import ViewJson
+    """The spliced JSON encoder against the plain one (the stdlib json.dumps of the same dict), with
+    one camera for every view (its fields constant) and with per-view cameras (spliced too)."""
+    from datagen.views.samples import CAMERA_FIELDS, PER_VIEW, ViewJson
     rng = np.random.default_rng(5)
     edge = [0.0, -0.0, 1e-300, -1e300, 5e-324, 0.1, 1 / 3, 179.99999999999997, -180.0, 1e16, 123456789.125]
     for trial in range(40):
         floats = list(rng.uniform(-200, 200, 16) * 10.0 ** rng.integers(-8, 8, 16)) + edge
         pick = lambda: float(floats[rng.integers(len(floats))])  # noqa: E731
+        camera = lambda: {"roll_deg": pick(), "fov_deg": pick(), "width": int(rng.integers(8, 9000)),  # noqa: E731
+                          "height": int(rng.integers(8, 9000)), "vfov_deg": pick(),
+                          "camera_model": ["pinhole", "radial", "kb"][trial % 3], "fx": pick(), "fy": pick(),
+                          "cx": pick(), "cy": pick(), "camera_params": [pick() for _ in range(trial % 5)]}
         const = {"pano_id": ["a", "ü-ñ \"q\" \\ /\t", "日本", "x" * 50][trial % 4], "scene_id": f"s{trial}",
-                 "roll_deg": 0.0, "fov_deg": pick(), "width": int(rng.integers(8, 9000)),
-                 "height": int(rng.integers(8, 9000)), "heading_deg": pick(), "pano_pitch_deg": pick(),
+                 "heading_deg": pick(), "pano_pitch_deg": pick(),
                  "pano_roll_deg": pick(), "east_m": math.nan if trial % 3 == 0 else pick(),
                  "north_m": math.nan if trial % 3 == 0 else pick(), "up_m": math.nan if trial % 2 else pick()}
-        enc = ViewJson(const)
+        per_camera = trial % 2 == 1
+        varying = PER_VIEW + CAMERA_FIELDS if per_camera else PER_VIEW
+        if not per_camera:
+            const.update(camera())
+        enc = ViewJson(const, varying)
+        assert enc.varying == tuple(f for f in VIEW_JSON_FIELDS if f in varying)
         for k in range(5):
             view = {"view_id": f"{const['pano_id']}_{k:04d}", "yaw_deg": pick(), "pitch_deg": pick(),
-                    "world_yaw_deg": pick(), "rotation": [pick() for _ in range(9)]}
+                    "world_yaw_deg": pick(), "rotation": [pick() for _ in range(9)],
+                    "gravity": [pick() for _ in range(3)], **(camera() if per_camera else {})}
             d = {f: ({**const, **view}[f]) for f in VIEW_JSON_FIELDS}
             d = {f: (None if isinstance(v, float) and math.isnan(v) else v) for f, v in d.items()}
             want = json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
-            assert enc.encode(view["view_id"], view["yaw_deg"], view["pitch_deg"], view["world_yaw_deg"],
-                              view["rotation"]) == want
+            assert enc.encode(*(view[f] for f in enc.varying)) == want
     with pytest.raises(ValueError, match="heading_deg"):
-        ViewJson({**const, "heading_deg": math.nan})  # NaN is null only for a missing position
+        ViewJson({**const, **camera(), "heading_deg": math.nan})  # NaN is null only for a missing position
+    with pytest.raises(ValueError, match="gravity"):
+        ViewJson({**const, **camera()}).encode("v", 0.0, 0.0, 0.0, [0.0] * 9, [0.0, math.nan, 0.0])

@@ -27,6 +27,11 @@ VIEW_SCHEMA = pa.schema([
     ("heading_deg", pa.float64()), ("pano_pitch_deg", pa.float64()), ("pano_roll_deg", pa.float64()),
     ("world_yaw_deg", pa.float64()), ("east_m", pa.float64()), ("north_m", pa.float64()),
     ("up_m", pa.float64()), ("rotation", pa.list_(pa.float64())),
+    # -- the view's camera (datagen.cameras; manifests/views.md): lens model, intrinsics in OpenCV's
+    # -- index convention, the model's parameters, the vertical fov, gravity (world down) in the camera
+    ("camera_model", pa.string()), ("fx", pa.float64()), ("fy", pa.float64()), ("cx", pa.float64()),
+    ("cy", pa.float64()), ("camera_params", pa.list_(pa.float64())), ("vfov_deg", pa.float64()),
+    ("gravity", pa.list_(pa.float64())),
 ])
 # The per-view JSON member holds every column except where the JPEG sits (not known inside the tar).
 VIEW_JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in ("shard", "offset", "size")]

@@ -12,6 +12,7 @@ import numpy as np
 from datagen import DatagenError, seeding, storage
 from datagen.sources.catalog import Catalog, Panorama
 from datagen.sources.panorama import check_resolution, probe_panorama
+from datagen.views.draws import ViewSpec, check_view_params
 
 
 def check_number(name, value, *, integer=False, lo=None, hi=None, lo_open=False, hi_open=False):
@@ -33,11 +34,16 @@ def check_number(name, value, *, integer=False, lo=None, hi=None, lo_open=False,
     return v
 
 
-def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quality, panos_per_shard) -> dict:
-    """Validated data parameters (the ones recorded in dataset.json and compared on reruns)."""
+def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quality, panos_per_shard,
+                 yaw=None, pitch=None, roll=0.0, fov_axis="horizontal", fov_kind="image", aspect=1.0,
+                 portrait=0.0, lens="pinhole", lens_params=None, lens_fit="fill") -> dict:
+    """Validated data parameters (the ones recorded in dataset.json and compared on reruns).
+
+    fov, yaw, pitch, roll, aspect and the lens parameters are numbers or distributions
+    (`datagen.views.distributions`); they are recorded as canonical text (numbers stay numbers)."""
     p = {"views_per_pano": check_number("views-per-pano", views_per_pano, integer=True, lo=1),
          "size": check_number("size", size, integer=True, lo=8, hi=8192),
-         "fov": check_number("fov", fov, lo=0.0, hi=180.0, lo_open=True, hi_open=True),
+         "fov": fov,
          "pitch_min": check_number("pitch-min", pitch_min, lo=-90.0, hi=90.0),
          "pitch_max": check_number("pitch-max", pitch_max, lo=-90.0, hi=90.0),
          "seed": seeding.check_seed(seed),
@@ -45,6 +51,11 @@ def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quali
          "panos_per_shard": check_number("panos-per-shard", panos_per_shard, integer=True, lo=1)}
     if p["pitch_min"] > p["pitch_max"]:
         raise DatagenError(f"pitch range [{p['pitch_min']:g}, {p['pitch_max']:g}]: pitch-min is above pitch-max")
+    if isinstance(fov, (int, float)) and not isinstance(fov, bool) and lens == "pinhole" and fov_kind == "image":
+        p["fov"] = check_number("fov", fov, lo=0.0, hi=180.0, lo_open=True, hi_open=True)
+    p.update(yaw=yaw, pitch=pitch, roll=roll, fov_axis=fov_axis, fov_kind=fov_kind, aspect=aspect,
+             portrait=portrait, lens=lens, lens_params=lens_params, lens_fit=lens_fit)
+    p.update(check_view_params(p))
     return p
 
 
@@ -62,7 +73,8 @@ def _probe(p: Panorama, params: dict, allow_small: bool) -> str | None:
     try:
         head = probe_panorama(p.path)
         if not allow_small:
-            check_resolution(p.path, head.width, head.height, params["size"], params["fov"])
+            check_resolution(p.path, head.width, head.height, params["size"],
+                             ViewSpec.from_params(params).fov.support[1])
     except DatagenError as e:
         return str(e)
     return None

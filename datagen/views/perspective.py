@@ -29,7 +29,7 @@ FAST_ATAN_MAX_SCALE = 4096 / (2 * math.pi)
 WIDE_MAX_WIDTH = 4096
 STEP = 4  # coarse-map node spacing, crop pixels
 COARSE_TOL = 2.0  # see PanoramaSampler.sampling_maps (qmin2)
-COARSE_CHECK_TOL = 0.05  # non-planar cameras: largest coarse-map error at the cells' centres, level pixels
+COARSE_CHECK_TOL = 0.08  # non-planar cameras: largest coarse-map error at the cells' centres, level pixels
 FILL = 0  # the value of pixels whose ray is outside the camera's valid field
 PAD = 2  # bilinear needs one pixel around the image; one more absorbs float round-off
 
@@ -224,14 +224,14 @@ class PanoramaSampler:
         return cinv
 
     def _general_rays(self, camera: Camera) -> _Rays:
+        """The camera's rays on the coarse grid (and its cells' centres) when every pixel has a ray;
+        the per-pixel rays are made on first use (`_full_rays`)."""
         rays = self._rays.get(camera)
         if rays is not None:
             return rays
         w, h = camera.width, camera.height
-        full, valid = _unit_planes(camera, *np.meshgrid(np.arange(w, dtype=np.float64),
-                                                         np.arange(h, dtype=np.float64)))
-        rays = _Rays(full, None if valid.all() else valid)
-        if rays.valid is None and min(w, h) >= 4 * STEP:
+        rays = _Rays(None, None)
+        if min(w, h) >= 4 * STEP and camera.all_pixels_valid():
             nx = math.ceil((w - 0.5) / STEP) + 1
             ny = math.ceil((h - 0.5) / STEP) + 1
             gu, gv = np.meshgrid(np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
@@ -242,6 +242,14 @@ class PanoramaSampler:
         if len(self._rays) >= 16:  # per-view cameras rarely repeat: keep a few
             self._rays.pop(next(iter(self._rays)))
         self._rays[camera] = rays
+        return rays
+
+    @staticmethod
+    def _full_rays(camera: Camera, rays: _Rays) -> _Rays:
+        if rays.planes is None:
+            full, valid = _unit_planes(camera, *np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                                                             np.arange(camera.height, dtype=np.float64)))
+            rays.planes, rays.valid = full, (None if valid.all() else valid)
         return rays
 
     def rotation(self, yaw_deg, pitch_deg, roll_deg=0.0, heading_deg=0.0, pano_pitch_deg=0.0,
@@ -333,6 +341,7 @@ class PanoramaSampler:
                 err = max(_centre_error(lon, mlon) * su, _centre_error(colat, mcolat) * sv)
                 if err < COARSE_CHECK_TOL:
                     return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
+        rays = self._full_rays(camera, rays)
         lon, colat, _ = self._polar(r, *rays.planes, su)
         return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
 

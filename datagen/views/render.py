@@ -39,7 +39,8 @@ from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
 UNIT_KEY = "datagen_unit"
 # Parameters that define the bytes written (workers, executor and progress never do).
-DATA_PARAMS = ("views_per_pano", "size", "fov", "pitch_min", "pitch_max", "seed", "quality", "panos_per_shard")
+DATA_PARAMS = ("views_per_pano", "size", "fov", "pitch_min", "pitch_max", "seed", "quality", "panos_per_shard",
+               "yaw", "pitch", "roll", "fov_axis", "fov_kind", "aspect", "portrait", "lens", "lens_params", "lens_fit")
 
 
 
@@ -237,16 +238,26 @@ def _clear(out: Path) -> None:
 def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_pano=100, size=256, fov=90.0,
                    pitch_min=-30.0, pitch_max=30.0, seed=0, workers=None, quality=95, on_error="fail",
                    panos_per_shard=10, overwrite=False, executor="local", ray_address=None,
-                   progress=True, allow_small=False) -> RenderSummary:
+                   progress=True, allow_small=False, yaw=None, pitch=None, roll=0.0, fov_axis="horizontal",
+                   fov_kind="image", aspect=1.0, portrait=0.0, lens="pinhole", lens_params=None,
+                   lens_fit="fill") -> RenderSummary:
     """Render `views_per_pano` views of every panorama into DIR (see the module docstring).
 
+    Per-view cameras (docs/renderer.md; each a number or a distribution, `datagen.views.distributions`):
+    fov (degrees across fov_axis: horizontal, vertical or long; fov_kind image or focal), yaw (default:
+    uniform on [-180, 180)), pitch (default: uniform on [pitch_min, pitch_max]), roll, aspect (long side
+    / short side, size is the long side), portrait (share of views taller than wide), lens (pinhole,
+    radial, division, kb, ucm) with lens_params ({name: distribution} or ["name=distribution", ...])
+    and lens_fit (fill: pixels outside the lens's valid field are black; shrink: narrow the view).
     allow_small: render panoramas under a quarter of needed_width(size, fov) too (refused by default).
     """
     t0 = time.perf_counter()
     if panoramas is not None:
         storage.check_output_path(panoramas, "--panoramas")
     params = check_params(views_per_pano=views_per_pano, size=size, fov=fov, pitch_min=pitch_min,
-                          pitch_max=pitch_max, seed=seed, quality=quality, panos_per_shard=panos_per_shard)
+                          pitch_max=pitch_max, seed=seed, quality=quality, panos_per_shard=panos_per_shard,
+                          yaw=yaw, pitch=pitch, roll=roll, fov_axis=fov_axis, fov_kind=fov_kind, aspect=aspect,
+                          portrait=portrait, lens=lens, lens_params=lens_params, lens_fit=lens_fit)
     if on_error not in ("fail", "skip"):
         raise DatagenError(f"on-error {on_error!r}: use 'fail' or 'skip'")
     workers = default_workers() if workers is None else check_workers(workers)
