@@ -109,6 +109,8 @@ class _PlanarRays:
     cxx: np.ndarray | None = None
     cyy: np.ndarray | None = None
     csize: tuple | None = None
+    mxx: np.ndarray | None = None  # the coarse cells' centres
+    myy: np.ndarray | None = None
 
 
 @dataclass
@@ -129,10 +131,11 @@ class PanoramaSampler:
     A view is a camera (`datagen.cameras`, default: the pinhole of width x height and horizontal
     fov_deg) and a rotation: the camera's rays through every pixel centre, turned into the
     panorama frame, give the longitude and colatitude to sample. Levels and rays are cached, so
-    views that share a camera or a pyramid level share their set-up."""
+    views that share a camera or a pyramid level share their set-up. coarse_check: see
+    `sampling_maps`."""
 
     def __init__(self, equi: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 90.0,
-                 camera: Camera | None = None):
+                 camera: Camera | None = None, coarse_check: bool = False):
         equi = np.asarray(equi)
         if equi.ndim not in (2, 3) or equi.shape[0] < 2 or equi.shape[1] != 2 * equi.shape[0]:
             raise DatagenError(f"panorama must be a 2:1 image, got shape {equi.shape}")
@@ -159,6 +162,10 @@ class PanoramaSampler:
         self._rays: dict[Camera, _Rays] = {}
         self.level_shape = self._level_for(camera, self.fov_deg).shape
         self.coarse_views = 0  # how many renders took the coarse-map path (for tests and benches)
+        # a planar view the curvature bound sends to the per-pixel map may still take the coarse one
+        # when its error, measured at the cells' centres, is small (off for the default camera, whose
+        # bytes are pinned to the bound alone)
+        self.coarse_check = coarse_check
 
     # --- per panorama: pyramid levels ---
 
@@ -209,6 +216,8 @@ class PanoramaSampler:
                 nx = math.ceil((w - 0.5) / STEP) + 1
                 ny = math.ceil((h - 0.5) / STEP) + 1
                 rays.cxx, rays.cyy = _ray_planes(camera, np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
+                rays.mxx, rays.myy = _ray_planes(camera, np.arange(nx - 1) * STEP + STEP / 2 - 0.5,
+                                                 np.arange(ny - 1) * STEP + STEP / 2 - 0.5)
                 rays.csize = (nx * STEP, ny * STEP)
             self._planar[key] = rays
         return rays
@@ -299,8 +308,9 @@ class PanoramaSampler:
         wrapped padding makes harmless (each pixel reads its own neighbourhood).
         When no pole is near the view, the map is computed on a coarse grid and upsampled
         bilinearly (cv2.resize); otherwise (and on the fine levels) at every pixel. A planar
-        (pinhole) camera decides by a bound on the map's curvature; any other camera by checking
-        the coarse map at the cells' centres.
+        (pinhole) camera decides by a bound on the map's curvature (and, with coarse_check, also
+        accepts a coarse map whose error measured at the cells' centres is under COARSE_CHECK_TOL);
+        any other camera decides by that measurement alone.
         """
         if camera is None:
             camera, hfov = self.camera, self.fov_deg
@@ -328,7 +338,8 @@ class PanoramaSampler:
                 # of a ray's angle to the polar axis); COARSE_TOL is calibrated against a float64
                 # reference so the map stays within 0.1 level pixels (tests/test_perspective.py)
                 qmin2 = STEP ** 2 * max(su, sv) / (COARSE_TOL * f ** 2)
-                if hi - lo < math.pi and q2 > qmin2:
+                if hi - lo < math.pi and (q2 > qmin2 or (self.coarse_check and self._centres_ok(
+                        r, lon, colat, rays.mxx, rays.myy, f, su, sv))):
                     return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
             lon, colat, _ = self._polar(r, rays.xx, rays.yy, f, su)
             return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), None, lvl)
@@ -336,14 +347,16 @@ class PanoramaSampler:
         if lvl.wide and rays.coarse is not None:
             lon, colat, _ = self._polar(r, *rays.coarse, su)
             lo, hi, _, _ = cv2.minMaxLoc(lon)
-            if hi - lo < math.pi:
-                mlon, mcolat, _ = self._polar(r, *rays.mid, su)
-                err = max(_centre_error(lon, mlon) * su, _centre_error(colat, mcolat) * sv)
-                if err < COARSE_CHECK_TOL:
-                    return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
+            if hi - lo < math.pi and self._centres_ok(r, lon, colat, *rays.mid, su, sv):
+                return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
         rays = self._full_rays(camera, rays)
         lon, colat, _ = self._polar(r, *rays.planes, su)
         return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
+
+    def _centres_ok(self, r, lon, colat, mx, my, mz, su, sv) -> bool:
+        """The coarse map's error, measured at the cells' centres, is under COARSE_CHECK_TOL level pixels."""
+        mlon, mcolat, _ = self._polar(r, mx, my, mz, su)
+        return max(_centre_error(lon, mlon) * su, _centre_error(colat, mcolat) * sv) < COARSE_CHECK_TOL
 
     def _coarse_maps(self, lon, colat, su, sv, u0, v0, size, w, h):
         self.coarse_views += 1
