@@ -21,7 +21,7 @@ inverse theta(r), both on the model's valid field theta < theta_max (r < r_max =
 Where a direction has no closed form (radial: pixel -> ray; kb: pixel -> ray) it is solved by a
 safeguarded Newton iteration (`solve_monotone`): Newton steps kept inside a bracket that shrinks with
 the residual's sign, bisection whenever a step would leave it. The profile is increasing on the
-valid field, so it converges for every r in [0, r_max) to ~1e-15 relative (60 iterations at most).
+valid field, so it converges for every r in [0, r_max) to ~1e-15 relative.
 Outside the valid field the result is invalid: `valid` False and the ray (or pixel) NaN. The
 renderer fills such pixels with 0 (black). `division` ray -> pixel is the closed-form root of
 k1 sin(theta) r^2 - cos(theta) r + sin(theta) = 0, `ucm` is closed form both ways.
@@ -40,15 +40,16 @@ from datagen import DatagenError
 
 FOV_AXES = ("horizontal", "vertical", "long")
 FOV_KINDS = ("image", "focal")
-NEWTON_MAX_ITERATIONS = 60
+NEWTON_MAX_ITERATIONS = 200  # (6-10 in practice; bisection-bound cases need more)
 
 
 def solve_monotone(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
     """x in [0, hi] with g(x) = target, for g increasing on [0, hi] with g(0) = 0 (hi may be inf).
 
-    Safeguarded Newton: each step is taken if it stays inside the current bracket [lo, up], which
-    shrinks with the sign of g(x) - target; otherwise the bracket's midpoint. Targets must lie in
-    [0, g(hi)); the caller masks the others out."""
+    Safeguarded Newton (rtsafe): a Newton step is taken when it stays inside the bracket [lo, up]
+    (which shrinks with the sign of g(x) - target) and is under half the step before last; otherwise
+    the bracket is halved (geometrically while it spans orders of magnitude). Converges for every
+    target in [0, g(hi)); the caller masks the others out."""
     target = np.asarray(target, np.float64)
     lo = np.zeros_like(target)
     if math.isfinite(hi):
@@ -61,17 +62,20 @@ def solve_monotone(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
                 break
             up = np.where(short, 2.0 * up, up)
     x = np.minimum(target, up)  # r = theta to first order for every model
+    dx_old = dx = up - lo
     for _ in range(NEWTON_MAX_ITERATIONS):
         res = g(x) - target
         lo = np.where(res < 0, x, lo)
         up = np.where(res > 0, x, up)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step = x - res / dg(x)
-        inside = (step >= lo) & (step <= up) & np.isfinite(step)
-        new = np.where(res == 0, x, np.where(inside, step, 0.5 * (lo + up)))
-        done = np.abs(new - x) <= 1e-15 * np.abs(x)
+        d = dg(x)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            step = x - res / d
+            fast = (step >= lo) & (step <= up) & np.isfinite(step) & (np.abs(2.0 * res) <= np.abs(dx_old * d))
+            half = np.where((lo > 0) & (up > 4.0 * lo), np.sqrt(lo * up), 0.5 * (lo + up))
+        new = np.where(res == 0, x, np.where(fast, step, half))
+        dx_old, dx = dx, np.abs(new - x)
         x = new
-        if done.all():
+        if (dx <= 1e-15 * np.abs(x)).all():
             break
     return x
 

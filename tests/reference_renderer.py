@@ -11,7 +11,9 @@ from what yaw, pitch and roll *mean*, not from Ry Rx Rz products):
 - a panorama's frame is placed in the world like a camera (heading, pano pitch, pano roll);
   a view's world yaw is heading + yaw, so crops are upright in the world;
 - the crop is a pinhole with horizontal fov `fov`: pixel (i, j) covers [i, i+1) x [j, j+1), its
-  centre at (i + 0.5, j + 0.5), the principal point at the image centre (w/2, h/2);
+  centre at (i + 0.5, j + 0.5), the principal point at the image centre (w/2, h/2); or any lens
+  (`Lens`): its definition's forward projection, inverted by bisection, its valid field found by
+  scanning the projection for where it stops rising;
 - equirectangular W x H: column 0's left edge is longitude -180, row 0's top edge is the zenith,
   pixel centres at +0.5; bilinear between pixel centres, wrapping in longitude, and across a
   pole onto the opposite meridian.
@@ -63,6 +65,150 @@ def camera_rays(width: int, height: int, fov_deg: float, centre: float = 0.5) ->
     y = np.arange(height, dtype=np.float64) + centre - height / 2.0
     xx, yy = np.meshgrid(x, y)
     return np.stack([xx, yy, np.full_like(xx, f)], axis=-1)
+
+
+# --- lens models, from their definitions (the forward projection), inverted by bisection ---
+
+class Lens:
+    """A lens model as its definition states it -- where a ray at incidence angle theta lands, at
+    normalised radius `profile(theta)` (same azimuth), or, for the division model, which ray a
+    normalised radius sees, `angle(r)` -- the other direction by bisection, and the valid field
+    where the definition first stops rising, found by scanning it. No formula for the inverse or
+    for the field is taken from datagen.
+
+    Pixels use the continuous convention: pixel (i, j) covers [i, i+1) x [j, j+1), so its centre is
+    (i + 1/2, j + 1/2) and an image-centred principal point is (w/2, h/2)."""
+
+    def __init__(self, model: str, params=(), *, f: float, width: int, height: int, fy: float | None = None):
+        self.model, self.params = model, tuple(float(p) for p in params)
+        self.fx, self.fy = float(f), float(f if fy is None else fy)
+        self.width, self.height = width, height
+        self.px, self.py = width / 2.0, height / 2.0
+        if model == "division":  # scan the definition (radius -> angle) on a log grid of radii
+            grid = np.concatenate([[0.0], np.geomspace(1e-6, 1e6, 20001)])
+            lo, hi = self._first_peak(self._division_angle, grid)
+            self.r_max = math.inf if hi >= grid[-1] else self._peak(self._division_angle, lo, hi)
+            self.theta_max = math.pi if hi >= grid[-1] else float(self._division_angle(self.r_max))
+        else:
+            grid = np.linspace(0.0, math.pi, 20001)
+            with np.errstate(all="ignore"):
+                lo, hi = self._first_peak(self.profile, grid)
+            self.theta_max = math.pi if hi >= grid[-1] else self._peak(self.profile, lo, hi)
+            with np.errstate(all="ignore"):
+                r = float(self.profile(np.float64(self.theta_max)))
+            with np.errstate(all="ignore"):
+                pole = not (np.isfinite(self.profile(np.float64(hi))) and self.profile(np.float64(hi)) > 0)
+            self.r_max = math.inf if pole or not np.isfinite(r) else r  # a pole: the image plane is unbounded
+
+    @staticmethod
+    def _first_peak(fn, grid):
+        """The grid cell [lo, hi] in which fn first stops rising (or stops being finite)."""
+        with np.errstate(all="ignore"):
+            y = fn(grid)
+            stop = np.flatnonzero(~np.isfinite(y[1:]) | (np.diff(y) <= 0))
+        k = stop[0] if len(stop) else len(grid) - 2
+        return float(grid[max(k - 1, 0)]), float(grid[min(k + 2, len(grid) - 1)])
+
+    @staticmethod
+    def _peak(fn, lo, hi):
+        """Where fn peaks inside [lo, hi] (golden-section search), or where it stops being finite."""
+        with np.errstate(all="ignore"):
+            ok = lambda t: bool(np.isfinite(fn(np.float64(t))) and fn(np.float64(t)) > 0)  # noqa: E731
+            if not ok(hi):  # a pole (tan at 90 degrees): past it the value is negative or not finite
+                for _ in range(200):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+                return lo
+            g = (math.sqrt(5) - 1) / 2
+            for _ in range(200):
+                a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+                lo, hi = (a, hi) if fn(np.float64(a)) < fn(np.float64(b)) else (lo, b)
+            return 0.5 * (lo + hi)
+
+    def profile(self, theta):
+        """Normalised image radius of a ray at incidence angle theta (radians), from the definition."""
+        th = np.asarray(theta, np.float64)
+        p = self.params
+        if self.model == "pinhole":
+            return np.where(th < math.pi / 2, np.tan(th), np.inf)
+        if self.model == "radial":  # Brown: the pinhole's point x_u, moved to x_u (1 + k1 r_u^2 + k2 r_u^4)
+            t = np.where(th < math.pi / 2, np.tan(th), np.inf)
+            return t + p[0] * t ** 3 + p[1] * t ** 5
+        if self.model == "kb":  # Kannala-Brandt: theta_d = theta + k1 theta^3 + k2 theta^5 + ...
+            return th + p[0] * th ** 3 + p[1] * th ** 5 + p[2] * th ** 7 + p[3] * th ** 9
+        if self.model == "ucm":  # unified: the unit ray lifted to the sphere, projected from (0, 0, -xi)
+            return np.sin(th) / (np.cos(th) + p[0])
+        if self.model == "division":  # the inverse of the definition, by bisection on r in [0, r_max]
+            return self._bisect(self._division_angle, th, min(self.r_max, 1e6))
+        raise ValueError(self.model)
+
+    def _division_angle(self, r):
+        """The division model's definition: normalised point x_d sees the ray (x_d, 1 + k1 |x_d|^2)."""
+        r = np.asarray(r, np.float64)
+        return np.arctan2(r, 1.0 + self.params[0] * r * r)
+
+    @staticmethod
+    def _bisect(fn, target, top):
+        lo, hi = np.zeros_like(target), np.full_like(target, top)
+        for _ in range(110):
+            mid = 0.5 * (lo + hi)
+            below = fn(mid) < target
+            lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+        return 0.5 * (lo + hi)
+
+    def angle(self, r):
+        """Incidence angle of the ray seen at normalised radius r (< r_max)."""
+        r = np.asarray(r, np.float64)
+        if self.model == "division":
+            return self._division_angle(r)
+        with np.errstate(all="ignore"):
+            return self._bisect(self.profile, r, self.theta_max)
+
+    def rays(self, u, v):
+        """(unit rays (..., 3), valid) through continuous pixel positions (u, v); invalid ones are 0."""
+        x, y = (np.asarray(u, np.float64) - self.px) / self.fx, (np.asarray(v, np.float64) - self.py) / self.fy
+        r = np.hypot(x, y)
+        valid = r < self.r_max * (1 - 1e-9)
+        th = self.angle(np.where(valid, r, 0.0))
+        az = np.arctan2(y, x)
+        d = np.stack([np.sin(th) * np.cos(az), np.sin(th) * np.sin(az), np.cos(th)], axis=-1)
+        return np.where(valid[..., None], d, 0.0), valid
+
+    def pixel_rays(self, centre: float = 0.5):
+        u, v = np.meshgrid(np.arange(self.width) + centre, np.arange(self.height) + centre)
+        return self.rays(u, v)
+
+    def project(self, d):
+        """Continuous pixel positions (u, v) and validity of camera-frame directions (..., 3)."""
+        d = np.asarray(d, np.float64)
+        rho = np.hypot(d[..., 0], d[..., 1])
+        th = np.arctan2(rho, d[..., 2])
+        valid = th < self.theta_max
+        with np.errstate(all="ignore"):
+            r = self.profile(np.where(valid, th, 0.0))
+        az = np.arctan2(d[..., 1], d[..., 0])
+        return self.px + self.fx * r * np.cos(az), self.py + self.fy * r * np.sin(az), valid
+
+
+def lens_for_fov(model: str, params, width: int, height: int, fov_deg: float, axis: str = "horizontal") -> Lens:
+    """The lens whose image spans fov_deg across the width (horizontal), height (vertical) or the longer
+    side (long), edge to edge through the centre, with square pixels."""
+    side = {"horizontal": width, "vertical": height, "long": max(width, height)}[axis]
+    unit = Lens(model, params, f=1.0, width=width, height=height)
+    f = (side / 2.0) / float(unit.profile(math.radians(fov_deg) / 2.0))
+    return Lens(model, params, f=f, width=width, height=height)
+
+
+def render_lens(equi: np.ndarray, lens: Lens, yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0, *,
+                heading_deg: float = 0.0, pano_pitch_deg: float = 0.0, pano_roll_deg: float = 0.0,
+                level_width: int | None = None, fill: float = 0.0) -> np.ndarray:
+    """A crop through any lens, float64; pixels outside the lens's valid field are `fill`."""
+    img = np.asarray(equi, np.float64) if level_width is None else box_reduce(equi, level_width)
+    r = camera_to_panorama(yaw_deg, pitch_deg, roll_deg, heading_deg, pano_pitch_deg, pano_roll_deg)
+    rays, valid = lens.pixel_rays()
+    out = sample_equirect(img, *lonlat(np.where(valid[..., None], rays, (0.0, 0.0, 1.0)) @ r.T))
+    out[~valid] = fill
+    return out
 
 
 def project(d_cam: np.ndarray, width: int, height: int, fov_deg: float):

@@ -224,7 +224,7 @@ def draw_views(spec: ViewSpec, seed: int, pano_id: str, n: int) -> PanoramaViews
 def _camera(cls, spec: ViewSpec, w: int, h: int, fov: float, values: tuple, hat: dict, pano_id: str,
             k: int) -> Camera:
     if hat:  # k1_hat: k1 in units of the pinhole focal length over the height (fov-kind focal)
-        f = cls.from_fov(w, h, fov, axis=spec.fov_axis, kind="focal").fy
+        f = cls.from_fov(w, h, fov, axis=spec.fov_axis, kind="focal", params=values).fy
         names = list(cls.PARAMS)
         values = list(values)
         for alias, v in hat.items():
