@@ -178,6 +178,11 @@ class Lens:
         u, v = np.meshgrid(np.arange(self.width) + centre, np.arange(self.height) + centre)
         return self.rays(u, v)
 
+    def pixel_rays_cached(self):
+        if not hasattr(self, "_rays"):
+            self._rays = self.pixel_rays()
+        return self._rays
+
     def project(self, d):
         """Continuous pixel positions (u, v) and validity of camera-frame directions (..., 3)."""
         d = np.asarray(d, np.float64)
@@ -205,7 +210,7 @@ def render_lens(equi: np.ndarray, lens: Lens, yaw_deg: float, pitch_deg: float, 
     """A crop through any lens, float64; pixels outside the lens's valid field are `fill`."""
     img = np.asarray(equi, np.float64) if level_width is None else box_reduce(equi, level_width)
     r = camera_to_panorama(yaw_deg, pitch_deg, roll_deg, heading_deg, pano_pitch_deg, pano_roll_deg)
-    rays, valid = lens.pixel_rays()
+    rays, valid = lens.pixel_rays_cached()
     out = sample_equirect(img, *lonlat(np.where(valid[..., None], rays, (0.0, 0.0, 1.0)) @ r.T))
     out[~valid] = fill
     return out

@@ -12,6 +12,10 @@ and our crop samples the panorama at R_c2p c, so M = R_c2p^T: Y, P and -R are th
 yaw, pitch and roll in our camera_to_world convention (Ry(yaw) Rx(pitch) Rz(-roll)).
 Hugin's pixel centres sit where ours do (a marker lands within 0.01 px), so no offset is needed.
 
+Beyond the paper's camera: pinhole crops with vertical fov, portrait aspect and roll, and two
+fisheyes nona renders exactly -- its equidistant full-frame fisheye (our kb with k = 0) and its
+stereographic projection (our ucm with xi = 1) -- up to 240 degrees wide.
+
 The view's rotation comes from the reference renderer's camera model (tests/reference_renderer.py),
 not from datagen, so nona checks the renderer and the reference renderer independently: both agree
 with it to a few thousandths of a pixel. Where nona is missing only the comparisons skip (the
@@ -30,6 +34,7 @@ import pytest
 
 import reference_renderer as ref
 from conftest import sample_panorama_files
+from datagen.cameras import KannalaBrandt, Pinhole, Unified
 from datagen.sources.panorama import read_panorama
 from datagen.views.perspective import PanoramaSampler
 
@@ -71,12 +76,15 @@ def hugin_angles(yaw: float, pitch: float, roll: float):
     return y, p, r
 
 
-def nona_render(pano_png: Path, pano_shape, yaw, pitch, roll, fov, width, height, workdir: Path) -> np.ndarray:
+def nona_render(pano_png: Path, pano_shape, yaw, pitch, roll, fov, width, height, workdir: Path,
+                projection: int = 0) -> np.ndarray:
+    """nona's crop; `fov` is its horizontal fov and `projection` its p-line format (0 rectilinear,
+    3 full-frame fisheye = equidistant, 4 stereographic)."""
     h, w = pano_shape[:2]
     y, p, r = hugin_angles(yaw, pitch, roll)
     pto = workdir / "view.pto"
     pto.write_text(
-        f'p f0 w{width} h{height} v{fov!r} E0 R0 n"PNG"\n'
+        f'p f{projection} w{width} h{height} v{fov!r} E0 R0 n"PNG"\n'
         "m i5\n"  # interpolator 5: bilinear
         f"i w{w} h{h} f4 v360 Ra0 Rb0 Rc0 Rd0 Re0 Eev0 Er1 Eb1 r{r!r} p{p!r} y{y!r} TrX0 TrY0 TrZ0 j0 "
         f'a0 b0 c0 d0 e0 g0 t0 Va1 Vb0 Vc0 Vd0 Vx0 Vy0 Vm0 n"{pano_png.name}"\n')
@@ -107,6 +115,62 @@ def test_crops_match_nona(path, tmp_path):
         # the second oracle vouches for the first
         value, shift = ref.psnr(oracle, hugin), math.hypot(*ref.registration(hugin, oracle))
         assert value >= REF_MIN_PSNR and shift <= REF_MAX_SHIFT, ("reference", *view, round(value, 2), round(shift, 4))
+
+
+# Pinhole cameras beyond the paper's, given to nona as its hfov: vertical fov, portrait, roll, wide.
+# yaw, pitch, roll, camera; measured on the five samples: PSNR >= 54.0 dB, registration <= 0.0054 px
+# (the bounds of VIEWS, set from its own measurements, apply).
+CAMERA_VIEWS = [
+    (20.0, 15.0, 35.0, Pinhole.from_fov(160, 240, 70.0, axis="vertical")),    # portrait, vertical fov, roll
+    (-150.0, -40.0, -80.0, Pinhole.from_fov(256, 144, 60.0, axis="vertical")),  # 16:9, steep roll
+    (100.0, 5.0, 180.0, Pinhole.from_fov(200, 200, 120.0)),                   # wide, upside down
+]
+
+
+@needs_nona
+@pytest.mark.parametrize("path", sample_panorama_files(), ids=lambda p: p.stem)
+def test_pinhole_cameras_with_roll_fov_and_aspect_match_nona(path, tmp_path):
+    pano = read_panorama(path)
+    png = tmp_path / "pano.png"
+    cv2.imwrite(str(png), pano)
+    inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
+    for yaw, pitch, roll, cam in CAMERA_VIEWS:
+        hugin = nona_render(png, pano.shape, yaw, pitch, roll, cam.hfov_deg, cam.width, cam.height, tmp_path)[inner]
+        ours = PanoramaSampler(pano, camera=cam, coarse_check=True).render(yaw, pitch, roll, camera=cam)[inner]
+        value, shift = ref.psnr(ours, hugin), math.hypot(*ref.registration(hugin, ours))
+        assert value >= MIN_PSNR and shift <= MAX_SHIFT, (path.name, yaw, pitch, roll, cam, round(value, 2), round(shift, 4))
+
+
+# Fisheyes nona renders exactly: its full-frame fisheye (p f3) is the equidistant r = f theta, our kb
+# with k = 0; its stereographic (p f4) is r = 2 f tan(theta / 2), our ucm with xi = 1. nona samples
+# its input at full resolution, so the panorama is first reduced to the pyramid level our sampler
+# picks (512 wide for these crops) and both read that. Measured on the five samples: PSNR >=
+# 58.4 dB, registration <= 0.0028 px; the kb crops with k1 = 0.01 instead of 0 read <= 33.1 dB.
+FISHEYES = [
+    (3, KannalaBrandt.from_fov(256, 256, 180.0, params=(0.0, 0.0, 0.0, 0.0)), (30.0, 10.0, 20.0)),
+    (3, KannalaBrandt.from_fov(200, 150, 150.0, params=(0.0, 0.0, 0.0, 0.0)), (170.0, -60.0, 100.0)),
+    (4, Unified.from_fov(256, 256, 180.0, params=(1.0,)), (-60.0, 30.0, -30.0)),
+    (4, Unified.from_fov(240, 180, 240.0, params=(1.0,)), (90.0, 70.0, 0.0)),   # wider than a hemisphere
+]
+FISHEYE_MIN_PSNR, FISHEYE_MAX_SHIFT = 54.4, 0.008  # 2.5x the MSE, 2.9x the shift
+
+
+@needs_nona
+@pytest.mark.parametrize("path", sample_panorama_files(), ids=lambda p: p.stem)
+def test_fisheyes_match_nona(path, tmp_path):
+    full = read_panorama(path)
+    pano = cv2.resize(full, (512, 256), interpolation=cv2.INTER_AREA)
+    png = tmp_path / "pano.png"
+    cv2.imwrite(str(png), pano)
+    inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
+    for projection, cam, (yaw, pitch, roll) in FISHEYES:
+        s = PanoramaSampler(pano, camera=cam)
+        assert s.level_shape_for(cam)[1] == 512  # nona and the sampler read the same pixels
+        hugin = nona_render(png, pano.shape, yaw, pitch, roll, cam.hfov_deg, cam.width, cam.height, tmp_path,
+                            projection)[inner]
+        ours = s.render(yaw, pitch, roll, camera=cam)[inner]
+        value, shift = ref.psnr(ours, hugin), math.hypot(*ref.registration(hugin, ours))
+        assert value >= FISHEYE_MIN_PSNR and shift <= FISHEYE_MAX_SHIFT, (path.name, cam, round(value, 2), round(shift, 4))
 
 
 def test_hugin_angle_conversion_round_trips():

@@ -167,6 +167,10 @@ class PanoramaSampler:
         # bytes are pinned to the bound alone)
         self.coarse_check = coarse_check
 
+    def level_shape_for(self, camera: Camera, hfov_deg: float | None = None) -> tuple:
+        """The shape of the pyramid level a view through `camera` samples."""
+        return self._level_for(camera, hfov_deg).shape
+
     # --- per panorama: pyramid levels ---
 
     def _level_for(self, camera: Camera, hfov: float | None = None) -> _Level:
