@@ -24,6 +24,28 @@ def test_shipped_presets():
     assert load_preset(ROOT / "pipelines" / "outdoor.toml").render == outdoor.render
 
 
+def test_shipped_camera_presets_hold_their_sources_numbers():
+    """The anchors' numbers (pipelines/README.md cites the files): GeoCalib's openpano(-radial).yaml and
+    create_dataset_from_pano.py; ExtremeRotationsInTheWild's BatchRandomAspectRatio and README."""
+    geo = load_preset("geocalib-openpano").render
+    assert (geo["views_per_pano"], geo["size"], geo["yaw"], geo["fov_axis"]) == (16, 640, "grid:0:360", "vertical")
+    assert (geo["roll"], geo["pitch"], geo["fov"]) == ("uniform:-45:45", "uniform:-45:45", "uniform:20:105")
+    rad = load_preset("geocalib-openpano-radial").render
+    assert {k: v for k, v in rad.items() if k in geo} == geo
+    assert (rad["lens"], rad["lens_params"], rad["fov_kind"], rad["lens_fit"]) == (
+        "radial", ["k1_hat=normal:0:0.07:-0.3:0.3"], "focal", "shrink")
+    assert 0.3 / 0.07 == pytest.approx(4.285714285714286)  # their truncnorm's a, b in sigmas
+    d_fov, d_im = load_preset("wild-d-fov").render, load_preset("wild-d-im").render
+    assert (d_fov["size"], d_fov["pitch_min"], d_fov["pitch_max"]) == (256, -30.0, 30.0)
+    assert d_im["aspect"] == "choice:256/192,256/168,256/144,256/128" and d_im["portrait"] == 0.5
+    assert d_im["fov_axis"] == "long" and d_im["fov"] == d_fov["fov"]
+    for name in ("wild-d-fov", "wild-d-im", "geocalib-openpano", "geocalib-openpano-radial"):
+        from datagen.views.inputs import check_params
+        r = dict(load_preset(name).render)
+        keep = {k: r.pop(k) for k in ("quality", "panos_per_shard")}
+        check_params(seed=0, pitch_min=r.pop("pitch_min", -30.0), pitch_max=r.pop("pitch_max", 30.0), **keep, **r)
+
+
 @pytest.mark.parametrize("text,needle", [
     ("[render]\nsize = 64\nsizee = 3\n", "unknown key 'sizee' in [render]"),
     ("[render]\nsize = 64\n[pair]\nmax_translaton = 3\n", "unknown key 'max_translaton' in [pair]"),

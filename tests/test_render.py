@@ -319,6 +319,10 @@ def _catalog(tmp_path, panos, text):
     (lambda t, p: p, ["--pitch-max", 95], "pitch-max 95 is outside [-90, 90]"),
     (lambda t, p: p, ["--pitch-min", 10, "--pitch-max", 0], "pitch-min is above pitch-max"),
     (lambda t, p: p, ["--views-per-pano", 0], "views-per-pano 0 is outside"),
+    (lambda t, p: p, ["--roll", "uniform:10:-10"], "roll 'uniform:10:-10': uniform:a:b needs a <= b"),
+    (lambda t, p: p, ["--fov", "choice:60,200"], "reaches 200, outside the pinhole camera's valid field"),
+    (lambda t, p: p, ["--lens", "kb", "--lens-param", "k9=1"], "lens parameter 'k9'"),
+    (lambda t, p: p, ["--aspect", "0.5"], "aspect 0.5 is outside [1, inf]"),
 ])
 def test_cli_bad_input_one_line_error_exit_2(tmp_path, panos, make, args, needle):
     src = make(tmp_path, panos)
@@ -500,3 +504,73 @@ def test_view_json_is_byte_for_byte_json_dumps():
         ViewJson({**const, **camera(), "heading_deg": math.nan})  # NaN is null only for a missing position
     with pytest.raises(ValueError, match="gravity"):
         ViewJson({**const, **camera()}).encode("v", 0.0, 0.0, 0.0, [0.0] * 9, [0.0, math.nan, 0.0])
+
+
+CAMERAS = dict(roll="uniform:-60:60", fov="uniform:50:110", fov_axis="long", aspect="choice:4/3,2", portrait=0.5,
+               lens="radial", lens_params=["k1=uniform:-0.15:0.1"])
+
+
+def test_per_view_cameras_do_not_depend_on_the_worker_count(tmp_path, panos):
+    a = render_dataset(panos, tmp_path / "w1", workers=1, panos_per_shard=1, **SMALL, **CAMERAS)
+    b = render_dataset(panos, tmp_path / "w2", workers=2, panos_per_shard=1, **SMALL, **CAMERAS)
+    assert a.views == b.views == 12
+    fa, fb = files(tmp_path / "w1"), files(tmp_path / "w2")
+    assert fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)
+    # and a panorama's views do not depend on the others
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(panos / "city.jpg", alone / "city.jpg")
+    render_dataset(alone, tmp_path / "one", workers=1, **SMALL, **CAMERAS)
+    one = {r["view_id"]: r for r in manifest.read_table(tmp_path / "one" / "views.parquet").to_pylist()}
+    for r in manifest.read_table(tmp_path / "w1" / "views.parquet").to_pylist():
+        if r["pano_id"] == "city":
+            keep = [k for k in r if k not in ("shard", "offset", "east_m", "north_m", "up_m")]  # (NaN != NaN)
+            assert [r[k] for k in keep] == [one[r["view_id"]][k] for k in keep]
+
+
+def test_per_view_cameras_are_recorded_as_rendered(tmp_path, panos):
+    """Each JPEG has its row's size; the JSON member is the row; the row's camera is the drawn one
+    (sizes, long-side fov, roll, lens parameter in range) and its gravity the rotation's middle column."""
+    from datagen.cameras import camera_from_dict
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, **{**SMALL, "views_per_pano": 12}, **CAMERAS)
+    rows = manifest.read_table(out / "views.parquet", kind="views").to_pylist()
+    members = {k: p for shard in sorted((out / "views").glob("*.tar")) for k, p in read_shard(shard)}
+    sizes = set()
+    for r in rows:
+        img = cv2.imdecode(np.frombuffer(members[r["view_id"]]["jpg"], np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (r["height"], r["width"], 3)
+        meta = json.loads(members[r["view_id"]]["json"])
+        assert list(meta) == VIEW_JSON_FIELDS and all(meta[f] == r[f] or (meta[f] is None and math.isnan(r[f]))
+                                                      for f in VIEW_JSON_FIELDS)
+        cam = camera_from_dict(r)
+        sizes.add((cam.width, cam.height))
+        long_fov = r["fov_deg"] if cam.width >= cam.height else r["vfov_deg"]
+        assert 50 <= long_fov < 110 and -60 <= r["roll_deg"] < 60 and -0.15 <= cam.params[0] < 0.1
+        assert cam.hfov_deg == pytest.approx(r["fov_deg"], abs=1e-9) and cam.vfov_deg == pytest.approx(r["vfov_deg"], abs=1e-9)
+        rot = np.reshape(r["rotation"], (3, 3))
+        assert np.allclose(rot, world_to_camera(r["world_yaw_deg"], r["pitch_deg"], r["roll_deg"]), atol=1e-15)
+        assert np.array_equal(r["gravity"], rot[:, 1])
+    assert sizes == {(64, 48), (48, 64), (64, 32), (32, 64)}
+    doc = json.loads((out / "dataset.json").read_text())["render"]["params"]
+    assert (doc["roll"], doc["aspect"], doc["lens"], doc["lens_params"]) == (
+        "uniform:-60:60", "choice:1.3333333333333333,2", "radial", {"k1": "uniform:-0.15:0.1"})
+    # another distribution is another dataset: refused without --overwrite
+    with pytest.raises(DatagenError, match="roll: 'uniform:-60:60' -> 'uniform:-60:61'"):
+        render_dataset(panos, out, workers=1, **{**SMALL, "views_per_pano": 12}, **{**CAMERAS, "roll": "uniform:-60:61"})
+
+
+def test_lens_fit_fill_and_shrink(tmp_path, panos):
+    """A barrel lens whose corners pass its fold: 'fill' leaves them black, 'shrink' narrows the view."""
+    kw = dict(fov=100.0, fov_kind="focal", lens="radial", lens_params=["k1=-0.3"])
+    for fit, black in (("fill", True), ("shrink", False)):
+        out = tmp_path / fit
+        render_dataset(panos, out, workers=1, lens_fit=fit, quality=100, **SMALL, **kw)
+        for shard in sorted((out / "views").glob("*.tar")):
+            for _, parts in read_shard(shard):
+                img = cv2.imdecode(np.frombuffer(parts["jpg"], np.uint8), cv2.IMREAD_COLOR)
+                corners = img[[0, 0, -1, -1], [0, -1, 0, -1]].astype(int)
+                assert (corners.max() <= 8) == black, (fit, corners)
+        rows = manifest.read_table(out / "views.parquet").to_pylist()
+        f = 32 / math.tan(math.radians(50))
+        assert all((r["fx"] > f * 1.01) == (fit == "shrink") for r in rows)

@@ -125,8 +125,10 @@ def parse_dist(spec, name: str, *, lo: float | None = None, hi: float | None = N
     if bad_lo or bad_hi:
         rng = f"{'(' if lo_open else '['}{'-inf' if lo is None else f'{lo:g}'}, " \
               f"{'inf' if hi is None else f'{hi:g}'}{')' if hi_open else ']'}"
-        what = f"{a:g}" if a == b else f"values in [{a:g}, {b:g}]"
-        raise DatagenError(f"{name} {d.text}: {what} {'is' if a == b else 'reach'} outside {rng}")
+        if d.is_constant:
+            raise DatagenError(f"{name} {a:g} is outside {rng}")
+        hint = "; set the truncation, normal:mu:sigma:lo:hi" if d.kind == "normal" else ""
+        raise DatagenError(f"{name} {d.text}: values in [{a:g}, {b:g}] reach outside {rng}{hint}")
     return d
 
 
