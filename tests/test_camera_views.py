@@ -31,6 +31,8 @@ CAMERAS = [
     ("division", Division, (-0.5,), 256, 256, 140.0, "horizontal"),
     ("kb-fisheye", KannalaBrandt, (0.02, -0.003, 0.0, 0.0), 256, 256, 190.0, "horizontal"),
     ("ucm", Unified, (0.8,), 240, 180, 160.0, "horizontal"),
+    ("pinhole-nonsquare", Pinhole, (), 200, 150, (150.0, 115.0), None),  # (fx, fy): pixels taller than wide
+    ("radial-nonsquare", Radial, (-0.1, 0.0), 150, 200, (110.0, 140.0), None),
 ]
 REF_MODEL = {Pinhole: "pinhole", Radial: "radial", Division: "division", KannalaBrandt: "kb", Unified: "ucm"}
 VIEWS = [  # (yaw, pitch, roll), (heading, pano pitch, pano roll)
@@ -45,6 +47,10 @@ VIEWS = [  # (yaw, pitch, roll), (heading, pano pitch, pano roll)
 
 def make(case):
     name, cls, params, w, h, fov, axis = case
+    if axis is None:  # given focal lengths
+        fx, fy = fov
+        return (cls(w, h, fx, fy, (w - 1) / 2, (h - 1) / 2, params),
+                ref.Lens(REF_MODEL[cls], params, f=fx, fy=fy, width=w, height=h))
     return cls.from_fov(w, h, fov, axis=axis, params=params), ref.lens_for_fov(REF_MODEL[cls], params, w, h, fov, axis)
 
 
@@ -54,11 +60,11 @@ def angle(a, b):
 
 # worst angle between where a crop of the direction panorama sampled and the reference lens's ray,
 # in level pixels, over VIEWS (either map rule); measured: pinhole 0.032-0.040, radial 0.041-0.042,
-# division 0.033, kb 0.017, ucm 0.032 (cv2.remap's 1/32 px positions, cv2's atan2, the coarse map's
-# error). A quarter source pixel is 0.25.
+# division 0.033, kb 0.017, ucm 0.032, non-square pixels 0.050 (cv2.remap's 1/32 px positions, cv2's
+# atan2, the coarse map's error). A quarter source pixel is 0.25.
 DIRECTION_TOL = {"pinhole-landscape-vfov": 0.1, "pinhole-portrait": 0.1, "pinhole-wide": 0.08,
                  "radial-barrel": 0.1, "radial-pincushion": 0.1, "division": 0.08, "kb-fisheye": 0.045,
-                 "ucm": 0.08}
+                 "ucm": 0.08, "pinhole-nonsquare": 0.12, "radial-nonsquare": 0.12}
 
 
 @pytest.mark.parametrize("case", CAMERAS, ids=lambda c: c[0])
