@@ -5,6 +5,14 @@ the panorama once, then crop and JPEG-encode every view) and split by stage. The
 JPEG-encoding our crops alone: no renderer can beat it, so "within 1.5x of the floor" means
 decode + sampling cost at most half the encode.
 
+Beside the default camera, the same panoramas are cut with per-view cameras at the same output
+size (256x256): "cameras" draws each view's fov (uniform 60-120 deg) and roll (uniform +-45 deg)
+with pitch as the default's (+-30 deg), so only the per-view camera machinery differs; "geocalib"
+is GeoCalib's OpenPano sampling at 256 px (vertical fov 20-105, roll and pitch +-45 deg: more views
+near a pole). Both draw, decode and render exactly as `datagen render` does (datagen.views.draws,
+a sampler with coarse_check), the draws counted in the decode stage. The goal: per crop, at most
+1.2x the default camera's time.
+
     .venv/bin/python bench/render.py [--views 100] [--repeats 3] [--clock wall|cpu]
     .venv/bin/python bench/render.py --cli [--panos 24] [--views 100] [--repeats 3]
 
@@ -38,12 +46,17 @@ import numpy as np  # noqa: E402
 
 cv2.setNumThreads(1)
 
-from datagen.sources.panorama import read_panorama  # noqa: E402
+from datagen.sources.panorama import needed_width, read_panorama  # noqa: E402
+from datagen.views.draws import ViewSpec, draw_views  # noqa: E402
+from datagen.views.inputs import check_params  # noqa: E402
 from datagen.views.perspective import PanoramaSampler  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE, FOV, QUALITY = 256, 90.0, 95
-GOAL_VS_PY360, GOAL_VS_FLOOR, GOAL_CLI = 17.0, 1.5, 13.0
+GOAL_VS_PY360, GOAL_VS_FLOOR, GOAL_CLI, GOAL_CAMERAS = 17.0, 1.5, 13.0, 1.2
+CAMERA_SETS = {"cameras": dict(fov="uniform:60:120", roll="uniform:-45:45"),
+               "geocalib": dict(fov="uniform:20:105", fov_axis="vertical", roll="uniform:-45:45",
+                                pitch="uniform:-45:45")}
 clock = time.perf_counter
 
 
@@ -84,6 +97,33 @@ def run_ours(blob, vs, t, crops):
         crops.append(img)
 
 
+def camera_spec(kw: dict, n: int) -> ViewSpec:
+    p = check_params(views_per_pano=n, size=SIZE, fov=kw.get("fov", FOV), pitch_min=-30.0, pitch_max=30.0, seed=0,
+                     quality=QUALITY, panos_per_shard=10, **{k: v for k, v in kw.items() if k != "fov"})
+    return ViewSpec.from_params(p)
+
+
+def run_cameras(blob, key, spec, n, t):
+    """As `datagen render` cuts a panorama with per-view cameras: draw, decode once, render, encode."""
+    t0 = clock()
+    v = draw_views(spec, 0, key, n)
+    need = max(needed_width(c.width, h) for c, h in set(zip(v.cameras, v.hfov)))
+    equi = read_panorama(blob, name="bench", min_width=need)
+    sampler = PanoramaSampler(equi, camera=v.cameras[0], coarse_check=not spec.is_default)
+    t1 = clock()
+    t["decode"] += t1 - t0
+    for k in range(n):
+        t1 = clock()
+        img = sampler.render(v.yaw[k], v.pitch[k], v.roll[k], camera=v.cameras[k], hfov_deg=v.hfov[k])
+        t2 = clock()
+        encode(img)
+        t3 = clock()
+        t["sampling"] += t2 - t1
+        t["encode"] += t3 - t2
+    t.setdefault("coarse", 0)
+    t["coarse"] += sampler.coarse_views
+
+
 def run_py360(blob, vs, t):
     import py360convert
 
@@ -108,16 +148,19 @@ def run_floor(crops, t):
     t["encode"] += clock() - t0
 
 
-def run_all(blobs, vs):
-    """One repeat; the three are interleaved panorama by panorama so that they share whatever
-    load other processes put on the machine meanwhile."""
+def run_all(blobs, vs, specs=()):
+    """One repeat; all are interleaved panorama by panorama so that they share whatever load other
+    processes put on the machine meanwhile."""
     ours, py, floor = ({k: 0.0 for k in ("decode", "sampling", "encode")} for _ in range(3))
-    for blob in blobs:
+    cams = [{k: 0.0 for k in ("decode", "sampling", "encode")} for _ in specs]
+    for i, blob in enumerate(blobs):
         crops = []
         run_ours(blob, vs, ours, crops)
         run_floor(crops, floor)
+        for spec, t in zip(specs, cams):
+            run_cameras(blob, f"p{i}", spec, len(vs), t)
         run_py360(blob, vs, py)
-    return ours, py, floor
+    return (ours, py, floor, *cams)
 
 
 def best(runs):
@@ -232,20 +275,23 @@ def main() -> int:
           f"(cv2 {cv2.__version__}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{args.clock} clock, load average {os.getloadavg()[0]:.2f})")
 
-    run_all(blobs[:1], vs[:5])  # warm-up
-    runs = [run_all(blobs, vs) for _ in range(args.repeats)]
-    ours_t, py, floor_t = (best([r[i] for r in runs]) for i in range(3))
+    specs = [camera_spec(kw, len(vs)) for kw in CAMERA_SETS.values()]
+    run_all(blobs[:1], vs[:5], [camera_spec(kw, 5) for kw in CAMERA_SETS.values()])  # warm-up
+    runs = [run_all(blobs, vs, specs) for _ in range(args.repeats)]
+    ours_t, py, floor_t, *cams_t = (best([r[i] for r in runs]) for i in range(3 + len(specs)))
     floor_s = floor_t["encode"]
 
     def line(label, t):
-        total = sum(t.values())
+        total = sum(v for k, v in t.items() if k != "coarse")
         ms = {k: 1e3 * v / n for k, v in t.items()}
+        coarse = f", coarse maps {t['coarse'] / n:.0%}" if "coarse" in t else ""
         print(f"  {label:<14} {n / total:8.1f} crops/s   per crop: decode {ms['decode']:.3f} ms, "
-              f"sampling {ms['sampling']:.3f} ms, encode {ms['encode']:.3f} ms")
+              f"sampling {ms['sampling']:.3f} ms, encode {ms['encode']:.3f} ms{coarse}")
         return n / total
 
     print("end to end (decode once per panorama + crop + encode every view):")
     r_ours = line("datagen", ours_t)
+    r_cams = [line(name, t) for name, t in zip(CAMERA_SETS, cams_t)]
     r_py = line("py360convert", py)
     r_floor = n / floor_s
     print(f"  {'floor':<14} {r_floor:8.1f} crops/s   (JPEG encode of the crops alone, {1e3 * floor_s / n:.3f} ms)")
@@ -254,6 +300,10 @@ def main() -> int:
     ok1, ok2 = speedup >= GOAL_VS_PY360, vs_floor <= GOAL_VS_FLOOR
     print(f"datagen / py360convert: {speedup:.1f}x  (goal >= {GOAL_VS_PY360:g}x)  {'PASS' if ok1 else 'MISS'}")
     print(f"floor / datagen:        {vs_floor:.2f}x  (goal <= {GOAL_VS_FLOOR:g}x)  {'PASS' if ok2 else 'MISS'}")
+    for name, r in zip(CAMERA_SETS, r_cams):
+        ratio = r_ours / r
+        print(f"{name} / default, time per crop: {ratio:.2f}x  (goal <= {GOAL_CAMERAS:g}x)  "
+              f"{'PASS' if ratio <= GOAL_CAMERAS else 'MISS'};  {name} / py360convert: {r / r_py:.1f}x")
     return 0
 
 

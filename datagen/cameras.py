@@ -98,25 +98,33 @@ class Camera:
     PLANAR: ClassVar[bool] = False  # rays are (x, y, 1) up to scale: the renderer's fast path
 
     def __post_init__(self):
-        for name in ("width", "height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise DatagenError(f"camera {name} must be a positive integer, got {v!r}")
-            object.__setattr__(self, name, int(v))
-        for name in ("fx", "fy", "cx", "cy"):
-            v = float(getattr(self, name))
-            if not math.isfinite(v) or (name in ("fx", "fy") and v <= 0):
-                raise DatagenError(f"camera {name} must be {'positive and ' if name[0] == 'f' else ''}finite, "
-                                   f"got {getattr(self, name)!r}")
-            object.__setattr__(self, name, v)
-        params = tuple(float(p) for p in self.params)
+        w, h = self.width, self.height
+        if not (type(w) is int and type(h) is int and w >= 1 and h >= 1):  # the usual case, cheaply
+            for name in ("width", "height"):
+                v = getattr(self, name)
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                    raise DatagenError(f"camera {name} must be a positive integer, got {v!r}")
+                object.__setattr__(self, name, int(v))
+        fx, fy, cx, cy = float(self.fx), float(self.fy), float(self.cx), float(self.cy)
+        if not (fx > 0 and fy > 0 and math.isfinite(fx) and math.isfinite(fy) and math.isfinite(cx)
+                and math.isfinite(cy)):
+            for name, v in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)):
+                if not math.isfinite(v) or (name in ("fx", "fy") and v <= 0):
+                    raise DatagenError(f"camera {name} must be {'positive and ' if name[0] == 'f' else ''}finite, "
+                                       f"got {getattr(self, name)!r}")
+        set_ = object.__setattr__
+        set_(self, "fx", fx)
+        set_(self, "fy", fy)
+        set_(self, "cx", cx)
+        set_(self, "cy", cy)
+        params = tuple(map(float, self.params))
         if len(params) != len(self.PARAMS):
             raise DatagenError(f"{self.model} camera takes {len(self.PARAMS)} parameter(s) "
                                f"({', '.join(self.PARAMS) or 'none'}), got {len(params)}")
         for name, v in zip(self.PARAMS, params):
             if not math.isfinite(v):
                 raise DatagenError(f"{self.model} camera: {name} must be finite, got {v!r}")
-        object.__setattr__(self, "params", params)
+        set_(self, "params", params)
         self.check_params()
 
     # --- what a model defines ---
@@ -262,7 +270,12 @@ class Camera:
                 raise DatagenError(f"fov {fov:g} is outside the {cls.model} camera's valid field "
                                    f"(0, {limit:.6g}) degrees{probe._describe()}")
             f = (side / 2.0) / probe.radius(half)
-        return replace(probe, fx=f, fy=f)
+        f = float(f)
+        if not (f > 0 and math.isfinite(f)):
+            raise DatagenError(f"fov {fov:g}: no focal length gives it with this {cls.model} camera{probe._describe()}")
+        object.__setattr__(probe, "fx", f)  # (the probe has not escaped: set its focal length in place)
+        object.__setattr__(probe, "fy", f)
+        return probe
 
     def _describe(self) -> str:
         return f" with {', '.join(f'{n}={v:g}' for n, v in zip(self.PARAMS, self.params))}" if self.PARAMS else ""

@@ -245,15 +245,11 @@ def _camera(cls, spec: ViewSpec, w: int, h: int, fov: float, values: tuple, hat:
 def _fovs(cam: Camera, drawn: float, spec: ViewSpec) -> tuple[float, float]:
     """(horizontal, vertical) image fov in degrees: the drawn value, exactly, on the axis it was
     drawn for (fov-kind image), the lens's figure otherwise."""
-    h, v = cam.hfov_deg, cam.vfov_deg
     if spec.fov_kind == "image" and not (spec.lens_fit == "shrink" and math.isfinite(cam.r_max)):
+        if cam.width == cam.height and cam.fx == cam.fy and cam.cx == cam.cy:  # square: both the same
+            return drawn, drawn
         axis = spec.fov_axis
         if axis == "long":
             axis = "horizontal" if cam.width >= cam.height else "vertical"
-        if axis == "horizontal":
-            h = drawn
-        else:
-            v = drawn
-        if cam.width == cam.height and cam.fx == cam.fy and cam.cx == cam.cy:  # square: both the same
-            h = v = drawn
-    return h, v
+        return (drawn, cam.vfov_deg) if axis == "horizontal" else (cam.hfov_deg, drawn)
+    return cam.hfov_deg, cam.vfov_deg

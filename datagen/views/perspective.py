@@ -28,6 +28,7 @@ from datagen.sources.panorama import MAX_WIDTH, needed_width
 FAST_ATAN_MAX_SCALE = 4096 / (2 * math.pi)
 WIDE_MAX_WIDTH = 4096
 STEP = 4  # coarse-map node spacing, crop pixels
+COARSE_STEPS = (STEP, 2)  # the grids a coarse map may use: the second only where it is measured (coarse_check)
 COARSE_TOL = 2.0  # see PanoramaSampler.sampling_maps (qmin2)
 COARSE_CHECK_TOL = 0.08  # non-planar cameras: largest coarse-map error at the cells' centres, level pixels
 FILL = 0  # the value of pixels whose ray is outside the camera's valid field
@@ -100,29 +101,26 @@ class _Level:
 
 
 @dataclass
-class _PlanarRays:
-    """A planar camera's rays (x, y, f) through every pixel centre, kept as the x and y planes, and
-    through the coarse grid's nodes; the third coordinate is the focal length, per view."""
+class _Grid:
+    """A camera's rays at the nodes of a coarse grid (every `step` crop pixels, at camera pixel
+    step k - 1/2, so that cv2.resize's half-pixel convention puts pixel u at node coordinate
+    (u + 1/2) / step exactly) and at its cells' centres (to measure the upsampled map's error)."""
 
-    xx: np.ndarray
-    yy: np.ndarray
-    cxx: np.ndarray | None = None
-    cyy: np.ndarray | None = None
-    csize: tuple | None = None
-    mxx: np.ndarray | None = None  # the coarse cells' centres
-    myy: np.ndarray | None = None
+    step: int
+    nodes: tuple  # planes: (x, y) for a planar camera, (x, y, z) otherwise
+    mids: tuple
+    size: tuple  # the upsampled map's size, before the crop's rows and columns are cut out
 
 
 @dataclass
 class _Rays:
-    """Any camera's unit rays (float32 planes) through every pixel centre, and which are valid; the
-    coarse grid's nodes and cell centres (for the a-posteriori check of the coarse map)."""
+    """A camera's rays (float32 planes) through every pixel centre -- (x, y) in focal units of fx for
+    a planar camera (its z is the focal length, a scalar per view), unit (x, y, z) otherwise -- which
+    pixels have one (None: all), and its coarse grids by step."""
 
-    planes: tuple
-    valid: np.ndarray | None  # None: every pixel valid
-    coarse: tuple | None = None
-    mid: tuple | None = None
-    csize: tuple | None = None
+    planes: tuple | None
+    valid: np.ndarray | None
+    grids: dict
 
 
 class PanoramaSampler:
@@ -157,7 +155,7 @@ class PanoramaSampler:
         self._channels = equi.shape[2] if equi.ndim == 3 else 0  # (cv2.resize drops a single channel)
         self._to_bgr = self._channels == 3 and equi.dtype == np.uint8
         self._levels: dict[int, _Level] = {}
-        self._planar: dict[tuple, _PlanarRays] = {}
+        self._planar: dict[tuple, _Rays] = {}
         self._cinv: dict[tuple, np.ndarray] = {}
         self._rays: dict[Camera, _Rays] = {}
         self.level_shape = self._level_for(camera, self.fov_deg).shape
@@ -207,51 +205,53 @@ class PanoramaSampler:
 
     # --- per camera: rays ---
 
-    def _planar_rays(self, camera: Camera) -> _PlanarRays:
+    def _planar_rays(self, camera: Camera) -> _Rays:
         ratio = camera.fx / camera.fy
         key = (camera.width, camera.height, camera.cx, camera.cy, ratio)
         rays = self._planar.get(key)
         if rays is None:
             w, h = camera.width, camera.height
-            rays = _PlanarRays(*_ray_planes(camera, np.arange(w), np.arange(h)))
-            # coarse grid: nodes every STEP pixels, at camera x = STEP k - 1/2 so that cv2.resize's
-            # half-pixel convention puts pixel x at node coordinate (x + 1/2) / STEP exactly
-            if min(w, h) >= 4 * STEP:
-                nx = math.ceil((w - 0.5) / STEP) + 1
-                ny = math.ceil((h - 0.5) / STEP) + 1
-                rays.cxx, rays.cyy = _ray_planes(camera, np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
-                rays.mxx, rays.myy = _ray_planes(camera, np.arange(nx - 1) * STEP + STEP / 2 - 0.5,
-                                                 np.arange(ny - 1) * STEP + STEP / 2 - 0.5)
-                rays.csize = (nx * STEP, ny * STEP)
+            grids = {}
+            for step in COARSE_STEPS:
+                if min(w, h) >= 4 * step:
+                    nx, ny = math.ceil((w - 0.5) / step) + 1, math.ceil((h - 0.5) / step) + 1
+                    grids[step] = _Grid(step, tuple(_ray_planes(camera, np.arange(nx) * step - 0.5,
+                                                                np.arange(ny) * step - 0.5)),
+                                        tuple(_ray_planes(camera, np.arange(nx - 1) * step + step / 2 - 0.5,
+                                                          np.arange(ny - 1) * step + step / 2 - 0.5)),
+                                        (nx * step, ny * step))
+            rays = _Rays(tuple(_ray_planes(camera, np.arange(w), np.arange(h))), None, grids)
             self._planar[key] = rays
         return rays
 
-    def _coarse_inverse_norm(self, rays: _PlanarRays, f: float) -> np.ndarray:
-        key = (id(rays), f)
+    def _coarse_inverse_norm(self, grid: _Grid, f: float) -> np.ndarray:
+        key = (id(grid), f)
         cinv = self._cinv.get(key)
         if cinv is None:
-            cinv = (1.0 / np.sqrt(rays.cxx.astype(np.float64) ** 2 + rays.cyy ** 2 + f ** 2)).astype(np.float32)
+            cxx, cyy = grid.nodes
+            cinv = (1.0 / np.sqrt(cxx.astype(np.float64) ** 2 + cyy ** 2 + f ** 2)).astype(np.float32)
             if len(self._cinv) > 64:
                 self._cinv.clear()
             self._cinv[key] = cinv
         return cinv
 
     def _general_rays(self, camera: Camera) -> _Rays:
-        """The camera's rays on the coarse grid (and its cells' centres) when every pixel has a ray;
-        the per-pixel rays are made on first use (`_full_rays`)."""
+        """The camera's rays on the coarse grids (nodes and cells' centres) when every pixel has a
+        ray; the per-pixel rays are made on first use (`_full_rays`)."""
         rays = self._rays.get(camera)
         if rays is not None:
             return rays
         w, h = camera.width, camera.height
-        rays = _Rays(None, None)
-        if min(w, h) >= 4 * STEP and camera.all_pixels_valid():
-            nx = math.ceil((w - 0.5) / STEP) + 1
-            ny = math.ceil((h - 0.5) / STEP) + 1
-            gu, gv = np.meshgrid(np.arange(nx) * STEP - 0.5, np.arange(ny) * STEP - 0.5)
-            coarse, cvalid = _unit_planes(camera, gu, gv)
-            mid, mvalid = _unit_planes(camera, gu[:-1, :-1] + STEP / 2, gv[:-1, :-1] + STEP / 2)
-            if cvalid.all() and mvalid.all():
-                rays.coarse, rays.mid, rays.csize = coarse, mid, (nx * STEP, ny * STEP)
+        rays = _Rays(None, None, {})
+        if camera.all_pixels_valid():
+            for step in COARSE_STEPS:
+                if min(w, h) >= 4 * step:
+                    nx, ny = math.ceil((w - 0.5) / step) + 1, math.ceil((h - 0.5) / step) + 1
+                    gu, gv = np.meshgrid(np.arange(nx) * step - 0.5, np.arange(ny) * step - 0.5)
+                    nodes, nvalid = _unit_planes(camera, gu, gv)
+                    mids, mvalid = _unit_planes(camera, gu[:-1, :-1] + step / 2, gv[:-1, :-1] + step / 2)
+                    if nvalid.all() and mvalid.all():
+                        rays.grids[step] = _Grid(step, nodes, mids, (nx * step, ny * step))
         if len(self._rays) >= 16:  # per-view cameras rarely repeat: keep a few
             self._rays.pop(next(iter(self._rays)))
         self._rays[camera] = rays
@@ -333,42 +333,60 @@ class PanoramaSampler:
         if camera.PLANAR:
             rays = self._planar_rays(camera)
             f = camera.fx
-            if lvl.wide and rays.cxx is not None:
-                lon, colat, ny = self._polar(r, rays.cxx, rays.cyy, f, su)
+            grid = rays.grids.get(STEP)
+            if lvl.wide and grid is not None:
+                lon, colat, ny = self._polar(r, *grid.nodes, f, su)
                 lo, hi, _, _ = cv2.minMaxLoc(lon)
-                ylo, yhi, _, _ = cv2.minMaxLoc(cv2.multiply(ny, self._coarse_inverse_norm(rays, f)))
+                ylo, yhi, _, _ = cv2.minMaxLoc(cv2.multiply(ny, self._coarse_inverse_norm(grid, f)))
                 q2 = 1.0 - max(ylo * ylo, yhi * yhi)
                 # interpolation error ~ STEP^2 |d2u/dx2|, which grows as 1 / (f q)^2 near a pole (q = sine
                 # of a ray's angle to the polar axis); COARSE_TOL is calibrated against a float64
                 # reference so the map stays within 0.1 level pixels (tests/test_perspective.py)
                 qmin2 = STEP ** 2 * max(su, sv) / (COARSE_TOL * f ** 2)
                 if hi - lo < math.pi and (q2 > qmin2 or (self.coarse_check and self._centres_ok(
-                        r, lon, colat, rays.mxx, rays.myy, f, su, sv))):
-                    return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
-            lon, colat, _ = self._polar(r, rays.xx, rays.yy, f, su)
+                        r, lon, colat, grid, f, su, sv))):
+                    return self._coarse_maps(lon, colat, su, sv, u0, v0, grid, w, h) + (None, lvl)
+                if self.coarse_check and hi - lo < math.pi:
+                    maps = self._finer_maps(r, rays, f, lvl, u0, w, h)
+                    if maps is not None:
+                        return maps + (None, lvl)
+            lon, colat, _ = self._polar(r, *rays.planes, f, su)
             return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), None, lvl)
         rays = self._general_rays(camera)
-        if lvl.wide and rays.coarse is not None:
-            lon, colat, _ = self._polar(r, *rays.coarse, su)
-            lo, hi, _, _ = cv2.minMaxLoc(lon)
-            if hi - lo < math.pi and self._centres_ok(r, lon, colat, *rays.mid, su, sv):
-                return self._coarse_maps(lon, colat, su, sv, u0, v0, rays.csize, w, h) + (None, lvl)
+        if lvl.wide:
+            maps = self._finer_maps(r, rays, None, lvl, u0, w, h, steps=COARSE_STEPS)
+            if maps is not None:
+                return maps + (None, lvl)
         rays = self._full_rays(camera, rays)
         lon, colat, _ = self._polar(r, *rays.planes, su)
         return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
 
-    def _centres_ok(self, r, lon, colat, mx, my, mz, su, sv) -> bool:
-        """The coarse map's error, measured at the cells' centres, is under COARSE_CHECK_TOL level pixels."""
-        mlon, mcolat, _ = self._polar(r, mx, my, mz, su)
+    def _finer_maps(self, r, rays: _Rays, f, lvl: _Level, u0: float, w: int, h: int, steps=COARSE_STEPS[1:]):
+        """The first coarse grid in `steps` whose map, measured at its cells' centres, is within
+        COARSE_CHECK_TOL (and does not cross the view's back meridian); None if none is."""
+        extra = () if f is None else (f,)
+        for step in steps:
+            grid = rays.grids.get(step)
+            if grid is None:
+                continue
+            lon, colat, _ = self._polar(r, *grid.nodes, *extra, lvl.su)
+            lo, hi, _, _ = cv2.minMaxLoc(lon)
+            if hi - lo < math.pi and self._centres_ok(r, lon, colat, grid, f, lvl.su, lvl.sv):
+                return self._coarse_maps(lon, colat, lvl.su, lvl.sv, u0, lvl.v0, grid, w, h)
+        return None
+
+    def _centres_ok(self, r, lon, colat, grid: _Grid, f, su, sv) -> bool:
+        """The coarse map's error, measured at the grid cells' centres, is under COARSE_CHECK_TOL level pixels."""
+        mlon, mcolat, _ = self._polar(r, *grid.mids, *(() if f is None else (f,)), su)
         return max(_centre_error(lon, mlon) * su, _centre_error(colat, mcolat) * sv) < COARSE_CHECK_TOL
 
-    def _coarse_maps(self, lon, colat, su, sv, u0, v0, size, w, h):
+    def _coarse_maps(self, lon, colat, su, sv, u0, v0, grid: _Grid, w, h):
         self.coarse_views += 1
-        o = STEP // 2
+        o = grid.step // 2
         rows, cols = slice(o, o + h), slice(o, o + w)
         # two single-channel maps remap faster than one two-channel map
-        return (cv2.resize(cv2.addWeighted(lon, su, lon, 0.0, u0), size)[rows, cols],
-                cv2.resize(cv2.addWeighted(colat, sv, colat, 0.0, v0), size)[rows, cols])
+        return (cv2.resize(cv2.addWeighted(lon, su, lon, 0.0, u0), grid.size)[rows, cols],
+                cv2.resize(cv2.addWeighted(colat, sv, colat, 0.0, v0), grid.size)[rows, cols])
 
     def render(self, yaw_deg, pitch_deg, roll_deg=0.0, *, heading_deg=0.0, pano_pitch_deg=0.0,
                pano_roll_deg=0.0, camera: Camera | None = None, hfov_deg: float | None = None) -> np.ndarray:
