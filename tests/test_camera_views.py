@@ -59,10 +59,11 @@ def angle(a, b):
 
 
 # worst angle between where a crop of the direction panorama sampled and the reference lens's ray,
-# in level pixels, over VIEWS (either map rule); measured: pinhole 0.032-0.040, radial 0.041-0.042,
-# division 0.033, kb 0.017, ucm 0.032, non-square pixels 0.050 (cv2.remap's 1/32 px positions, cv2's
-# atan2, the coarse map's error). A quarter source pixel is 0.25.
-DIRECTION_TOL = {"pinhole-landscape-vfov": 0.1, "pinhole-portrait": 0.1, "pinhole-wide": 0.08,
+# in level pixels, over VIEWS (either map rule); measured: pinhole 0.032-0.040 (the wide one 0.061
+# with the measured coarse maps), radial 0.041-0.042, division 0.033, kb 0.017, ucm 0.032,
+# non-square pixels 0.050 (cv2.remap's 1/32 px positions, cv2's atan2, the coarse map's error).
+# A quarter source pixel is 0.25.
+DIRECTION_TOL = {"pinhole-landscape-vfov": 0.1, "pinhole-portrait": 0.1, "pinhole-wide": 0.15,
                  "radial-barrel": 0.1, "radial-pincushion": 0.1, "division": 0.08, "kb-fisheye": 0.045,
                  "ucm": 0.08, "pinhole-nonsquare": 0.12, "radial-nonsquare": 0.12}
 
@@ -147,3 +148,20 @@ def test_default_camera_is_the_pinhole_path():
     for view in ((10.0, 5.0, 0.0), (100.0, 60.0, 20.0)):
         assert np.array_equal(a.render(*view), b.render(*view, camera=cam))
     assert b.render(0.0, 0.0).shape == (64, 64, 3)
+
+
+def test_measured_coarse_maps_stay_within_the_bound():
+    """With coarse_check (every non-default render) a wide pinhole's views that the curvature bound
+    sends to the per-pixel map take a coarse one (every 4 or 2 pixels) when its error measured at
+    the cells' centres is small -- and the sampled directions stay as accurate. Measured on 40 random
+    views (a third near a pole, half rolled, some of tilted panoramas) at 120 deg: 1 coarse map by
+    the bound alone, 19 with the check; worst direction error 0.082 and 0.084 level px."""
+    from test_perspective import random_views, sampled_direction_error_px
+    cam = Pinhole.from_fov(256, 256, 120.0)
+    counts, worst = [], []
+    for check in (False, True):
+        s = PanoramaSampler(direction_panorama(1024), camera=cam, coarse_check=check)
+        worst.append(max(sampled_direction_error_px(s, view, pano) for view, pano in random_views(40, 11)))
+        counts.append(s.coarse_views)
+    assert counts[1] >= counts[0] + 10, counts
+    assert max(worst) < 0.2, worst
