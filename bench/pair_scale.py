@@ -73,7 +73,9 @@ def write_views(data_dir: Path, n_panos: int, views_per_pano: int, seed: int = 0
                     "north_m": np.repeat(pos[ids, 1], V), "up_m": np.repeat(pos[ids, 2], V),
                     "rotation": pa.ListArray.from_arrays(pa.array(np.arange(0, 9 * n + 1, 9, dtype=np.int32)),
                                                          pa.array(R.reshape(-1)))}
-            w.write_table(pa.table({f.name: pa.array(cols[f.name], f.type) if not isinstance(cols[f.name], pa.Array)
+            # (columns the pair stage does not read, e.g. the camera block, are left null)
+            w.write_table(pa.table({f.name: pa.nulls(n, f.type) if f.name not in cols
+                                    else pa.array(cols[f.name], f.type) if not isinstance(cols[f.name], pa.Array)
                                     else cols[f.name] for f in VIEW_SCHEMA}, schema=schema), row_group_size=row_group)
     # stand-in view shards: sparse files of the size the offsets need (the index store checks sizes,
     # reads no byte); unhashed, so this folder is for pairing only (verify would reject it)
