@@ -13,7 +13,7 @@ near a pole). Both draw, decode and render exactly as `datagen render` does (dat
 a sampler with coarse_check), the draws counted in the decode stage. The goal: per crop, at most
 1.2x the default camera's time.
 
-    .venv/bin/python bench/render.py [--views 100] [--repeats 3] [--clock wall|cpu]
+    .venv/bin/python bench/render.py [--views 100] [--repeats 3] [--clock wall|cpu] [--lenses]
     .venv/bin/python bench/render.py --cli [--panos 24] [--views 100] [--repeats 3]
 
 The three measurements are interleaved panorama by panorama and each stage time is the best
@@ -57,6 +57,10 @@ GOAL_VS_PY360, GOAL_VS_FLOOR, GOAL_CLI, GOAL_CAMERAS = 17.0, 1.5, 13.0, 1.2
 CAMERA_SETS = {"cameras": dict(fov="uniform:60:120", roll="uniform:-45:45"),
                "geocalib": dict(fov="uniform:20:105", fov_axis="vertical", roll="uniform:-45:45",
                                 pitch="uniform:-45:45")}
+# lenses (no goal: a ray per pixel through Newton, and more per-pixel maps): a per-view radial k1, a fisheye
+LENS_SETS = {"radial": dict(fov="uniform:60:100", roll="uniform:-45:45", lens="radial",
+                            lens_params=["k1=uniform:-0.2:0.1"]),
+             "kb-190": dict(fov=190.0, lens="kb", lens_params=["k1=0.02"])}
 clock = time.perf_counter
 
 
@@ -257,6 +261,7 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=100, help="views per panorama")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats (the best is reported)")
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    ap.add_argument("--lenses", action="store_true", help="also time two lens models (radial, kb fisheye)")
     ap.add_argument("--cli", action="store_true", help="time `datagen render --workers 1` through the CLI")
     ap.add_argument("--panos", type=int, default=24, help="with --cli: panoramas (copies of the samples)")
     ap.add_argument("--cv2-threads", type=int, default=None, help="with --cli: OpenCV threads in the render")
@@ -275,8 +280,9 @@ def main() -> int:
           f"(cv2 {cv2.__version__}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{args.clock} clock, load average {os.getloadavg()[0]:.2f})")
 
-    specs = [camera_spec(kw, len(vs)) for kw in CAMERA_SETS.values()]
-    run_all(blobs[:1], vs[:5], [camera_spec(kw, 5) for kw in CAMERA_SETS.values()])  # warm-up
+    sets = {**CAMERA_SETS, **(LENS_SETS if args.lenses else {})}
+    specs = [camera_spec(kw, len(vs)) for kw in sets.values()]
+    run_all(blobs[:1], vs[:5], [camera_spec(kw, 5) for kw in sets.values()])  # warm-up
     runs = [run_all(blobs, vs, specs) for _ in range(args.repeats)]
     ours_t, py, floor_t, *cams_t = (best([r[i] for r in runs]) for i in range(3 + len(specs)))
     floor_s = floor_t["encode"]
@@ -291,7 +297,7 @@ def main() -> int:
 
     print("end to end (decode once per panorama + crop + encode every view):")
     r_ours = line("datagen", ours_t)
-    r_cams = [line(name, t) for name, t in zip(CAMERA_SETS, cams_t)]
+    r_cams = [line(name, t) for name, t in zip(sets, cams_t)]
     r_py = line("py360convert", py)
     r_floor = n / floor_s
     print(f"  {'floor':<14} {r_floor:8.1f} crops/s   (JPEG encode of the crops alone, {1e3 * floor_s / n:.3f} ms)")
@@ -300,10 +306,11 @@ def main() -> int:
     ok1, ok2 = speedup >= GOAL_VS_PY360, vs_floor <= GOAL_VS_FLOOR
     print(f"datagen / py360convert: {speedup:.1f}x  (goal >= {GOAL_VS_PY360:g}x)  {'PASS' if ok1 else 'MISS'}")
     print(f"floor / datagen:        {vs_floor:.2f}x  (goal <= {GOAL_VS_FLOOR:g}x)  {'PASS' if ok2 else 'MISS'}")
-    for name, r in zip(CAMERA_SETS, r_cams):
+    for name, r in zip(sets, r_cams):
         ratio = r_ours / r
-        print(f"{name} / default, time per crop: {ratio:.2f}x  (goal <= {GOAL_CAMERAS:g}x)  "
-              f"{'PASS' if ratio <= GOAL_CAMERAS else 'MISS'};  {name} / py360convert: {r / r_py:.1f}x")
+        goal = (f"(goal <= {GOAL_CAMERAS:g}x)  {'PASS' if ratio <= GOAL_CAMERAS else 'MISS'}" if name in CAMERA_SETS
+                else "(no goal)")
+        print(f"{name} / default, time per crop: {ratio:.2f}x  {goal};  {name} / py360convert: {r / r_py:.1f}x")
     return 0
 
 

@@ -18,10 +18,11 @@ inverse theta(r), both on the model's valid field theta < theta_max (r < r_max =
     ucm       r = sin theta / (xi + cos theta) (unified, Mei/Geyer)   xi <= 1: theta < acos(-xi); xi > 1: theta <
                                                                      acos(-1/xi), r < 1/sqrt(xi^2 - 1)
 
-Where a direction has no closed form (radial: pixel -> ray; kb: pixel -> ray) it is solved by a
-safeguarded Newton iteration (`solve_monotone`): Newton steps kept inside a bracket that shrinks with
-the residual's sign, bisection whenever a step would leave it. The profile is increasing on the
-valid field, so it converges for every r in [0, r_max) to ~1e-15 relative.
+Where a direction has no closed form (radial: pixel -> ray; kb: pixel -> ray) it is solved by
+Newton's method (`solve_monotone`): four plain steps from a first-order guess, then, for whatever
+they leave unconverged, a safeguarded iteration (Newton steps kept inside a bracket that shrinks
+with the residual's sign, bisection whenever a step would leave it). The profile is increasing on
+the valid field, so it converges for every r in [0, r_max) to ~1e-15 relative.
 Outside the valid field the result is invalid: `valid` False and the ray (or pixel) NaN. The
 renderer fills such pixels with 0 (black). `division` ray -> pixel is the closed-form root of
 k1 sin(theta) r^2 - cos(theta) r + sin(theta) = 0, `ucm` is closed form both ways.
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import ClassVar
 
 import numpy as np
@@ -41,16 +43,36 @@ from datagen import DatagenError
 FOV_AXES = ("horizontal", "vertical", "long")
 FOV_KINDS = ("image", "focal")
 NEWTON_MAX_ITERATIONS = 200  # (6-10 in practice; bisection-bound cases need more)
+PLAIN_NEWTON_STEPS = 4  # from a first-order guess: ~1e-16 for all but the steepest corners
 
 
-def solve_monotone(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
+def solve_monotone(g, dg, target: np.ndarray, hi: float, guess: np.ndarray | None = None) -> np.ndarray:
     """x in [0, hi] with g(x) = target, for g increasing on [0, hi] with g(0) = 0 (hi may be inf).
 
-    Safeguarded Newton (rtsafe): a Newton step is taken when it stays inside the bracket [lo, up]
-    (which shrinks with the sign of g(x) - target) and is under half the step before last; otherwise
-    the bracket is halved (geometrically while it spans orders of magnitude). Converges for every
-    target in [0, g(hi)); the caller masks the others out."""
+    First a few plain Newton steps from `guess` (default: target, right to first order for every
+    model here); what they leave unconverged, or outside [0, hi], goes to safeguarded Newton
+    (rtsafe): a Newton step is taken when it stays inside the bracket [lo, up] (which shrinks with
+    the sign of g(x) - target) and is under half the step before last; otherwise the bracket is
+    halved (geometrically while it spans orders of magnitude). Converges for every target in
+    [0, g(hi)); the caller masks the others out."""
     target = np.asarray(target, np.float64)
+    x = np.array(target if guess is None else guess, np.float64, copy=True)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(PLAIN_NEWTON_STEPS):
+            x -= (g(x) - target) / dg(x)
+        res = g(x) - target
+        step = res / dg(x)
+        good = (np.abs(step) <= 1e-15 * np.abs(x)) & (x >= 0) & (x <= hi) & np.isfinite(x)
+    x -= np.where(good, step, 0.0)
+    if good.all():
+        return x
+    bad = ~good
+    x[bad] = _solve_bracketed(g, dg, target[bad], hi)
+    return x
+
+
+def _solve_bracketed(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
+    """solve_monotone's safeguarded Newton (rtsafe), vectorised."""
     lo = np.zeros_like(target)
     if math.isfinite(hi):
         up = np.full_like(target, hi)
@@ -62,22 +84,29 @@ def solve_monotone(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
                 break
             up = np.where(short, 2.0 * up, up)
     x = np.minimum(target, up)  # r = theta to first order for every model
-    dx_old = dx = up - lo
+    shape = x.shape
+    x, lo, up, target = x.ravel(), lo.ravel(), up.ravel(), target.ravel()
+    act = np.arange(x.size)  # the entries still moving; a converged one is left alone (a bisection
+    xa, la, ua, ta = x, lo, up, target  # step there would throw it back across its old bracket)
+    dx_old = dx = ua - la
     for _ in range(NEWTON_MAX_ITERATIONS):
-        res = g(x) - target
-        lo = np.where(res < 0, x, lo)
-        up = np.where(res > 0, x, up)
-        d = dg(x)
+        res = g(xa) - ta
+        la = np.where(res < 0, xa, la)
+        ua = np.where(res > 0, xa, ua)
+        d = dg(xa)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            step = x - res / d
-            fast = (step >= lo) & (step <= up) & np.isfinite(step) & (np.abs(2.0 * res) <= np.abs(dx_old * d))
-            half = np.where((lo > 0) & (up > 4.0 * lo), np.sqrt(lo * up), 0.5 * (lo + up))
-        new = np.where(res == 0, x, np.where(fast, step, half))
-        dx_old, dx = dx, np.abs(new - x)
-        x = new
-        if (dx <= 1e-15 * np.abs(x)).all():
+            step = xa - res / d
+            fast = (step >= la) & (step <= ua) & np.isfinite(step) & (np.abs(2.0 * res) <= np.abs(dx_old * d))
+            half = np.where((la > 0) & (ua > 4.0 * la), np.sqrt(la * ua), 0.5 * (la + ua))
+        new = np.where(res == 0, xa, np.where(fast, step, half))
+        dx_old, dx = dx, np.abs(new - xa)
+        x[act] = new
+        moving = dx > 1e-15 * np.abs(new)
+        if not moving.any():
             break
-    return x
+        act, xa, la, ua, ta = act[moving], new[moving], la[moving], ua[moving], ta[moving]
+        dx_old, dx = dx_old[moving], dx[moving]
+    return x.reshape(shape)
 
 
 @dataclass(frozen=True)
@@ -315,7 +344,7 @@ class Radial(Camera):
         t2 = t * t
         return 1.0 + t2 * (3.0 * k1 + 5.0 * k2 * t2)
 
-    @property
+    @cached_property
     def t_max(self) -> float:
         """The fold: the smallest t > 0 where dr/dt = 1 + 3 k1 t^2 + 5 k2 t^4 = 0 (inf if none)."""
         k1, k2 = self.params
@@ -325,7 +354,10 @@ class Radial(Camera):
         return self._g(np.tan(theta))
 
     def theta(self, r):
-        return np.arctan(solve_monotone(self._g, self._dg, r, self.t_max))
+        k1, k2 = self.params
+        r = np.asarray(r, np.float64)
+        guess = np.clip(r * (1.0 - r * r * (k1 + (k2 - 3.0 * k1 * k1) * r * r)), 0.0, self.t_max)  # Drap's inverse
+        return np.arctan(solve_monotone(self._g, self._dg, r, self.t_max, guess))
 
     @property
     def theta_max(self) -> float:
@@ -378,7 +410,7 @@ class KannalaBrandt(Camera):
         t2 = th * th
         return 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
 
-    @property
+    @cached_property
     def theta_max(self) -> float:
         k1, k2, k3, k4 = self.params
         return min(math.pi, _first_positive_root_sqrt([9.0 * k4, 7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]))

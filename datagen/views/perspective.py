@@ -236,26 +236,32 @@ class PanoramaSampler:
         return cinv
 
     def _general_rays(self, camera: Camera) -> _Rays:
-        """The camera's rays on the coarse grids (nodes and cells' centres) when every pixel has a
-        ray; the per-pixel rays are made on first use (`_full_rays`)."""
+        """The camera's rays: the coarse grids are made when first tried (`_general_grid`), the
+        per-pixel rays on first use (`_full_rays`)."""
         rays = self._rays.get(camera)
-        if rays is not None:
-            return rays
-        w, h = camera.width, camera.height
-        rays = _Rays(None, None, {})
-        if camera.all_pixels_valid():
-            for step in COARSE_STEPS:
-                if min(w, h) >= 4 * step:
-                    nx, ny = math.ceil((w - 0.5) / step) + 1, math.ceil((h - 0.5) / step) + 1
-                    gu, gv = np.meshgrid(np.arange(nx) * step - 0.5, np.arange(ny) * step - 0.5)
-                    nodes, nvalid = _unit_planes(camera, gu, gv)
-                    mids, mvalid = _unit_planes(camera, gu[:-1, :-1] + step / 2, gv[:-1, :-1] + step / 2)
-                    if nvalid.all() and mvalid.all():
-                        rays.grids[step] = _Grid(step, nodes, mids, (nx * step, ny * step))
-        if len(self._rays) >= 16:  # per-view cameras rarely repeat: keep a few
-            self._rays.pop(next(iter(self._rays)))
-        self._rays[camera] = rays
+        if rays is None:
+            rays = _Rays(None, None, {})
+            if not camera.all_pixels_valid():  # a fill boundary: per-pixel maps only
+                rays.grids = {step: None for step in COARSE_STEPS}
+            if len(self._rays) >= 16:  # per-view cameras rarely repeat: keep a few
+                self._rays.pop(next(iter(self._rays)))
+            self._rays[camera] = rays
         return rays
+
+    @staticmethod
+    def _general_grid(camera: Camera, rays: _Rays, step: int) -> _Grid | None:
+        if step not in rays.grids:
+            w, h = camera.width, camera.height
+            grid = None
+            if min(w, h) >= 4 * step:
+                nx, ny = math.ceil((w - 0.5) / step) + 1, math.ceil((h - 0.5) / step) + 1
+                gu, gv = np.meshgrid(np.arange(nx) * step - 0.5, np.arange(ny) * step - 0.5)
+                nodes, nvalid = _unit_planes(camera, gu, gv)
+                mids, mvalid = _unit_planes(camera, gu[:-1, :-1] + step / 2, gv[:-1, :-1] + step / 2)
+                if nvalid.all() and mvalid.all():
+                    grid = _Grid(step, nodes, mids, (nx * step, ny * step))
+            rays.grids[step] = grid
+        return rays.grids[step]
 
     @staticmethod
     def _full_rays(camera: Camera, rays: _Rays) -> _Rays:
@@ -354,19 +360,21 @@ class PanoramaSampler:
             return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), None, lvl)
         rays = self._general_rays(camera)
         if lvl.wide:
-            maps = self._finer_maps(r, rays, None, lvl, u0, w, h, steps=COARSE_STEPS)
+            maps = self._finer_maps(r, rays, None, lvl, u0, w, h, steps=COARSE_STEPS, camera=camera)
             if maps is not None:
                 return maps + (None, lvl)
         rays = self._full_rays(camera, rays)
         lon, colat, _ = self._polar(r, *rays.planes, su)
         return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
 
-    def _finer_maps(self, r, rays: _Rays, f, lvl: _Level, u0: float, w: int, h: int, steps=COARSE_STEPS[1:]):
+    def _finer_maps(self, r, rays: _Rays, f, lvl: _Level, u0: float, w: int, h: int, steps=COARSE_STEPS[1:],
+                    camera: Camera | None = None):
         """The first coarse grid in `steps` whose map, measured at its cells' centres, is within
-        COARSE_CHECK_TOL (and does not cross the view's back meridian); None if none is."""
+        COARSE_CHECK_TOL (and does not cross the view's back meridian); None if none is. A
+        non-planar `camera`'s grids are made as they are tried."""
         extra = () if f is None else (f,)
         for step in steps:
-            grid = rays.grids.get(step)
+            grid = rays.grids.get(step) if camera is None else self._general_grid(camera, rays, step)
             if grid is None:
                 continue
             lon, colat, _ = self._polar(r, *grid.nodes, *extra, lvl.su)
