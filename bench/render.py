@@ -113,7 +113,7 @@ def run_cameras(blob, key, spec, n, t):
     v = draw_views(spec, 0, key, n)
     need = max(needed_width(c.width, h) for c, h in set(zip(v.cameras, v.hfov)))
     equi = read_panorama(blob, name="bench", min_width=need)
-    sampler = PanoramaSampler(equi, camera=v.cameras[0], coarse_check=not spec.is_default)
+    sampler = PanoramaSampler(equi, camera=v.cameras[0], coarse_check=not spec.is_default, hfov_deg=v.hfov[0])
     t1 = clock()
     t["decode"] += t1 - t0
     for k in range(n):

@@ -130,10 +130,10 @@ class PanoramaSampler:
     fov_deg) and a rotation: the camera's rays through every pixel centre, turned into the
     panorama frame, give the longitude and colatitude to sample. Levels and rays are cached, so
     views that share a camera or a pyramid level share their set-up. coarse_check: see
-    `sampling_maps`."""
+    `sampling_maps`; hfov_deg: `camera`'s horizontal fov if known exactly (it picks the level)."""
 
     def __init__(self, equi: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 90.0,
-                 camera: Camera | None = None, coarse_check: bool = False):
+                 camera: Camera | None = None, coarse_check: bool = False, hfov_deg: float | None = None):
         equi = np.asarray(equi)
         if equi.ndim not in (2, 3) or equi.shape[0] < 2 or equi.shape[1] != 2 * equi.shape[0]:
             raise DatagenError(f"panorama must be a 2:1 image, got shape {equi.shape}")
@@ -145,7 +145,7 @@ class PanoramaSampler:
             camera = Pinhole.from_fov(int(width), int(height), _check_fov(fov_deg))
             nominal = fov_deg
         else:
-            nominal = None
+            nominal = hfov_deg  # the camera's horizontal fov if the caller has it exactly (else computed)
         self.camera = camera
         self.width, self.height = camera.width, camera.height
         self.fov_deg = camera_hfov(camera, nominal)
@@ -158,8 +158,11 @@ class PanoramaSampler:
         self._planar: dict[tuple, _Rays] = {}
         self._cinv: dict[tuple, np.ndarray] = {}
         self._rays: dict[Camera, _Rays] = {}
-        self.level_shape = self._level_for(camera, self.fov_deg).shape
+        self._default_level = self._level_for(camera, self.fov_deg)
+        self._hfov_seen = self.fov_deg  # (a view of the default camera passing this fov shares its level)
+        self.level_shape = self._default_level.shape
         self.coarse_views = 0  # how many renders took the coarse-map path (for tests and benches)
+        self._default_rays = self._planar_rays(camera) if camera.PLANAR else None
         # a planar view the curvature bound sends to the per-pixel map may still take the coarse one
         # when its error, measured at the cells' centres, is small (off for the default camera, whose
         # bytes are pinned to the bound alone)
@@ -322,9 +325,10 @@ class PanoramaSampler:
         accepts a coarse map whose error measured at the cells' centres is under COARSE_CHECK_TOL);
         any other camera decides by that measurement alone.
         """
-        if camera is None:
-            camera, hfov = self.camera, self.fov_deg
-        lvl = self._level_for(camera, hfov)
+        if camera is None or (camera is self.camera and (hfov is None or hfov == self._hfov_seen)):
+            camera, lvl = self.camera, self._default_level  # the common case, without the lookups
+        else:
+            lvl = self._level_for(camera, hfov)
         su, sv = lvl.su, lvl.sv
         r = np.asarray(rotation, np.float64).tolist()
         u0 = lvl.u0
@@ -337,7 +341,7 @@ class PanoramaSampler:
         v0 = lvl.v0
         w, h = camera.width, camera.height
         if camera.PLANAR:
-            rays = self._planar_rays(camera)
+            rays = self._default_rays if camera is self.camera else self._planar_rays(camera)
             f = camera.fx
             grid = rays.grids.get(STEP)
             if lvl.wide and grid is not None:

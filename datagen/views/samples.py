@@ -109,7 +109,7 @@ def render_panorama(p: Panorama, data: bytes, params: dict, allow_small: bool = 
     cams = views.cameras
     need = max(needed_width(c.width, h) for c, h in set(zip(cams, views.hfov)))
     equi = read_panorama(data, name=p.path, min_width=need)
-    sampler = PanoramaSampler(equi, camera=cams[0], coarse_check=not spec.is_default)
+    sampler = PanoramaSampler(equi, camera=cams[0], coarse_check=not spec.is_default, hfov_deg=views.hfov[0])
     world_yaw = wrap_deg(p.heading_deg + views.yaw)
     rot = world_to_camera(world_yaw, views.pitch, views.roll)
     grav = gravity_in_camera(rot).tolist()
