@@ -110,6 +110,8 @@ class _Grid:
     nodes: tuple  # planes: (x, y) for a planar camera, (x, y, z) otherwise
     mids: tuple
     size: tuple  # the upsampled map's size, before the crop's rows and columns are cut out
+    r2: np.ndarray | None = None  # a planar camera's x^2 + y^2 at the nodes (float64), when first needed
+    r2_32: np.ndarray | None = None
 
 
 @dataclass
@@ -179,14 +181,13 @@ class PanoramaSampler:
         return self._level(needed_width(camera.width, hfov))
 
     def _level(self, target_width: int) -> _Level:
-        level = self._levels.get(target_width)
+        w, factor = self._equi.shape[1], 1
+        while w / (2 * factor) >= target_width:  # pyramid_level's factor, to find a level built already
+            factor *= 2
+        level = self._levels.get(factor)
         if level is not None:
             return level
         img = pyramid_level(self._equi, target_width)
-        key = img.shape[1]
-        if key in self._levels:  # another target that picks the same level
-            self._levels[target_width] = self._levels[key]
-            return self._levels[key]
         lh, lw = img.shape[:2]
         # "wide" source: two turns of longitude, so a view's map can be continuous in u (its
         # centre longitude plus -180..180) without a modulo; only for levels up to 4096 wide.
@@ -203,7 +204,7 @@ class PanoramaSampler:
         v0 = PAD - 0.5
         level = _Level((lh, lw) + self._equi.shape[2:], wide, np.ascontiguousarray(src), u0, v0,
                        lw / (2.0 * math.pi), lh / math.pi)
-        self._levels[target_width] = self._levels[key] = level
+        self._levels[factor] = level
         return level
 
     # --- per camera: rays ---
@@ -227,12 +228,19 @@ class PanoramaSampler:
             self._planar[key] = rays
         return rays
 
-    def _coarse_inverse_norm(self, grid: _Grid, f: float) -> np.ndarray:
+    def _coarse_inverse_norm(self, grid: _Grid, f: float, exact: bool) -> np.ndarray:
+        """1 / |(x, y, f)| at the grid's nodes: in float64 for the default camera (kept per focal
+        length; its bytes follow from it), in float32 for a view's own focal length."""
+        if grid.r2 is None:  # x^2 + y^2 of the nodes, as the expression below adds them
+            cxx, cyy = grid.nodes
+            grid.r2 = cxx.astype(np.float64) ** 2 + cyy ** 2
+            grid.r2_32 = grid.r2.astype(np.float32)
+        if not exact:
+            return cv2.pow(cv2.add(grid.r2_32, f * f), -0.5)
         key = (id(grid), f)
         cinv = self._cinv.get(key)
         if cinv is None:
-            cxx, cyy = grid.nodes
-            cinv = (1.0 / np.sqrt(cxx.astype(np.float64) ** 2 + cyy ** 2 + f ** 2)).astype(np.float32)
+            cinv = (1.0 / np.sqrt(grid.r2 + f ** 2)).astype(np.float32)
             if len(self._cinv) > 64:
                 self._cinv.clear()
             self._cinv[key] = cinv
@@ -347,50 +355,57 @@ class PanoramaSampler:
             if lvl.wide and grid is not None:
                 lon, colat, ny = self._polar(r, *grid.nodes, f, su)
                 lo, hi, _, _ = cv2.minMaxLoc(lon)
-                ylo, yhi, _, _ = cv2.minMaxLoc(cv2.multiply(ny, self._coarse_inverse_norm(grid, f)))
+                cinv = self._coarse_inverse_norm(grid, f, exact=camera is self.camera)
+                ylo, yhi, _, _ = cv2.minMaxLoc(cv2.multiply(ny, cinv))
                 q2 = 1.0 - max(ylo * ylo, yhi * yhi)
                 # interpolation error ~ STEP^2 |d2u/dx2|, which grows as 1 / (f q)^2 near a pole (q = sine
                 # of a ray's angle to the polar axis); COARSE_TOL is calibrated against a float64
                 # reference so the map stays within 0.1 level pixels (tests/test_perspective.py)
                 qmin2 = STEP ** 2 * max(su, sv) / (COARSE_TOL * f ** 2)
-                if hi - lo < math.pi and (q2 > qmin2 or (self.coarse_check and self._centres_ok(
-                        r, lon, colat, grid, f, su, sv))):
+                if hi - lo < math.pi and q2 > qmin2:
                     return self._coarse_maps(lon, colat, su, sv, u0, v0, grid, w, h) + (None, lvl)
                 if self.coarse_check and hi - lo < math.pi:
-                    maps = self._finer_maps(r, rays, f, lvl, u0, w, h)
+                    maps = self._measured_maps(r, rays, f, lvl, u0, w, h, first=(lon, colat))
                     if maps is not None:
                         return maps + (None, lvl)
             lon, colat, _ = self._polar(r, *rays.planes, f, su)
             return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), None, lvl)
         rays = self._general_rays(camera)
         if lvl.wide:
-            maps = self._finer_maps(r, rays, None, lvl, u0, w, h, steps=COARSE_STEPS, camera=camera)
+            maps = self._measured_maps(r, rays, None, lvl, u0, w, h, camera=camera)
             if maps is not None:
                 return maps + (None, lvl)
         rays = self._full_rays(camera, rays)
         lon, colat, _ = self._polar(r, *rays.planes, su)
         return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
 
-    def _finer_maps(self, r, rays: _Rays, f, lvl: _Level, u0: float, w: int, h: int, steps=COARSE_STEPS[1:],
-                    camera: Camera | None = None):
-        """The first coarse grid in `steps` whose map, measured at its cells' centres, is within
-        COARSE_CHECK_TOL (and does not cross the view's back meridian); None if none is. A
+    def _measured_maps(self, r, rays: _Rays, f, lvl: _Level, u0: float, w: int, h: int, first=None,
+                       camera: Camera | None = None):
+        """The coarse map on the first grid of COARSE_STEPS whose error, measured at its cells'
+        centres, is under COARSE_CHECK_TOL level pixels (and that does not cross the view's back
+        meridian); None if none is. The error shrinks with the step squared, so a finer grid is
+        tried only when it can pass. `first`: the first grid's (lon, colat), when already made; a
         non-planar `camera`'s grids are made as they are tried."""
         extra = () if f is None else (f,)
-        for step in steps:
+        for i, step in enumerate(COARSE_STEPS):
             grid = rays.grids.get(step) if camera is None else self._general_grid(camera, rays, step)
             if grid is None:
                 continue
-            lon, colat, _ = self._polar(r, *grid.nodes, *extra, lvl.su)
-            lo, hi, _, _ = cv2.minMaxLoc(lon)
-            if hi - lo < math.pi and self._centres_ok(r, lon, colat, grid, f, lvl.su, lvl.sv):
+            if i == 0 and first is not None:
+                lon, colat = first
+            else:
+                lon, colat, _ = self._polar(r, *grid.nodes, *extra, lvl.su)
+                lo, hi, _, _ = cv2.minMaxLoc(lon)
+                if hi - lo >= math.pi:
+                    return None
+            mlon, mcolat, _ = self._polar(r, *grid.mids, *extra, lvl.su)
+            err = max(_centre_error(lon, mlon) * lvl.su, _centre_error(colat, mcolat) * lvl.sv)
+            if err < COARSE_CHECK_TOL:
                 return self._coarse_maps(lon, colat, lvl.su, lvl.sv, u0, lvl.v0, grid, w, h)
+            nxt = COARSE_STEPS[i + 1] if i + 1 < len(COARSE_STEPS) else None
+            if nxt is None or err * (nxt / step) ** 2 >= 0.75 * COARSE_CHECK_TOL:
+                return None
         return None
-
-    def _centres_ok(self, r, lon, colat, grid: _Grid, f, su, sv) -> bool:
-        """The coarse map's error, measured at the grid cells' centres, is under COARSE_CHECK_TOL level pixels."""
-        mlon, mcolat, _ = self._polar(r, *grid.mids, *(() if f is None else (f,)), su)
-        return max(_centre_error(lon, mlon) * su, _centre_error(colat, mcolat) * sv) < COARSE_CHECK_TOL
 
     def _coarse_maps(self, lon, colat, su, sv, u0, v0, grid: _Grid, w, h):
         self.coarse_views += 1
@@ -436,9 +451,9 @@ def _unit_planes(camera: Camera, u: np.ndarray, v: np.ndarray):
 
 def _centre_error(nodes: np.ndarray, centres: np.ndarray) -> float:
     """Largest difference between values at the cells' centres and the mean of each cell's corners
-    (what bilinear upsampling puts there)."""
-    interp = 0.25 * (nodes[:-1, :-1] + nodes[1:, :-1] + nodes[:-1, 1:] + nodes[1:, 1:])
-    return float(np.abs(interp - centres).max())
+    (what bilinear upsampling puts there): a 2x2 box filter anchored at each cell's first node."""
+    interp = cv2.boxFilter(nodes, -1, (2, 2), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)[:-1, :-1]
+    return cv2.minMaxLoc(cv2.absdiff(interp, centres))[1]
 
 
 def camera_hfov(camera: Camera, nominal: float | None = None) -> float:
