@@ -141,7 +141,7 @@ MUTANTS = [
     m("fill-ignored", "pixels outside a lens's valid field keep whatever the optical axis shows",
       [("        if valid is not None:\n            out[~valid] = FILL", "        if False:\n            out[~valid] = FILL")],
       ("tests/test_camera_views.py",)),
-    m("coarse-check-loose", "a non-pinhole camera takes the coarse map with ten times the error",
+    m("coarse-check-loose", "a coarse map is taken on its measured error with ten times the tolerance",
       [("COARSE_CHECK_TOL = 0.08", "COARSE_CHECK_TOL = 0.8")], ("tests/test_camera_views.py",)),
     # --- labels: signs, frames, bins ---
     m("yaw-sign-label", "camera_to_world turns left for + yaw (the stored rotations)",
