@@ -15,6 +15,7 @@ from typing import Optional
 import typer
 
 from datagen import DatagenError
+from datagen.cli_render import register_render
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Perspective crops of 360-degree panoramas, pairs and shards for relative-rotation learning.")
@@ -55,68 +56,8 @@ class Store(str, Enum):
     index = "index"
 
 
-def _number_or(text: str):
-    """A plain number as a float (as the library takes it), anything else as the distribution text."""
-    try:
-        return float(text)
-    except ValueError:
-        return text
-
-
-@app.command()
-def render(
-    out: str = typer.Option(..., "--out", help="Output folder or URL (s3://bucket/prefix): views/, views.parquet, dataset.json."),
-    panoramas: Optional[str] = typer.Option(None, "--panoramas", help="Folder (or URL) of panoramas (jpg/png) or a "
-                                             "catalog .csv/.parquet; default: the embedded samples."),
-    views_per_pano: int = typer.Option(100, "--views-per-pano", help="Views cut from each panorama."),
-    size: int = typer.Option(256, "--size", help="Crop width and height in pixels."),
-    fov: str = typer.Option("90", "--fov", help="Field of view across --fov-axis, degrees: a number or a "
-                            "distribution (uniform:a:b, normal:mu:sigma[:lo:hi], choice:v1,v2,...[:w1,...], grid:a:b)."),
-    fov_axis: str = typer.Option("horizontal", "--fov-axis", help="Which side the fov spans: horizontal, "
-                                 "vertical or long."),
-    fov_kind: str = typer.Option("image", "--fov-kind", help="image: the angle the image spans under the lens; "
-                                 "focal: the pinhole focal length of that fov, whatever the lens."),
-    pitch_min: float = typer.Option(-30.0, "--pitch-min", help="Lowest pitch, degrees (>= -90)."),
-    pitch_max: float = typer.Option(30.0, "--pitch-max", help="Highest pitch, degrees (<= 90)."),
-    pitch: Optional[str] = typer.Option(None, "--pitch", help="Pitch distribution, degrees (instead of "
-                                        "--pitch-min/--pitch-max)."),
-    yaw: Optional[str] = typer.Option(None, "--yaw", help="Yaw distribution, degrees (default uniform:-180:180; "
-                                      "grid:0:360 spaces the views evenly)."),
-    roll: str = typer.Option("0", "--roll", help="Roll, degrees (+ turns the content clockwise): a number or "
-                             "a distribution."),
-    aspect: str = typer.Option("1", "--aspect", help="Long side / short side (a number, 4/3, or a "
-                               "distribution); --size is the long side."),
-    portrait: float = typer.Option(0.0, "--portrait", help="Share of views taller than wide, in [0, 1]."),
-    lens: str = typer.Option("pinhole", "--lens", help="Lens model: pinhole, radial (k1, k2), division (k1), "
-                             "kb (k1..k4) or ucm (xi)."),
-    lens_param: Optional[list[str]] = typer.Option(None, "--lens-param", help="NAME=DISTRIBUTION, e.g. "
-                                                   "k1=uniform:-0.2:0.1 (repeat for each parameter; 0 if not given)."),
-    lens_fit: str = typer.Option("fill", "--lens-fit", help="fill: pixels outside the lens's valid field are "
-                                 "black; shrink: narrow such views until every pixel is valid."),
-    seed: int = typer.Option(0, "--seed", help="Fixes every view; output does not depend on --workers."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
-    quality: int = typer.Option(95, "--quality", help="JPEG quality, 1-100."),
-    on_error: OnError = typer.Option(OnError.fail, "--on-error", help="fail: stop at a bad panorama; "
-                                     "skip: render the rest and list it in dataset.json."),
-    panos_per_shard: int = typer.Option(10, "--panos-per-shard", help="Panoramas per shard (one work unit)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
-    executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
-    allow_small: bool = typer.Option(False, "--allow-small", help="Render panoramas under a quarter of the width "
-                                     "the crops need (refused by default)."),
-) -> None:
-    """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
-    with _user_errors():
-        from datagen.views.render import render_dataset
-        summary = render_dataset(panoramas, out, views_per_pano=views_per_pano, size=size, fov=_number_or(fov),
-                                 fov_axis=fov_axis, fov_kind=fov_kind, yaw=yaw, pitch=pitch, roll=_number_or(roll),
-                                 aspect=_number_or(aspect), portrait=portrait, lens=lens, lens_params=lens_param,
-                                 lens_fit=lens_fit,
-                                 pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
-                                 quality=quality, on_error=on_error.value, panos_per_shard=panos_per_shard,
-                                 overwrite=overwrite, executor=executor.value, ray_address=ray_address,
-                                 progress=sys.stderr.isatty(), allow_small=allow_small)
-    typer.echo(str(summary))
+# `datagen render` (its many view options live in datagen/cli_render.py)
+register_render(app, _user_errors, OnError, Executor)
 
 
 @app.command()

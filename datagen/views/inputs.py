@@ -41,6 +41,7 @@ def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quali
 
     fov, yaw, pitch, roll, aspect and the lens parameters are numbers or distributions
     (`datagen.views.distributions`); they are recorded as canonical text (numbers stay numbers)."""
+    fov, roll, aspect = (_number_text(v) for v in (fov, roll, aspect))
     p = {"views_per_pano": check_number("views-per-pano", views_per_pano, integer=True, lo=1),
          "size": check_number("size", size, integer=True, lo=8, hi=8192),
          "fov": fov,
@@ -57,6 +58,16 @@ def check_params(*, views_per_pano, size, fov, pitch_min, pitch_max, seed, quali
              portrait=portrait, lens=lens, lens_params=lens_params, lens_fit=lens_fit)
     p.update(check_view_params(p))
     return p
+
+
+def _number_text(value):
+    """A plain number given as text (the command line's) as a float; anything else unchanged."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    return value
 
 
 def map_io(fn, items: list, paths: list[str]) -> list:

@@ -21,6 +21,8 @@ import numpy as np
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.cameras import Camera, Pinhole
+from datagen.views.levels import PAD, pad_panorama, pyramid_level
+from datagen.views.rays import Grid, Rays, centre_error, ray_planes, unit_planes
 from datagen.sources.panorama import MAX_WIDTH, needed_width
 
 # cv2's atan2 errs by up to ~1.7e-4 rad: sub-0.1-pixel while a level has at most this many
@@ -32,7 +34,6 @@ COARSE_STEPS = (STEP, 2)  # the grids a coarse map may use: the second only wher
 COARSE_TOL = 2.0  # see PanoramaSampler.sampling_maps (qmin2)
 COARSE_CHECK_TOL = 0.08  # non-planar cameras: largest coarse-map error at the cells' centres, level pixels
 FILL = 0  # the value of pixels whose ray is outside the camera's valid field
-PAD = 2  # bilinear needs one pixel around the image; one more absorbs float round-off
 
 
 def _check_fov(fov_deg: float) -> float:
@@ -40,51 +41,6 @@ def _check_fov(fov_deg: float) -> float:
     if not 0.0 < fov < 180.0:
         raise DatagenError(f"fov must be in (0, 180) degrees, got {fov_deg}")
     return fov
-
-
-def pyramid_level(equi: np.ndarray, target_width: int) -> np.ndarray:
-    """The panorama reduced by the largest power of two that keeps it at least target_width wide.
-
-    Area averaging (a box filter over whole pixels for power-of-two factors) keeps the
-    geometry exact: output pixel i covers input pixels [f i, f (i + 1)).
-    """
-    w = equi.shape[1]
-    factor = 1
-    while w / (2 * factor) >= target_width:
-        factor *= 2
-    if factor == 1:
-        return equi
-    lw = max(2, int(round(w / factor)))
-    lw += lw & 1
-    return cv2.resize(equi, (lw, lw // 2), interpolation=cv2.INTER_AREA)
-
-
-def pad_panorama(img: np.ndarray, pad: int = PAD, lead: int | None = None, width: int | None = None) -> np.ndarray:
-    """Pad by wrapping in longitude and across the poles.
-
-    Output column c shows level column (c - lead) mod w (lead defaults to pad; width, the
-    output width, to w + 2 pad), so a source can hold more than one turn. The row above
-    row 0 is row 0 shifted by half a turn (going over the pole continues on the opposite
-    meridian), likewise below the last row.
-    """
-    h, w = img.shape[:2]
-    lead = pad if lead is None else lead
-    width = w + 2 * pad if width is None else width
-    assert h >= pad and width >= w + 2 * pad
-    out = np.empty((h + 2 * pad, width) + img.shape[2:], img.dtype)
-    mid = out[pad:pad + h]
-    c = 0
-    while c < width:  # whole slices, no index arrays
-        j = (c - lead) % w
-        n = min(w - j, width - c)
-        mid[:, c:c + n] = img[:, j:j + n]
-        c += n
-    half = w // 2
-    for k in range(pad):  # rows are w-periodic, so a half-turn shift is two slice copies
-        for dst, row in ((out[pad - 1 - k], out[pad + k]), (out[pad + h + k], out[pad + h - 1 - k])):
-            dst[:width - half] = row[half:]
-            dst[width - half:] = row[width - w:width - w + half]
-    return out
 
 
 @dataclass
@@ -98,31 +54,6 @@ class _Level:
     v0: float
     su: float  # radians -> level pixels
     sv: float
-
-
-@dataclass
-class _Grid:
-    """A camera's rays at the nodes of a coarse grid (every `step` crop pixels, at camera pixel
-    step k - 1/2, so that cv2.resize's half-pixel convention puts pixel u at node coordinate
-    (u + 1/2) / step exactly) and at its cells' centres (to measure the upsampled map's error)."""
-
-    step: int
-    nodes: tuple  # planes: (x, y) for a planar camera, (x, y, z) otherwise
-    mids: tuple
-    size: tuple  # the upsampled map's size, before the crop's rows and columns are cut out
-    r2: np.ndarray | None = None  # a planar camera's x^2 + y^2 at the nodes (float64), when first needed
-    r2_32: np.ndarray | None = None
-
-
-@dataclass
-class _Rays:
-    """A camera's rays (float32 planes) through every pixel centre -- (x, y) in focal units of fx for
-    a planar camera (its z is the focal length, a scalar per view), unit (x, y, z) otherwise -- which
-    pixels have one (None: all), and its coarse grids by step."""
-
-    planes: tuple | None
-    valid: np.ndarray | None
-    grids: dict
 
 
 class PanoramaSampler:
@@ -157,9 +88,9 @@ class PanoramaSampler:
         self._channels = equi.shape[2] if equi.ndim == 3 else 0  # (cv2.resize drops a single channel)
         self._to_bgr = self._channels == 3 and equi.dtype == np.uint8
         self._levels: dict[int, _Level] = {}
-        self._planar: dict[tuple, _Rays] = {}
+        self._planar: dict[tuple, Rays] = {}
         self._cinv: dict[tuple, np.ndarray] = {}
-        self._rays: dict[Camera, _Rays] = {}
+        self._rays: dict[Camera, Rays] = {}
         self._default_level = self._level_for(camera, self.fov_deg)
         self._hfov_seen = self.fov_deg  # (a view of the default camera passing this fov shares its level)
         self.level_shape = self._default_level.shape
@@ -209,7 +140,7 @@ class PanoramaSampler:
 
     # --- per camera: rays ---
 
-    def _planar_rays(self, camera: Camera) -> _Rays:
+    def _planar_rays(self, camera: Camera) -> Rays:
         ratio = camera.fx / camera.fy
         key = (camera.width, camera.height, camera.cx, camera.cy, ratio)
         rays = self._planar.get(key)
@@ -219,16 +150,16 @@ class PanoramaSampler:
             for step in COARSE_STEPS:
                 if min(w, h) >= 4 * step:
                     nx, ny = math.ceil((w - 0.5) / step) + 1, math.ceil((h - 0.5) / step) + 1
-                    grids[step] = _Grid(step, tuple(_ray_planes(camera, np.arange(nx) * step - 0.5,
+                    grids[step] = Grid(step, tuple(ray_planes(camera, np.arange(nx) * step - 0.5,
                                                                 np.arange(ny) * step - 0.5)),
-                                        tuple(_ray_planes(camera, np.arange(nx - 1) * step + step / 2 - 0.5,
+                                        tuple(ray_planes(camera, np.arange(nx - 1) * step + step / 2 - 0.5,
                                                           np.arange(ny - 1) * step + step / 2 - 0.5)),
                                         (nx * step, ny * step))
-            rays = _Rays(tuple(_ray_planes(camera, np.arange(w), np.arange(h))), None, grids)
+            rays = Rays(tuple(ray_planes(camera, np.arange(w), np.arange(h))), None, grids)
             self._planar[key] = rays
         return rays
 
-    def _coarse_inverse_norm(self, grid: _Grid, f: float, exact: bool) -> np.ndarray:
+    def _coarse_inverse_norm(self, grid: Grid, f: float, exact: bool) -> np.ndarray:
         """1 / |(x, y, f)| at the grid's nodes: in float64 for the default camera (kept per focal
         length; its bytes follow from it), in float32 for a view's own focal length."""
         if grid.r2 is None:  # x^2 + y^2 of the nodes, as the expression below adds them
@@ -246,12 +177,12 @@ class PanoramaSampler:
             self._cinv[key] = cinv
         return cinv
 
-    def _general_rays(self, camera: Camera) -> _Rays:
+    def _general_rays(self, camera: Camera) -> Rays:
         """The camera's rays: the coarse grids are made when first tried (`_general_grid`), the
         per-pixel rays on first use (`_full_rays`)."""
         rays = self._rays.get(camera)
         if rays is None:
-            rays = _Rays(None, None, {})
+            rays = Rays(None, None, {})
             if not camera.all_pixels_valid():  # a fill boundary: per-pixel maps only
                 rays.grids = {step: None for step in COARSE_STEPS}
             if len(self._rays) >= 16:  # per-view cameras rarely repeat: keep a few
@@ -260,24 +191,24 @@ class PanoramaSampler:
         return rays
 
     @staticmethod
-    def _general_grid(camera: Camera, rays: _Rays, step: int) -> _Grid | None:
+    def _general_grid(camera: Camera, rays: Rays, step: int) -> Grid | None:
         if step not in rays.grids:
             w, h = camera.width, camera.height
             grid = None
             if min(w, h) >= 4 * step:
                 nx, ny = math.ceil((w - 0.5) / step) + 1, math.ceil((h - 0.5) / step) + 1
                 gu, gv = np.meshgrid(np.arange(nx) * step - 0.5, np.arange(ny) * step - 0.5)
-                nodes, nvalid = _unit_planes(camera, gu, gv)
-                mids, mvalid = _unit_planes(camera, gu[:-1, :-1] + step / 2, gv[:-1, :-1] + step / 2)
+                nodes, nvalid = unit_planes(camera, gu, gv)
+                mids, mvalid = unit_planes(camera, gu[:-1, :-1] + step / 2, gv[:-1, :-1] + step / 2)
                 if nvalid.all() and mvalid.all():
-                    grid = _Grid(step, nodes, mids, (nx * step, ny * step))
+                    grid = Grid(step, nodes, mids, (nx * step, ny * step))
             rays.grids[step] = grid
         return rays.grids[step]
 
     @staticmethod
-    def _full_rays(camera: Camera, rays: _Rays) -> _Rays:
+    def _full_rays(camera: Camera, rays: Rays) -> Rays:
         if rays.planes is None:
-            full, valid = _unit_planes(camera, *np.meshgrid(np.arange(camera.width, dtype=np.float64),
+            full, valid = unit_planes(camera, *np.meshgrid(np.arange(camera.width, dtype=np.float64),
                                                              np.arange(camera.height, dtype=np.float64)))
             rays.planes, rays.valid = full, (None if valid.all() else valid)
         return rays
@@ -379,7 +310,7 @@ class PanoramaSampler:
         lon, colat, _ = self._polar(r, *rays.planes, su)
         return (cv2.addWeighted(lon, su, lon, 0.0, u0), cv2.addWeighted(colat, sv, colat, 0.0, v0), rays.valid, lvl)
 
-    def _measured_maps(self, r, rays: _Rays, f, lvl: _Level, u0: float, w: int, h: int, first=None,
+    def _measured_maps(self, r, rays: Rays, f, lvl: _Level, u0: float, w: int, h: int, first=None,
                        camera: Camera | None = None):
         """The coarse map on the first grid of COARSE_STEPS whose error, measured at its cells'
         centres, is under COARSE_CHECK_TOL level pixels (and that does not cross the view's back
@@ -399,7 +330,7 @@ class PanoramaSampler:
                 if hi - lo >= math.pi:
                     return None
             mlon, mcolat, _ = self._polar(r, *grid.mids, *extra, lvl.su)
-            err = max(_centre_error(lon, mlon) * lvl.su, _centre_error(colat, mcolat) * lvl.sv)
+            err = max(centre_error(lon, mlon) * lvl.su, centre_error(colat, mcolat) * lvl.sv)
             if err < COARSE_CHECK_TOL:
                 return self._coarse_maps(lon, colat, lvl.su, lvl.sv, u0, lvl.v0, grid, w, h)
             nxt = COARSE_STEPS[i + 1] if i + 1 < len(COARSE_STEPS) else None
@@ -407,7 +338,7 @@ class PanoramaSampler:
                 return None
         return None
 
-    def _coarse_maps(self, lon, colat, su, sv, u0, v0, grid: _Grid, w, h):
+    def _coarse_maps(self, lon, colat, su, sv, u0, v0, grid: Grid, w, h):
         self.coarse_views += 1
         o = grid.step // 2
         rows, cols = slice(o, o + h), slice(o, o + w)
@@ -430,30 +361,6 @@ class PanoramaSampler:
         if out.ndim == 2 and self._channels:
             return out[:, :, None]
         return out
-
-
-def _ray_planes(camera: Camera, cols, rows):
-    """A planar camera's (x, y) planes in pixels of the focal length fx: x = u - cx, y = (v - cy) fx / fy."""
-    xs = (np.asarray(cols, np.float64) - camera.cx).astype(np.float32)
-    ys = np.asarray(rows, np.float64) - camera.cy
-    if camera.fy != camera.fx:
-        ys = ys * (camera.fx / camera.fy)
-    return np.meshgrid(xs, ys.astype(np.float32))
-
-
-def _unit_planes(camera: Camera, u: np.ndarray, v: np.ndarray):
-    """Float32 (x, y, z) planes of the camera's unit rays through pixels (u, v), and which are valid
-    (invalid ones hold the optical axis, so every map value stays finite; the crop fills them)."""
-    rays, valid = camera.pixel_to_ray(u, v)
-    rays[~valid] = (0.0, 0.0, 1.0)
-    return tuple(np.ascontiguousarray(rays[..., k], dtype=np.float32) for k in range(3)), valid
-
-
-def _centre_error(nodes: np.ndarray, centres: np.ndarray) -> float:
-    """Largest difference between values at the cells' centres and the mean of each cell's corners
-    (what bilinear upsampling puts there): a 2x2 box filter anchored at each cell's first node."""
-    interp = cv2.boxFilter(nodes, -1, (2, 2), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)[:-1, :-1]
-    return cv2.minMaxLoc(cv2.absdiff(interp, centres))[1]
 
 
 def camera_hfov(camera: Camera, nominal: float | None = None) -> float:
