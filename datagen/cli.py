@@ -15,6 +15,7 @@ from typing import Optional
 import typer
 
 from datagen import DatagenError
+from datagen.cli_render import register_render
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Perspective crops of 360-degree panoramas, pairs and shards for relative-rotation learning.")
@@ -55,37 +56,8 @@ class Store(str, Enum):
     index = "index"
 
 
-@app.command()
-def render(
-    out: str = typer.Option(..., "--out", help="Output folder or URL (s3://bucket/prefix): views/, views.parquet, dataset.json."),
-    panoramas: Optional[str] = typer.Option(None, "--panoramas", help="Folder (or URL) of panoramas (jpg/png) or a "
-                                             "catalog .csv/.parquet; default: the embedded samples."),
-    views_per_pano: int = typer.Option(100, "--views-per-pano", help="Views cut from each panorama."),
-    size: int = typer.Option(256, "--size", help="Crop width and height in pixels."),
-    fov: float = typer.Option(90.0, "--fov", help="Horizontal field of view, degrees, in (0, 180)."),
-    pitch_min: float = typer.Option(-30.0, "--pitch-min", help="Lowest pitch, degrees (>= -90)."),
-    pitch_max: float = typer.Option(30.0, "--pitch-max", help="Highest pitch, degrees (<= 90)."),
-    seed: int = typer.Option(0, "--seed", help="Fixes every view; output does not depend on --workers."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
-    quality: int = typer.Option(95, "--quality", help="JPEG quality, 1-100."),
-    on_error: OnError = typer.Option(OnError.fail, "--on-error", help="fail: stop at a bad panorama; "
-                                     "skip: render the rest and list it in dataset.json."),
-    panos_per_shard: int = typer.Option(10, "--panos-per-shard", help="Panoramas per shard (one work unit)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
-    executor: Executor = typer.Option(Executor.local, "--executor", help="local process pool or ray."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --executor ray)."),
-    allow_small: bool = typer.Option(False, "--allow-small", help="Render panoramas under a quarter of the width "
-                                     "the crops need (refused by default)."),
-) -> None:
-    """Cut perspective views from panoramas into WebDataset shards with a Parquet manifest."""
-    with _user_errors():
-        from datagen.views.render import render_dataset
-        summary = render_dataset(panoramas, out, views_per_pano=views_per_pano, size=size, fov=fov,
-                                 pitch_min=pitch_min, pitch_max=pitch_max, seed=seed, workers=workers,
-                                 quality=quality, on_error=on_error.value, panos_per_shard=panos_per_shard,
-                                 overwrite=overwrite, executor=executor.value, ray_address=ray_address,
-                                 progress=sys.stderr.isatty(), allow_small=allow_small)
-    typer.echo(str(summary))
+# `datagen render` (its many view options live in datagen/cli_render.py)
+register_render(app, _user_errors, OnError, Executor)
 
 
 @app.command()

@@ -321,6 +321,10 @@ def _catalog(tmp_path, panos, text):
     (lambda t, p: p, ["--pitch-max", 95], "pitch-max 95 is outside [-90, 90]"),
     (lambda t, p: p, ["--pitch-min", 10, "--pitch-max", 0], "pitch-min is above pitch-max"),
     (lambda t, p: p, ["--views-per-pano", 0], "views-per-pano 0 is outside"),
+    (lambda t, p: p, ["--roll", "uniform:10:-10"], "roll 'uniform:10:-10': uniform:a:b needs a <= b"),
+    (lambda t, p: p, ["--fov", "choice:60,200"], "reaches 200, outside the pinhole camera's valid field"),
+    (lambda t, p: p, ["--lens", "kb", "--lens-param", "k9=1"], "lens parameter 'k9'"),
+    (lambda t, p: p, ["--aspect", "0.5"], "aspect 0.5 is outside [1, inf]"),
 ])
 def test_cli_bad_input_one_line_error_exit_2(tmp_path, panos, make, args, needle):
     src = make(tmp_path, panos)
@@ -468,29 +472,40 @@ def test_cli_out_in_the_panorama_folder_is_refused(tmp_path, panos):
 
 
 def test_view_json_is_byte_for_byte_json_dumps():
-    """The spliced JSON encoder against the plain one (the stdlib json.dumps of the same dict)."""
-    from datagen.views.samples import ViewJson
+    """The spliced JSON encoder against the plain one (the stdlib json.dumps of the same dict), with
+    one camera for every view (its fields constant) and with per-view cameras (spliced too)."""
+    from datagen.views.samples import CAMERA_FIELDS, PER_VIEW, ViewJson
     rng = np.random.default_rng(5)
     edge = [0.0, -0.0, 1e-300, -1e300, 5e-324, 0.1, 1 / 3, 179.99999999999997, -180.0, 1e16, 123456789.125]
     for trial in range(40):
         floats = list(rng.uniform(-200, 200, 16) * 10.0 ** rng.integers(-8, 8, 16)) + edge
         pick = lambda: float(floats[rng.integers(len(floats))])  # noqa: E731
+        camera = lambda: {"roll_deg": pick(), "fov_deg": pick(), "width": int(rng.integers(8, 9000)),  # noqa: E731
+                          "height": int(rng.integers(8, 9000)), "vfov_deg": pick(),
+                          "camera_model": ["pinhole", "radial", "kb"][trial % 3], "fx": pick(), "fy": pick(),
+                          "cx": pick(), "cy": pick(), "camera_params": [pick() for _ in range(trial % 5)]}
         const = {"pano_id": ["a", "ü-ñ \"q\" \\ /\t", "日本", "x" * 50][trial % 4], "scene_id": f"s{trial}",
-                 "roll_deg": 0.0, "fov_deg": pick(), "width": int(rng.integers(8, 9000)),
-                 "height": int(rng.integers(8, 9000)), "heading_deg": pick(), "pano_pitch_deg": pick(),
+                 "heading_deg": pick(), "pano_pitch_deg": pick(),
                  "pano_roll_deg": pick(), "east_m": math.nan if trial % 3 == 0 else pick(),
                  "north_m": math.nan if trial % 3 == 0 else pick(), "up_m": math.nan if trial % 2 else pick()}
-        enc = ViewJson(const)
+        per_camera = trial % 2 == 1
+        varying = PER_VIEW + CAMERA_FIELDS if per_camera else PER_VIEW
+        if not per_camera:
+            const.update(camera())
+        enc = ViewJson(const, varying)
+        assert enc.varying == tuple(f for f in VIEW_JSON_FIELDS if f in varying)
         for k in range(5):
             view = {"view_id": f"{const['pano_id']}_{k:04d}", "yaw_deg": pick(), "pitch_deg": pick(),
-                    "world_yaw_deg": pick(), "rotation": [pick() for _ in range(9)]}
+                    "world_yaw_deg": pick(), "rotation": [pick() for _ in range(9)],
+                    "gravity": [pick() for _ in range(3)], **(camera() if per_camera else {})}
             d = {f: ({**const, **view}[f]) for f in VIEW_JSON_FIELDS}
             d = {f: (None if isinstance(v, float) and math.isnan(v) else v) for f, v in d.items()}
             want = json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
-            assert enc.encode(view["view_id"], view["yaw_deg"], view["pitch_deg"], view["world_yaw_deg"],
-                              view["rotation"]) == want
+            assert enc.encode(*(view[f] for f in enc.varying)) == want
     with pytest.raises(ValueError, match="heading_deg"):
-        ViewJson({**const, "heading_deg": math.nan})  # NaN is null only for a missing position
+        ViewJson({**const, **camera(), "heading_deg": math.nan})  # NaN is null only for a missing position
+    with pytest.raises(ValueError, match="gravity"):
+        ViewJson({**const, **camera()}).encode("v", 0.0, 0.0, 0.0, [0.0] * 9, [0.0, math.nan, 0.0])
 
 
 def test_long_panorama_names_render_pair_and_load(tmp_path, panos):
@@ -534,3 +549,135 @@ def test_long_panorama_names_render_pair_and_load(tmp_path, panos):
                                    "--views-per-pano", "2", "--size", "32"])
     assert res.exit_code == 2 and "is too long to name its views' files (longer than 255 bytes)" in res.output
     assert not list((tmp_path / "t").rglob("*.tar"))
+
+
+CAMERAS = dict(roll="uniform:-60:60", fov="uniform:50:110", fov_axis="long", aspect="choice:4/3,2", portrait=0.5,
+               lens="radial", lens_params=["k1=uniform:-0.15:0.1"])
+
+
+def test_per_view_cameras_do_not_depend_on_the_worker_count(tmp_path, panos):
+    a = render_dataset(panos, tmp_path / "w1", workers=1, panos_per_shard=1, **SMALL, **CAMERAS)
+    b = render_dataset(panos, tmp_path / "w2", workers=2, panos_per_shard=1, **SMALL, **CAMERAS)
+    assert a.views == b.views == 12
+    fa, fb = files(tmp_path / "w1"), files(tmp_path / "w2")
+    assert fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)
+    # and a panorama's views do not depend on the others
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(panos / "city.jpg", alone / "city.jpg")
+    render_dataset(alone, tmp_path / "one", workers=1, **SMALL, **CAMERAS)
+    one = {r["view_id"]: r for r in manifest.read_table(tmp_path / "one" / "views.parquet").to_pylist()}
+    for r in manifest.read_table(tmp_path / "w1" / "views.parquet").to_pylist():
+        if r["pano_id"] == "city":
+            keep = [k for k in r if k not in ("shard", "offset", "east_m", "north_m", "up_m")]  # (NaN != NaN)
+            assert [r[k] for k in keep] == [one[r["view_id"]][k] for k in keep]
+
+
+def test_per_view_cameras_are_recorded_as_rendered(tmp_path, panos):
+    """Each JPEG has its row's size; the JSON member is the row; the row's camera is the drawn one
+    (sizes, long-side fov, roll, lens parameter in range) and its gravity the rotation's middle column."""
+    from datagen.cameras import camera_from_dict
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, **{**SMALL, "views_per_pano": 12}, **CAMERAS)
+    rows = manifest.read_table(out / "views.parquet", kind="views").to_pylist()
+    members = {k: p for shard in sorted((out / "views").glob("*.tar")) for k, p in read_shard(shard)}
+    sizes = set()
+    for r in rows:
+        img = cv2.imdecode(np.frombuffer(members[r["view_id"]]["jpg"], np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (r["height"], r["width"], 3)
+        meta = json.loads(members[r["view_id"]]["json"])
+        assert list(meta) == VIEW_JSON_FIELDS and all(meta[f] == r[f] or (meta[f] is None and math.isnan(r[f]))
+                                                      for f in VIEW_JSON_FIELDS)
+        cam = camera_from_dict(r)
+        sizes.add((cam.width, cam.height))
+        long_fov = r["fov_deg"] if cam.width >= cam.height else r["vfov_deg"]
+        assert 50 <= long_fov < 110 and -60 <= r["roll_deg"] < 60 and -0.15 <= cam.params[0] < 0.1
+        assert cam.hfov_deg == pytest.approx(r["fov_deg"], abs=1e-9) and cam.vfov_deg == pytest.approx(r["vfov_deg"], abs=1e-9)
+        rot = np.reshape(r["rotation"], (3, 3))
+        assert np.allclose(rot, world_to_camera(r["world_yaw_deg"], r["pitch_deg"], r["roll_deg"]), atol=1e-15)
+        assert np.array_equal(r["gravity"], rot[:, 1])
+    assert sizes == {(64, 48), (48, 64), (64, 32), (32, 64)}
+    doc = json.loads((out / "dataset.json").read_text())["render"]["params"]
+    assert (doc["roll"], doc["aspect"], doc["lens"], doc["lens_params"]) == (
+        "uniform:-60:60", "choice:1.3333333333333333,2", "radial", {"k1": "uniform:-0.15:0.1"})
+    # another distribution is another dataset: refused without --overwrite
+    with pytest.raises(DatagenError, match="roll: 'uniform:-60:60' -> 'uniform:-60:61'"):
+        render_dataset(panos, out, workers=1, **{**SMALL, "views_per_pano": 12}, **{**CAMERAS, "roll": "uniform:-60:61"})
+
+
+def test_lens_fit_fill_and_shrink(tmp_path, panos):
+    """A barrel lens whose corners pass its fold: 'fill' leaves them black, 'shrink' narrows the view."""
+    kw = dict(fov=100.0, fov_kind="focal", lens="radial", lens_params=["k1=-0.3"])
+    for fit, black in (("fill", True), ("shrink", False)):
+        out = tmp_path / fit
+        render_dataset(panos, out, workers=1, lens_fit=fit, quality=100, **SMALL, **kw)
+        for shard in sorted((out / "views").glob("*.tar")):
+            for _, parts in read_shard(shard):
+                img = cv2.imdecode(np.frombuffer(parts["jpg"], np.uint8), cv2.IMREAD_COLOR)
+                corners = img[[0, 0, -1, -1], [0, -1, 0, -1]].astype(int)
+                assert (corners.max() <= 8) == black, (fit, corners)
+        rows = manifest.read_table(out / "views.parquet").to_pylist()
+        f = 32 / math.tan(math.radians(50))
+        assert all((r["fx"] > f * 1.01) == (fit == "shrink") for r in rows)
+
+
+def _marker_directions():
+    lon, lat = np.meshgrid(np.arange(-180.0, 180.0, 30.0) + 7.0, [-40.0, -10.0, 20.0, 50.0])
+    return lon.ravel(), lat.ravel()
+
+
+def _markers_panorama(width: int = 1024) -> np.ndarray:
+    """Black, with small round spots (1.2 px sigma on the sphere) at _marker_directions."""
+    import reference_renderer as ref
+    lon = (np.arange(width) + 0.5) / width * 360.0 - 180.0
+    lat = 90.0 - (np.arange(width // 2) + 0.5) / (width // 2) * 180.0
+    d = ref.direction(*np.meshgrid(lon, lat))
+    img = np.zeros(d.shape[:2])
+    sigma = 1.2 * 2 * np.pi / width
+    for lo, la in zip(*_marker_directions()):
+        ang = np.arccos(np.clip(d @ ref.direction(lo, la), -1, 1))
+        img = np.maximum(img, np.exp(-(ang ** 2) / (2 * sigma ** 2)))
+    img = np.round(255 * img).astype(np.uint8)
+    return np.dstack([img, img, img])
+
+
+def test_labels_say_where_the_content_is(tmp_path):
+    """End to end, through the stored labels only: each marker the row's camera (views.parquet: model,
+    fx, fy, cx, cy, parameters, size) and rotation put inside a view, projected by the reference lens
+    (tests/reference_renderer.py), is where the JPEG shows it. Measured: within 0.13 px over 24
+    views' 98 markers (radial lenses, roll, portrait and landscape); bound 0.3 px. A flipped roll,
+    swapped focal lengths or width and height, or a negated k1 in the labels moves them by pixels."""
+    import reference_renderer as ref
+    from datagen.cameras import camera_from_dict
+    panos = tmp_path / "panos"
+    panos.mkdir()
+    cv2.imwrite(str(panos / "markers.png"), _markers_panorama())
+    out = tmp_path / "o"
+    render_dataset(panos, out, workers=1, views_per_pano=24, size=128, quality=100, progress=False,
+                   roll="uniform:-90:90", fov="uniform:60:100", fov_axis="long", aspect="choice:4/3,2",
+                   portrait=0.5, lens="radial", lens_params=["k1=uniform:-0.15:0.15"], pitch="uniform:-40:40")
+    members = {k: p for shard in sorted((out / "views").glob("*.tar")) for k, p in read_shard(shard)}
+    dirs = ref.direction(*_marker_directions())
+    worst, seen, views = 0.0, 0, 0
+    for r in manifest.read_table(out / "views.parquet", kind="views").to_pylist():
+        cam = camera_from_dict(r)
+        lens = ref.Lens(r["camera_model"], r["camera_params"], f=r["fx"], fy=r["fy"], width=r["width"],
+                        height=r["height"])
+        lens.px, lens.py = r["cx"] + 0.5, r["cy"] + 0.5  # the manifest's index convention -> continuous
+        img = cv2.imdecode(np.frombuffer(members[r["view_id"]]["jpg"], np.uint8), cv2.IMREAD_GRAYSCALE).astype(float)
+        d = dirs @ np.reshape(r["rotation"], (3, 3)).T
+        u, v, ok = lens.project(d)
+        u, v = u - 0.5, v - 0.5
+        inside = ok & (d[:, 2] > 0) & (u > 6) & (v > 6) & (u < cam.width - 7) & (v < cam.height - 7)
+        close = np.hypot(u[:, None] - u[None], v[:, None] - v[None]) + np.eye(len(u)) * 1e9
+        views += bool(inside.any())
+        for i in np.flatnonzero(inside & (close.min(axis=1) > 14)):
+            y0, x0 = int(round(v[i])), int(round(u[i]))
+            win = img[y0 - 5:y0 + 6, x0 - 5:x0 + 6]
+            assert win.sum() > 200, (r["view_id"], u[i], v[i])  # a marker is there at all
+            ys, xs = np.mgrid[y0 - 5:y0 + 6, x0 - 5:x0 + 6]
+            got = ((win * xs).sum() / win.sum(), (win * ys).sum() / win.sum())
+            worst = max(worst, math.hypot(got[0] - u[i], got[1] - v[i]))
+            seen += 1
+    assert seen >= 40 and views >= 15, (seen, views)
+    assert worst < 0.3, worst

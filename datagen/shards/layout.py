@@ -29,6 +29,11 @@ VIEW_SCHEMA = pa.schema([
     ("world_yaw_deg", pa.float64()), ("east_m", pa.float64()), ("north_m", pa.float64()),
     ("up_m", pa.float64()), ("rotation", pa.list_(pa.float64())),
     ("crc32", pa.int64()),
+    # -- the view's camera (datagen.cameras; manifests/views.md): lens model, intrinsics in OpenCV's
+    # -- index convention, the model's parameters, the vertical fov, gravity (world down) in the camera
+    ("camera_model", pa.string()), ("fx", pa.float64()), ("fy", pa.float64()), ("cx", pa.float64()),
+    ("cy", pa.float64()), ("camera_params", pa.list_(pa.float64())), ("vfov_deg", pa.float64()),
+    ("gravity", pa.list_(pa.float64())),
 ])
 # Where a view's JPEG sits and its checksum (zlib.crc32 of its bytes): what a reader by offset checks.
 VIEW_PLACE = ("shard", "offset", "size", "crc32")
