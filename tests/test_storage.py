@@ -4,6 +4,8 @@ from __future__ import annotations
 import errno
 import io
 import os
+import subprocess
+import sys
 import tempfile
 
 import pytest
@@ -66,26 +68,130 @@ def test_s3_failed_block_uploads_nothing(bucket):
     assert storage.listdir(storage.join(bucket, "x")) == ["out.tar"]
 
 
-def test_s3_interrupted_upload(bucket, monkeypatch):
-    """The connection drops during the PUT: a clear error naming the object, no object left."""
+def _drop(monkeypatch, calls):
+    """S3 requests named in `calls` fail as if the connection dropped (both of s3fs's entry points)."""
     import botocore.exceptions
+    import fsspec.asyn
     import s3fs
 
     real = s3fs.S3FileSystem._call_s3
 
-    async def drop_put(self, method, *args, **kwargs):
-        if method == "put_object":
-            raise botocore.exceptions.ConnectionClosedError(endpoint_url="http://s3/put")
+    async def drop(self, method, *args, **kwargs):
+        if method in calls:
+            raise botocore.exceptions.ConnectionClosedError(endpoint_url=f"http://s3/{method}")
         return await real(self, method, *args, **kwargs)
 
-    monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", drop_put)
+    monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", drop)
+    monkeypatch.setattr(s3fs.S3FileSystem, "call_s3", fsspec.asyn.sync_wrapper(drop))
     monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+
+
+def _uploads(bucket) -> list:
+    """Multipart uploads begun and neither completed nor aborted."""
+    import boto3
+    c = boto3.client("s3", endpoint_url=os.environ["AWS_ENDPOINT_URL"])
+    return c.list_multipart_uploads(Bucket=bucket.split("://")[1]).get("Uploads", [])
+
+
+def test_s3_interrupted_upload(bucket, monkeypatch):
+    """The connection drops during the PUT: a clear error naming the object, no object left."""
+    _drop(monkeypatch, {"put_object"})
     path = storage.join(bucket, "y", "views-000001.tar")
     with pytest.raises(DatagenError, match=r"views-000001\.tar: cannot write"):
         storage.write_bytes(path, b"x" * 1000)
     monkeypatch.undo()
     assert not storage.exists(path)
     assert storage.listdir(storage.join(bucket, "y")) == []
+
+
+@pytest.mark.parametrize("call", ["upload_part", "complete_multipart_upload"])
+def test_s3_failed_multipart_upload_leaves_nothing(bucket, monkeypatch, call):
+    """A part or the completion fails mid-way through a streamed write: one error naming the object,
+    no object under its name (not even the parts sent), the upload aborted."""
+    path = storage.join(bucket, "z", "pairs.parquet")
+    storage.write_bytes(path, b"old")
+    _drop(monkeypatch, {call})
+    with pytest.raises(DatagenError, match=r"z/pairs\.parquet: cannot write: .*" + call):
+        with storage.atomic_write(path) as f:
+            for _ in range(3 * storage.files.REMOTE_BLOCK >> 20):
+                f.write(b"y" * (1 << 20))
+    monkeypatch.undo()
+    assert storage.read_bytes(path) == b"old"
+    assert _uploads(bucket) == []
+
+
+def test_s3_exception_mid_write_aborts_the_upload(bucket):
+    """The writer raises after parts went out: they never become the object (s3fs's own close()
+    would have committed them), and the upload is aborted."""
+    path = storage.join(bucket, "w", "runs.arrow")
+    with pytest.raises(RuntimeError, match="killed"):
+        with storage.atomic_write(path) as f:
+            for _ in range(2 * storage.files.REMOTE_BLOCK >> 20):
+                f.write(b"z" * (1 << 20))
+            assert _uploads(bucket), "no part went out: the test does not test streaming"
+            raise RuntimeError("killed mid-write")
+    assert not storage.exists(path) and _uploads(bucket) == []
+
+
+STREAM_CHILD = r"""
+import hashlib, os, sys
+from datagen import storage
+from datagen.pairs.work import peak_rss
+storage.files.REMOTE_BLOCK = 5 << 20  # S3's smallest part: the tightest bound
+url, mib, hold = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "hold"
+storage.write_bytes(url + ".warm", os.urandom(1 << 20))  # imports, the connection pool
+base, h = peak_rss(), hashlib.sha256()
+with storage.atomic_write(url) as f:
+    for i in range(mib):
+        chunk = os.urandom(1 << 20)
+        h.update(chunk)
+        f.write(chunk)
+    if hold:  # parts sent, the upload not complete: wait to be killed
+        print("sent", flush=True)
+        sys.stdin.readline()
+print(base, peak_rss(), h.hexdigest())
+"""
+
+
+def _stream_child(url, mib, hold=False):
+    return subprocess.Popen([sys.executable, "-c", STREAM_CHILD, url, str(mib), "hold" if hold else "go"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow  # ~4 s: 192 MiB through the local S3 server
+def test_s3_write_streams_in_bounded_memory(bucket):
+    """A 192 MiB object written through atomic_write raises the writer's peak RSS by a bounded amount
+    (a few parts), not by its size: measured +18 MiB with 5 MiB parts (VmHWM; the whole object buffered
+    would be +570 MiB). The bytes arrive intact."""
+    import hashlib
+    url, mib = storage.join(bucket, "big", "pairs.parquet"), 192
+    p = _stream_child(url, mib)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    base, peak, digest = out.split()
+    grew = (int(peak) - int(base)) / 2 ** 20
+    assert grew < 45 and mib > 4 * 45, f"peak RSS grew {grew:.0f} MiB writing {mib} MiB"
+    h = hashlib.sha256()
+    with storage.open_read(url) as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    assert storage.size(url) == mib << 20 and h.hexdigest() == digest
+    storage.remove(url)  # the server holds objects in memory
+
+
+def test_s3_write_killed_mid_upload_leaves_no_object(bucket):
+    """kill -9 while a streamed write has sent parts: no object appears under its name."""
+    url = storage.join(bucket, "k", "bucket-000000.arrow")
+    p = _stream_child(url, 12, hold=True)
+    try:
+        assert p.stdout.readline() == "sent\n", p.stderr.read()
+        assert _uploads(bucket), "no part went out"
+        p.kill()
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert not storage.exists(url) and storage.listdir(storage.join(bucket, "k")) == ["bucket-000000.arrow.warm"]
 
 
 def test_s3_missing_bucket_is_a_clear_error(s3_endpoint):

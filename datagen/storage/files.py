@@ -5,6 +5,7 @@ import contextlib
 import io
 import os
 import re
+import shutil
 import tempfile
 from typing import IO, Iterator
 
@@ -35,8 +36,10 @@ _UMASK = _read_umask()
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     """Write to a temporary file beside `path`, fsync, then rename onto `path`.
 
-    For a URL the bytes are buffered and sent in one PUT when the block ends. On any exception
-    the temporary file is removed, nothing is uploaded, and `path` is untouched.
+    On S3 the bytes stream out as a multipart upload (REMOTE_BLOCK at a time), which S3 makes
+    visible under `path` only when it completes; other object stores get the bytes in one PUT
+    when the block ends. On any exception the temporary file is removed, the upload is aborted
+    (nothing appears), and `path` is untouched.
     """
     if is_url(path):
         yield from _atomic_write_remote(path, mode)
@@ -62,15 +65,70 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         raise
 
 
+# A multipart upload's part: what a writer holds in memory (plus one copy while a part is sent).
+# S3 takes parts of 5 MiB to 5 GiB and at most 10,000 of them: 16 MiB parts allow 156 GiB objects.
+REMOTE_BLOCK = 16 << 20
+STREAMED = {"s3", "s3a"}  # stores whose uploads appear only when complete (S3: PUT, CompleteMultipartUpload)
+
+
 def _atomic_write_remote(path, mode):
+    fs, p = filesystem(path)
+    if os.fspath(path).split("://", 1)[0] not in STREAMED:
+        yield from _buffered_put(path, fs, p, mode)
+        return
+    try:
+        raw = fs.open(p, "wb", block_size=REMOTE_BLOCK)
+    except Exception as e:
+        raise DatagenError(f"{path}: cannot write: {reason(e)}") from e
+    up = _Upload(raw, path)
+    try:
+        yield up if "b" in mode else io.TextIOWrapper(up, encoding="utf-8", write_through=True)
+        up.finish()  # the last part, then CompleteMultipartUpload (or one PUT when small)
+    except BaseException:
+        # never raw.close() here: s3fs's close() (and its `with`) commits what was written so far
+        with contextlib.suppress(Exception):
+            raw.discard()  # AbortMultipartUpload: the parts sent are dropped
+        raw.closed = True
+        raise
+
+
+class _Upload(io.RawIOBase):
+    """The writer of one S3 upload: its errors (a part that fails to go) are DatagenError naming
+    the object; the writer's own exceptions pass through unchanged."""
+
+    def __init__(self, raw, path):
+        self.raw, self.path = raw, path
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        try:
+            return self.raw.write(data)
+        except Exception as e:
+            raise DatagenError(f"{self.path}: cannot write: {reason(e)}") from e
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def finish(self) -> None:
+        try:
+            self.raw.close()
+        except Exception as e:
+            raise DatagenError(f"{self.path}: cannot write: {reason(e)}") from e
+
+    def close(self) -> None:  # a wrapper's close (TextIOWrapper, pyarrow) never commits
+        super().close()
+
+
+def _buffered_put(path, fs, p, mode):
     buf = io.BytesIO() if "b" in mode else io.StringIO()
     yield buf
     data = buf.getvalue()
     if isinstance(data, str):
         data = data.encode("utf-8")
-    fs, p = filesystem(path)
     try:
-        fs.pipe_file(p, data)  # one PUT (multipart above 100 MB, which also appears whole)
+        fs.pipe_file(p, data)  # one PUT
     except Exception as e:
         raise DatagenError(f"{path}: cannot write: {reason(e)}") from e
 
@@ -263,11 +321,43 @@ def list_sizes(path: str | os.PathLike) -> dict[str, int]:
 
 
 def remove_temporaries(path: str | os.PathLike) -> list[str]:
-    """Delete a killed run's temporary files in a folder; returns their names."""
+    """Delete a killed run's temporary files in a folder; returns their names. A folder that is a
+    symbolic link is refused (what it points at was not made by this command)."""
+    refuse_link(path)
     stale = [n for n in listdir(path, temporary=True) if is_temporary(n)]
     for n in stale:
         remove(join(path, n))
     return stale
+
+
+def refuse_link(*paths: str | os.PathLike) -> None:
+    """Refuse, in one line, a folder a command writes or deletes in that is a symbolic link:
+    writing through it would change files this command did not make. (Object stores have none.)"""
+    for path in paths:
+        if not is_url(path) and local_path(path).is_symlink():
+            raise DatagenError(f"{path}: is a symbolic link; datagen writes only into folders it made "
+                               f"(replace the link with a folder)")
+
+
+def remove_tree(folder: str | os.PathLike) -> None:
+    """Delete a folder and everything under it, on disk or object storage. Never through a link: a
+    link inside is removed, not what it points at (shutil.rmtree); a folder that is a link is refused."""
+    if is_url(folder):
+        for name in listdir(folder, temporary=True):
+            p = join(folder, name)
+            fs, q = filesystem(p)
+            if fs.isdir(q):
+                remove_tree(p)
+            else:
+                remove(p)
+        return
+    refuse_link(folder)
+    try:
+        shutil.rmtree(local_path(folder))
+    except FileNotFoundError:
+        pass
+    except OSError as e:
+        raise DatagenError(f"{folder}: cannot remove: {reason(e)}") from e
 
 
 def remove(path: str | os.PathLike) -> None:
