@@ -83,7 +83,7 @@ def _map_local(fn, units, workers, on_done):
     ctx = mp.get_context("spawn")  # torch/OpenCV threads and fork do not mix
     pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_worker_init)
     try:
-        with _sigint_blocked():  # the workers start (spawn) inside submit
+        with _signals_blocked():  # the workers start (spawn) inside submit
             futures = [pool.submit(fn, u) for u in units]
         if on_done:
             for f in futures:
@@ -104,23 +104,32 @@ def _report(future, on_done) -> None:
         on_done(future.result())
 
 
+# What stops a command: Ctrl-C (the terminal's whole process group), SIGTERM (`kill`, a scheduler,
+# a container's stop; to the parent or the whole group) and SIGHUP (the terminal closed). The parent
+# handles them (the command line turns SIGTERM and SIGHUP into KeyboardInterrupt) and stops its
+# workers; the workers ignore them, so a signal to the whole group cannot kill one mid-unit before
+# the parent knows.
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
 def _worker_init() -> None:
-    """Ctrl-C reaches the whole process group: the parent alone handles it, workers ignore it."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """Workers ignore the stop signals; the parent alone handles them and stops the workers."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
     if hasattr(signal, "pthread_sigmask"):
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, set(STOP_SIGNALS))
 
 
 @contextlib.contextmanager
-def _sigint_blocked():
-    """Start child processes with SIGINT blocked (the mask survives exec), so a Ctrl-C while a
-    worker is still importing cannot print its traceback; _worker_init then ignores SIGINT.
-    Only this thread's mask changes: the parent still sees a Ctrl-C (through another thread
-    at once, or when the mask is restored)."""
+def _signals_blocked():
+    """Start child processes with the stop signals blocked (the mask survives exec), so a Ctrl-C
+    while a worker is still importing cannot print its traceback, nor a SIGTERM to the group kill
+    it; _worker_init then ignores them. Only this thread's mask changes: the parent still sees a
+    signal (through another thread at once, or when the mask is restored)."""
     if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
     try:
         yield
     finally:
@@ -135,7 +144,7 @@ def _stop(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         with contextlib.suppress(Exception):
-            p.terminate()
+            p.kill()  # SIGKILL: workers ignore SIGTERM (the outputs they leave are temporaries)
     for p in procs:
         with contextlib.suppress(Exception):
             p.join(10)

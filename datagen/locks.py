@@ -13,6 +13,7 @@ command ends, so it never shows in a finished dataset.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import datetime
 import errno
 import fcntl
@@ -29,6 +30,7 @@ from typing import Iterator
 from datagen import DatagenError, storage
 from datagen.storage import LOCK_NAME
 
+_WORK_FOLDERS: contextvars.ContextVar = contextvars.ContextVar("work_folders", default=None)
 STALE_LOCK_HOURS = 24  # object storage only: no kernel there tells a live holder from a dead one
 _NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS}  # the file system has no flock
 
@@ -97,16 +99,23 @@ def _local_lock(folder, holder: dict):
     storage.makedirs(folder)
     path = folder / LOCK_NAME
     fd = None
+    extra: list = []
+    token = _WORK_FOLDERS.set(extra)
     try:
         fd = _flock(path)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(holder).encode("utf-8"), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(holder).encode("utf-8"), 0)
+        except OSError as e:  # a full disk, a quota
+            raise DatagenError(f"{path}: cannot write the lock file: {_why(e)}") from e
         try:
             yield
         except BaseException:
-            _remove_temporaries_under(folder)  # workers stopped mid-write left them
+            for f in (folder, *extra):  # workers stopped mid-write left them
+                _remove_temporaries_under(f)
             raise
     finally:
+        _WORK_FOLDERS.reset(token)
         if fd is not None:
             with contextlib.suppress(OSError):
                 os.unlink(path)  # before the lock is released: see _flock
@@ -123,8 +132,11 @@ def _flock(path: Path) -> int:
     """An open descriptor of `path` holding its exclusive flock; DatagenError naming the holder."""
     while True:
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)  # never write through a link
         except OSError as e:
+            if e.errno == errno.ELOOP:
+                raise DatagenError(f"{path}: is a symbolic link; remove it (datagen writes only files it "
+                                   "made)") from e
             raise DatagenError(f"{path}: cannot create the lock file: {_why(e)}") from e
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -149,8 +161,16 @@ def _flock(path: Path) -> int:
         os.close(fd)
 
 
+def also_clean(folder: str | os.PathLike) -> None:
+    """Within an output lock's block: when it fails, remove temporaries under `folder` too (a work
+    folder outside the output folder, reached through a link that os.walk does not follow)."""
+    extra = _WORK_FOLDERS.get()
+    if extra is not None and not storage.is_url(folder):
+        extra.append(Path(folder))
+
+
 def _remove_temporaries_under(folder: Path) -> None:
-    for root, _, names in os.walk(folder):
+    for root, _, names in os.walk(folder):  # links are not followed
         for n in names:
             if storage.is_temporary(n):
                 with contextlib.suppress(OSError):

@@ -20,6 +20,7 @@ import pytest
 
 from datagen import DatagenError
 from datagen.pairs import units as U
+from datagen.pairs.work import work_folder
 from datagen.pairs.select import select_pairs
 from datagen.pairs.stage import pair_dataset
 from datagen.shards import manifest
@@ -209,7 +210,7 @@ def test_resume_skips_complete_units_and_drops_temporaries(tmp_path, streets_dir
     with pytest.raises(KeyboardInterrupt):
         pair_dataset(d, workers=1, **SMALL, **KW)
     monkeypatch.undo()
-    work = d / U.WORK_DIR
+    work = Path(work_folder(d))
     assert len(list((work / "runs").glob("*.arrow"))) == 3
     stale = work / "buckets" / "unit-000000.arrow.tmp-killed"
     stale.write_bytes(b"half")
@@ -217,14 +218,14 @@ def test_resume_skips_complete_units_and_drops_temporaries(tmp_path, streets_dir
     pair_dataset(d, workers=1, **SMALL, **KW)
     assert draws == [] and len(shuffles) >= 5  # the complete units were skipped
     assert (d / "pairs.parquet").read_bytes() == (ref / "pairs.parquet").read_bytes()
-    assert not work.exists()
+    assert not (d / U.WORK_DIR).exists()
     # another plan's work folder is never reused
     monkeypatch.undo()
     (work / "runs").mkdir(parents=True)
     manifest.write_json(work / "plan.json", {"params": "another"})
     (work / "runs" / "bucket-000000.arrow").write_bytes(b"not this plan")
     pair_dataset(d, workers=1, overwrite=True, **SMALL, **dict(KW, seed=4))
-    assert not work.exists()
+    assert not (d / U.WORK_DIR).exists()
 
 
 def test_shard_store_bytes_do_not_depend_on_units(tmp_path, street_dir):

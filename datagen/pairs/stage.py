@@ -17,14 +17,13 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from datagen import DatagenError
+from datagen import DatagenError, __version__
 from datagen import executor as ex
 from datagen import locks, seeding, storage
 from datagen.pairs import inputs as I
@@ -32,6 +31,7 @@ from datagen.pairs import units as U
 from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
 from datagen.geometry import OVERLAP_CLASSES
 from datagen.pairs.cuts import KINDS, plan_cuts
+from datagen.pairs import work as W
 from datagen.pairs.work import unit_environment
 from datagen.pairs.select import merge_stats, pair_params, parse_test_scenes, selection_notes, test_rule
 from datagen.progress import Bar
@@ -77,18 +77,6 @@ UNIT_VIEWS = 40_000       # views per pairing unit (core), ~0.5M candidate pairs
 BUCKET_PAIRS = 500_000    # candidate pairs per shuffle bucket
 STORES = ("shards", "index")
 INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
-
-
-def _remove_tree(folder) -> None:
-    """Delete a folder and everything under it (on disk or object storage)."""
-    for name in listdir(folder, temporary=True):
-        p = storage.join(folder, name)
-        if storage.path(p).is_dir():
-            _remove_tree(p)
-        else:
-            remove(p)
-    if not storage.is_url(folder) and Path(folder).is_dir():
-        Path(folder).rmdir()
 
 
 def _map(fn, units, n_workers, executor, ray_address, label, progress, waves):
@@ -234,24 +222,27 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                                "pass --overwrite to replace it")
 
     # the work folder belongs to one plan: another plan's is removed, a killed run's temporaries too
-    work = data_dir / U.WORK_DIR
+    storage.refuse_link(data_dir / PAIRS_DIR)
+    work = storage.path(W.open_work_folder(data_dir))
+    locks.also_clean(work)  # it may lie outside DIR (pairs.work linked to a scratch disk)
     plan_doc = {"params": params, "units": len(bounds), "bits": bits, "groups": len(sizes),
-                "unit_views": int(unit_views), "bucket_pairs": int(bucket_pairs)}
-    plan_path = work / "plan.json"
+                "unit_views": int(unit_views), "bucket_pairs": int(bucket_pairs), "datagen_version": __version__}
+    plan_path = work / W.PLAN
     if work.exists() and (not plan_path.exists() or manifest.read_json(plan_path) != json.loads(manifest.json_bytes(plan_doc))):
-        _remove_tree(work)
+        storage.remove_tree(work)
     if not plan_path.exists():
         manifest.write_json(plan_path, plan_doc)
-    for sub in ("cells", "buckets", "runs"):
+    plan = W.plan_stamp(work)  # every work file carries it: one of another plan is redone, never taken
+    for sub in W.KINDS:
         remove_temporaries(work / sub)
 
     # 2. partition views by unit, 3. draw each unit's candidates into buckets
     todo = [(str(views_path), i, int(row0[i]), bounds, width, halo, U.work_path(data_dir, "cells", i))
-            for i in range(len(sizes)) if not storage.exists(U.work_path(data_dir, "cells", i))]
+            for i in range(len(sizes)) if not W.complete(U.work_path(data_dir, "cells", i), plan)]
     _map(U.partition, todo, label="pair partition", **run)
     out = [U.work_path(data_dir, "buckets", u) for u in range(len(bounds))]
     todo = [(str(data_dir), u, len(sizes), pp, rule, bits, out[u]) for u in range(len(bounds))
-            if not storage.exists(out[u])]
+            if not W.complete(out[u], plan)]
     peaks = {"draw": max(((r["vm_hwm"], r["candidates"], r["pid"]) for r in _map(U.draw, todo, label="pair units",
                                                                                   **run)), default=(0, 0, 0))}
     counts = np.zeros((1 << bits, 2, 2, 3), np.int64)
@@ -274,7 +265,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     # 4. shuffle each bucket
     runs = [U.work_path(data_dir, "runs", b) for b in range(1 << bits)]
     todo = [(str(data_dir), b, len(bounds), keep[b].tolist(), int(cap[b]), runs[b]) for b in range(1 << bits)
-            if not storage.exists(runs[b])]
+            if not W.complete(runs[b], plan)]
     peaks["shuffle"] = max(((r["vm_hwm"], r["rows"], r["pid"]) for r in _map(U.shuffle, todo, label="pair shuffle",
                                                                              **run)), default=(0, 0, 0))
     runs_n = [{"train": int(keep[b, 0].sum()), "test": int(cap[b])} for b in range(1 << bits)]
@@ -328,7 +319,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         render_rec = {r["path"]: r for r in doc["render"].get("shards", [])}
         section["view_shards"] = [{k: render_rec[rel][k] for k in ("path", "size", "sha256")} for rel in sorted(used)]
     manifest.update_dataset(data_dir, "pair", section)
-    _remove_tree(work)
+    W.remove_work_folder(data_dir)
     total = sum(n_split.values())
     return PairSummary(str(data_dir), counts_out, total, len(todo), len(shards) - len(todo),
                        sorted(test_list), notes, time.perf_counter() - t0, unit_seconds, n_candidates, waves, peaks)

@@ -1,13 +1,21 @@
-"""The pair stage's work files (DIR/pairs.work/): Arrow IPC, lz4, written atomically.
+"""The pair stage's work files: Arrow IPC, lz4, written atomically, in DIR/pairs.work/pair-<key>/.
 
-A file that exists is complete (a resumed run skips its unit). A unit's result rides on an
-empty last batch, written once known; a draw file's schema metadata holds where each fine key
-range's batches are. Readers and writers use no threads: a unit has its core, and buffers freed
-by other threads stay in those threads' arenas (a draw unit held ~10 MiB more with them).
+DIR/pairs.work may be a folder, or a link to (or a mount of) a folder on a scratch disk that
+other datasets may share: a run writes and deletes only inside its own folder there, named after
+DIR's real path (`work_folder`), and never follows a link it finds inside it.
+
+A work file is complete when it exists (written atomically), and it is this run's only if its
+stamp (schema metadata: its kind and the sha256 of the plan.json it was written under) matches:
+a resumed run skips a unit whose file is complete and this plan's, and redoes any other (another
+plan's, another kind's, unreadable). A unit's result rides on an empty last batch, written once
+known; a draw file's schema metadata holds where each fine key range's batches are. Readers and
+writers use no threads: a unit has its core, and buffers freed by other threads stay in those
+threads' arenas (a draw unit held ~10 MiB more with them).
 """
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 
@@ -36,13 +44,71 @@ def unit_environment():
             os.environ.pop(k, None)
 
 WORK_DIR = "pairs.work"
+KINDS = {"cells": "part", "buckets": "unit", "runs": "bucket"}  # work file kinds (folders): name prefix
+PLAN = "plan.json"
+STAMP_KEY = b"datagen_work"  # a work file's schema metadata: {"kind": ..., "plan": sha256 of plan.json}
 RUN_BATCH = 4096  # rows a batch of the runs (shuffle's output)
 COMPACT = ("_key", "_split", "_kind", "_cls")  # what the cuts need of a candidate
 
 
+def work_folder(data_dir) -> str:
+    """DIR's own work folder: DIR/pairs.work/pair-<16 hex digits of the sha256 of DIR's real path
+    (or URL)>, so that datasets whose pairs.work links to one scratch folder never share one."""
+    key = os.fspath(data_dir) if storage.is_url(data_dir) else os.path.realpath(storage.local_path(data_dir))
+    return storage.join(data_dir, WORK_DIR, "pair-" + hashlib.sha256(key.encode("utf-8")).hexdigest()[:16])
+
+
 def work_path(data_dir, kind: str, i: int) -> str:
-    name = {"cells": "part", "buckets": "unit", "runs": "bucket"}[kind]
-    return storage.join(data_dir, WORK_DIR, kind, f"{name}-{i:06d}.arrow")
+    return storage.join(work_folder(data_dir), kind, f"{KINDS[kind]}-{i:06d}.arrow")
+
+
+def open_work_folder(data_dir) -> str:
+    """DIR's work folder, after checking where it lies: DIR/pairs.work missing, a folder, or a link
+    to one (kept as it is); no link (which datagen never makes) in its own folder."""
+    folder = work_folder(data_dir)
+    if storage.is_url(data_dir):
+        return folder
+    top = storage.local_path(storage.join(data_dir, WORK_DIR))
+    if top.is_symlink() and not top.is_dir():
+        raise DatagenError(f"{top}: a link to {os.readlink(top)}, which is not a folder "
+                           "(pairs.work may link to a folder, e.g. on a scratch disk)")
+    if top.exists() and not top.is_dir():
+        raise DatagenError(f"{top}: exists and is not a folder")
+    storage.refuse_link(folder, *(storage.join(folder, k) for k in KINDS))
+    return folder
+
+
+def remove_work_folder(data_dir) -> None:
+    """Delete DIR's work folder (never through a link), then DIR/pairs.work itself if it is an
+    empty folder (a link, a mount point or a folder holding anything else stays)."""
+    storage.remove_tree(work_folder(data_dir))
+    top = storage.join(data_dir, WORK_DIR)
+    if not storage.is_url(top) and not storage.local_path(top).is_symlink():
+        with contextlib.suppress(OSError):
+            os.rmdir(storage.local_path(top))
+
+
+def plan_stamp(work) -> str:
+    """The sha256 of a work folder's plan.json, as its work files carry it."""
+    return hashlib.sha256(storage.read_bytes(storage.join(work, PLAN))).hexdigest()
+
+
+def _stamp_of(path) -> bytes:
+    """What a work file written now carries: its kind (its folder) and its folder's plan."""
+    kinds = os.path.dirname(os.fspath(path))
+    return json.dumps({"kind": os.path.basename(kinds), "plan": plan_stamp(os.path.dirname(kinds))}).encode()
+
+
+def complete(path, plan: str) -> bool:
+    """A work file of this plan and of the kind its name says is there: its unit is done. A missing,
+    unreadable or foreign one (no stamp, another plan's or another kind's) is redone."""
+    if not storage.exists(path):
+        return False
+    try:
+        stamp = json.loads(open_batches(path).schema.metadata[STAMP_KEY])
+    except (DatagenError, KeyError, TypeError, ValueError):
+        return False
+    return stamp == {"kind": os.path.basename(os.path.dirname(os.fspath(path))), "plan": plan}
 
 
 def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
@@ -51,7 +117,8 @@ def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
 
 def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
     """Batches into one IPC file; `result` (a dict, or a function giving it once the batches are
-    written) on an empty last batch."""
+    written) on an empty last batch. The file's stamp goes into the schema metadata."""
+    schema = schema.with_metadata({**(schema.metadata or {}), STAMP_KEY: _stamp_of(path)})
     with storage.atomic_write(path) as f:
         with pa.ipc.new_file(f, schema, options=pa.ipc.IpcWriteOptions(compression="lz4", use_threads=False)) as w:
             for b in batches:

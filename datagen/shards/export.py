@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import DatagenError, locks
+from datagen import DatagenError, locks, storage
 from datagen.shards import manifest
 from datagen.shards.layout import PAIRS_PARQUET
 from datagen.shards.manifest import read_views
@@ -81,6 +81,7 @@ def export_extremerotation(data_dir, dest, *, overwrite: bool = False) -> Export
     by_shard: dict[str, list[str]] = {}
     for vid, i in used.items():
         by_shard.setdefault(views["shard"][i], []).append(vid)
+    storage.refuse_link(*sorted({dest / views["pano_id"][i] for i in used.values()}))  # never write through one
     makedirs(dest)
     for shard, vids in sorted(by_shard.items()):
         ranges = {v: (int(views["offset"][row_of[v]]), int(views["size"][row_of[v]])) for v in vids}

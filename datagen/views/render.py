@@ -270,6 +270,7 @@ def render_dataset(panoramas: str | Path | None, out: str | Path, *, views_per_p
             if not (storage.exists(p.path) if storage.is_url(p.path) else os.path.isfile(p.path)):
                 raise DatagenError(f"{p.path}: panorama file does not exist (pano {p.pano_id!r} of {catalog.source})")
     rejected = check_headers(catalog, params, on_error, allow_small)
+    storage.refuse_link(out / VIEWS_DIR, out / PARTS_DIR, out / PAIRS_DIR)  # never write or delete through one
     if overwrite:
         _clear(out)
     makedirs(out / VIEWS_DIR)

@@ -193,6 +193,7 @@ def synth_dataset(out, *, kind: str = "street", n_panos: int = 12, spacing_m: fl
             rows.append((pano_id, f"panoramas/{pano_id}.jpg", scene_id, pos[i], head[i]))
             units.append((scenes[-1], tuple(pos[i]), float(head[i]), width, supersample))
     # a smaller earlier run must not leave panoramas the new catalog does not list
+    storage.refuse_link(out / "panoramas")  # never delete through one
     keep = {Path(r[1]).name for r in rows}
     for name in storage.listdir(out / "panoramas"):
         if name.startswith("synth_") and name.endswith(".jpg") and name not in keep:
