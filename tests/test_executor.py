@@ -235,13 +235,20 @@ def sigint_state(_) -> tuple[bool, bool]:
             signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
 
 
+def stop_signal_state(_) -> list[tuple[bool, bool]]:
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    return [(signal.getsignal(s) == signal.SIG_IGN, s in blocked) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]
+
+
 def test_local_workers_ignore_sigint():
     """Ctrl-C reaches every process of the group: workers ignore it (the parent stops them),
-    and the parent's own SIGINT handling is as before the pool."""
+    and the parent's own SIGINT handling is as before the pool. So with SIGTERM and SIGHUP (a
+    scheduler or a closed terminal may signal the whole group)."""
     before = signal.getsignal(signal.SIGINT)
     assert list(map_units(sigint_state, [0, 1], 2)) == [(True, False)] * 2
+    assert list(map_units(stop_signal_state, [0, 1], 2)) == [[(True, False)] * 3] * 2
     assert signal.getsignal(signal.SIGINT) is before
-    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    assert not {signal.SIGINT, signal.SIGTERM, signal.SIGHUP} & signal.pthread_sigmask(signal.SIG_BLOCK, [])
 
 
 # ---- one seed, worker and executor rule for every command ---------------------------------------

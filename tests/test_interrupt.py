@@ -75,3 +75,126 @@ def test_ctrl_c_during_render_then_resume(many_panos, tmp_path):
     assert r.returncode == 0, r.stderr
     assert f"resumed: {kept} of 8" in r.stdout
     assert tree(out) == tree(ref)
+
+
+# ---- SIGTERM and SIGHUP (issue 16, item 9): like Ctrl-C ---------------------------------------------
+
+# Loaded at start-up by the command and by each of its workers (PYTHONPATH): in a worker, the unit
+# function named by DATAGEN_TEST_HOLD opens its output (a temporary file), says so, then waits to be
+# stopped; the command itself runs as it is.
+HOLD_PY = '''
+import os
+spec = os.environ.get("DATAGEN_TEST_HOLD")
+if spec:
+    import importlib, multiprocessing, time
+    module, name, marks = spec.split(";")
+    mod = importlib.import_module(module)
+    real = getattr(mod, name)
+
+    def held(unit):
+        if multiprocessing.parent_process() is None:
+            return real(unit)
+        from datagen import storage
+        target = (storage.path(unit.out, "views", "views-%06d.tar" % unit.index) if name == "render_unit"
+                  else unit[-1])
+        with storage.atomic_write(target) as f:
+            f.write(b"half a file")
+            f.flush()
+            open(os.path.join(marks, "started-%d" % os.getpid()), "w").close()
+            time.sleep(3600)
+    held.__module__, held.__qualname__ = module, name
+    setattr(mod, name, held)
+'''
+
+
+def _held_run(tmp_path, args, hold: str):
+    """Start the command with a worker that will hold inside a write; wait until one does."""
+    hook, marks = tmp_path / "hook", tmp_path / "marks"
+    hook.mkdir()
+    marks.mkdir()
+    (hook / "sitecustomize.py").write_text(HOLD_PY)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), *sys.path]),
+           "DATAGEN_TEST_HOLD": f"{hold};{marks}"}
+    p = subprocess.Popen(DATAGEN + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                         start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not list(marks.glob("started-*")) and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert p.poll() is None and list(marks.glob("started-*")), "no worker started its unit"
+    return p
+
+
+def _stopped(p, sig, group: bool):
+    try:
+        (os.killpg if group else os.kill)(p.pid, sig)  # `kill PID`, or a scheduler's kill of the group
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 5
+    while live_members(p.pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return err
+
+
+def _views_in_row_groups(out: Path, rows: int) -> None:
+    """Rewrite views.parquet in row groups of `rows` (same rows): several partition units."""
+    import pyarrow.parquet as pq
+    t = pq.read_table(out / "views.parquet")
+    pq.write_table(t, out / "views.parquet", row_group_size=rows)
+
+
+@pytest.mark.slow  # ~5 s quiet, ~10 s on a loaded machine
+def test_sigterm_during_render_is_like_ctrl_c(many_panos, tmp_path):
+    """SIGTERM to the command (its workers busy writing): exit 143, one line, the workers stopped, no
+    temporaries, the lock released; a rerun resumes to the bytes of an uninterrupted run."""
+    args = lambda out, w: ["render", "--panoramas", str(many_panos), "--out", str(out), "--views-per-pano",  # noqa: E731
+                           "8", "--size", "64", "--panos-per-shard", "1", "--workers", w]
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    r = subprocess.run(DATAGEN + args(ref, "1"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    p = _held_run(tmp_path, args(out, "2"), "datagen.views.render;render_unit")
+    assert list(out.rglob("*.tmp-*")), "no worker was writing"
+    err = _stopped(p, signal.SIGTERM, group=False)
+    assert p.returncode == 143, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "interrupted by SIGTERM" in err and "rerun" in err
+    assert not live_members(p.pid), "a worker outlived the stopped render"
+    assert not list(out.rglob("*.tmp-*")), "temporaries left behind"
+    assert not (out / LOCK_NAME).exists()
+    r = subprocess.run(DATAGEN + args(out, "1"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert tree(out) == tree(ref)
+
+
+@pytest.mark.slow  # ~8 s quiet, ~20 s on a loaded machine
+@pytest.mark.parametrize("sig,group", [(signal.SIGTERM, True), (signal.SIGHUP, False)])
+def test_sigterm_or_sighup_during_pair_is_like_ctrl_c(tmp_path, sig, group):
+    """pair with pairs.work on a scratch folder, stopped while its partition workers write there:
+    exit 128 + the signal, one line, the workers stopped, no temporaries (in the scratch folder
+    either), the lock released; a rerun gives the uninterrupted bytes."""
+    from test_pair import make_views_dir, street
+    base = make_views_dir(tmp_path / "base", street(), views_per_pano=12)
+    _views_in_row_groups(base, 40)
+    ref, d = tmp_path / "ref", tmp_path / "d"
+    shutil.copytree(base, ref)
+    shutil.copytree(base, d)
+    args = lambda d, w: ["pair", str(d), "--pairs-per-pano", "8", "--test-pairs", "10", "--shard-size", "30",  # noqa: E731
+                         "--workers", w]  # the bytes do not depend on it: only the stopped run has workers
+    from datagen.pairs.stage import pair_dataset
+    kw = dict(pairs_per_pano=8, test_pairs=10, shard_size=30, workers=1, progress=False)
+    pair_dataset(ref, **kw)
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    (d / "pairs.work").symlink_to(scratch)
+    p = _held_run(tmp_path, args(d, "2"), "datagen.pairs.units;partition")
+    assert list(scratch.rglob("*.tmp-*")), "no worker was writing in the scratch folder"
+    err = _stopped(p, sig, group)
+    assert p.returncode == 128 + sig, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert f"interrupted by {signal.Signals(sig).name}" in err
+    assert not live_members(p.pid), "a worker outlived the stopped pair"
+    assert not list(d.rglob("*.tmp-*")) and not list(scratch.rglob("*.tmp-*")), "temporaries left behind"
+    assert not (d / LOCK_NAME).exists()
+    pair_dataset(d, **kw)  # resumes (in this process: the same library function the command calls)
+    assert tree(d) == tree(ref) and list(scratch.iterdir()) == []
