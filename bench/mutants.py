@@ -38,6 +38,9 @@ PACKAGE = "datagen"
 RENDER_TESTS = ("tests/test_perspective.py", "tests/test_nona.py")
 LABEL_TESTS = ("tests/test_geometry.py", "tests/test_pair.py")
 INDEX_TESTS = ("tests/test_loader_index.py",)
+LINK_TESTS = ("tests/test_links.py",)
+WORK_TESTS = ("tests/test_pair_work.py",)
+DISK_TESTS = ("tests/test_disk_full.py",)
 
 
 @dataclass(frozen=True)
@@ -190,6 +193,46 @@ MUTANTS = [
     m("index-lost-not-counted", "a sample lost to an unreadable view shard is repeated but not counted",
       [('                        counters.add("skipped_samples")\n                        if last is None:',
         '                        if last is None:')], INDEX_TESTS),
+    # --- writers (issue 16): links, work files, signals, full disks, object storage ---
+    m("link-check-removed", "a folder a command writes into may be a symbolic link (refuse_link checks nothing)",
+      [("if not is_url(path) and local_path(path).is_symlink():", "if False:")], LINK_TESTS),
+    m("work-folder-shared", "every dataset's pair work goes into one folder of pairs.work (not one of its own)",
+      [('"pair-" + hashlib.sha256(key.encode("utf-8")).hexdigest()[:16]', '"pair-shared"')], LINK_TESTS),
+    m("lock-follows-link", "the lock file is opened through a symbolic link",
+      [("os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW", "os.O_RDWR | os.O_CREAT")], LINK_TESTS),
+    m("remove-tree-follows-links", "removing a work folder deletes the files of the folders its links point at",
+      [("shutil.rmtree(local_path(folder))",
+        "[os.unlink(os.path.join(r, n)) for r, _, ns in os.walk(local_path(folder), followlinks=True) for n in ns]; "
+        "shutil.rmtree(local_path(folder), ignore_errors=True)")], LINK_TESTS),
+    m("work-stamp-ignored", "a resumed pair takes any work file that exists",
+      [('return stamp == {"kind": os.path.basename(os.path.dirname(os.fspath(path))), "plan": plan}', "return True")],
+      WORK_TESTS),
+    m("work-stamp-kind-ignored", "a resumed pair takes a work file of its plan whatever its kind",
+      [('return stamp == {"kind": os.path.basename(os.path.dirname(os.fspath(path))), "plan": plan}',
+        'return stamp["plan"] == plan')], WORK_TESTS),
+    m("work-stamp-plan-ignored", "a resumed pair takes a work file of another plan (another seed)",
+      [('return stamp == {"kind": os.path.basename(os.path.dirname(os.fspath(path))), "plan": plan}',
+        'return stamp["kind"] == os.path.basename(os.path.dirname(os.fspath(path)))')], WORK_TESTS),
+    m("sigterm-not-handled", "the command line leaves SIGTERM and SIGHUP to their default (the process dies, its workers go on)",
+      [("old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGHUP)}", "old = {}")],
+      ("tests/test_interrupt.py",)),
+    m("workers-keep-stop-signals", "workers ignore only SIGINT (a SIGTERM to the group kills them mid-unit)",
+      [("    for s in STOP_SIGNALS:\n        signal.signal(s, signal.SIG_IGN)",
+        "    for s in STOP_SIGNALS[:1]:\n        signal.signal(s, signal.SIG_IGN)")],
+      ("tests/test_executor.py", "tests/test_interrupt.py")),
+    m("stop-sends-sigterm", "stopping the workers sends SIGTERM, which they ignore",
+      [("p.kill()  # SIGKILL", "p.terminate()  # SIGKILL")], ("tests/test_interrupt.py",)),
+    m("scratch-temporaries-kept", "a stopped pair leaves its killed workers' temporaries in a linked pairs.work",
+      [("locks.also_clean(work)", "None")], ("tests/test_interrupt.py",)),
+    m("lock-write-unchecked", "a failed write of the lock file is not turned into a line naming it",
+      [("except OSError as e:  # a full disk, a quota", "except ImportError as e:  # a full disk, a quota")],
+      DISK_TESTS),
+    m("full-disk-net-removed", "a full disk raised outside storage is a traceback",
+      [("FULL_DISK = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}", "FULL_DISK = set()")], DISK_TESTS),
+    m("s3-buffered", "writes to S3 are buffered whole in memory and sent in one PUT",
+      [('STREAMED = {"s3", "s3a"}', "STREAMED = set()")], ("tests/test_storage.py",)),
+    m("s3-commit-on-failure", "a failed S3 write completes its upload (what was written appears under the final name)",
+      [("raw.discard()  # AbortMultipartUpload", "raw.close()  # AbortMultipartUpload")], ("tests/test_storage.py",)),
 ]
 
 
