@@ -11,7 +11,7 @@ from __future__ import annotations
 import errno
 import signal
 import sys
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -72,7 +72,8 @@ def _user_errors(resume: str = "rerun the same command to resume"):
         # Workers are stopped and temporaries removed by then; complete shards are kept.
         signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
         how = "" if signum == signal.SIGINT else f" by {signal.Signals(signum).name}"
-        typer.secho(f"interrupted{how}: {resume}", fg=typer.colors.RED, err=True)
+        with suppress(OSError):  # after SIGHUP the terminal may be gone
+            typer.secho(f"interrupted{how}: {resume}", fg=typer.colors.RED, err=True)
         raise typer.Exit(128 + signum)
 
 
