@@ -42,11 +42,15 @@ def _stop(signum, frame):
 
 @contextmanager
 def _stop_signals():
-    """SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt) for the block; the main thread only."""
+    """SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt) for the block; the main thread only.
+    A signal already handled or ignored (`nohup` ignores SIGHUP) is left as it is."""
+    old = {}
     try:
-        old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGHUP)}
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            if signal.getsignal(s) == signal.SIG_DFL:
+                old[s] = signal.signal(s, _stop)
     except ValueError:  # not the main thread (an embedding application): leave its signals alone
-        old = {}
+        pass
     try:
         yield
     finally:

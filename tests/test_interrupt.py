@@ -107,7 +107,7 @@ if spec:
 '''
 
 
-def _held_run(tmp_path, args, hold: str):
+def _held_run(tmp_path, args, hold: str, preexec_fn=None):
     """Start the command with a worker that will hold inside a write; wait until one does."""
     hook, marks = tmp_path / "hook", tmp_path / "marks"
     hook.mkdir()
@@ -116,7 +116,7 @@ def _held_run(tmp_path, args, hold: str):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), *sys.path]),
            "DATAGEN_TEST_HOLD": f"{hold};{marks}"}
     p = subprocess.Popen(DATAGEN + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=preexec_fn)
     deadline = time.monotonic() + 120
     while not list(marks.glob("started-*")) and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -198,3 +198,23 @@ def test_sigterm_or_sighup_during_pair_is_like_ctrl_c(tmp_path, sig, group):
     assert not (d / LOCK_NAME).exists()
     pair_dataset(d, **kw)  # resumes (in this process: the same library function the command calls)
     assert tree(d) == tree(ref) and list(scratch.iterdir()) == []
+
+
+def test_an_ignored_sighup_stays_ignored(many_panos, tmp_path):
+    """Under `nohup` (SIGHUP ignored) a closed terminal does not stop the command: SIGHUP then SIGTERM,
+    both pending at once (the kernel delivers SIGHUP first), end it as SIGTERM does."""
+    out = tmp_path / "out"
+    args = ["render", "--panoramas", str(many_panos), "--out", str(out), "--views-per-pano", "8", "--size", "64",
+            "--panos-per-shard", "1", "--workers", "2"]
+    p = _held_run(tmp_path, args, "datagen.views.render;render_unit",
+                  preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    try:
+        os.kill(p.pid, signal.SIGSTOP)  # hold both pending, then let them in together
+        os.kill(p.pid, signal.SIGHUP)
+        os.kill(p.pid, signal.SIGTERM)
+        os.kill(p.pid, signal.SIGCONT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 143 and "interrupted by SIGTERM" in err, err

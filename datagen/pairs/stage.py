@@ -233,7 +233,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     if not plan_path.exists():
         manifest.write_json(plan_path, plan_doc)
     plan = W.plan_stamp(work)  # every work file carries it: one of another plan is redone, never taken
-    for sub in W.KINDS:
+    for sub in W.FILE_KINDS:
         remove_temporaries(work / sub)
 
     # 2. partition views by unit, 3. draw each unit's candidates into buckets

@@ -44,7 +44,7 @@ def unit_environment():
             os.environ.pop(k, None)
 
 WORK_DIR = "pairs.work"
-KINDS = {"cells": "part", "buckets": "unit", "runs": "bucket"}  # work file kinds (folders): name prefix
+FILE_KINDS = {"cells": "part", "buckets": "unit", "runs": "bucket"}  # work file kinds (folders): name prefix
 PLAN = "plan.json"
 STAMP_KEY = b"datagen_work"  # a work file's schema metadata: {"kind": ..., "plan": sha256 of plan.json}
 RUN_BATCH = 4096  # rows a batch of the runs (shuffle's output)
@@ -59,7 +59,7 @@ def work_folder(data_dir) -> str:
 
 
 def work_path(data_dir, kind: str, i: int) -> str:
-    return storage.join(work_folder(data_dir), kind, f"{KINDS[kind]}-{i:06d}.arrow")
+    return storage.join(work_folder(data_dir), kind, f"{FILE_KINDS[kind]}-{i:06d}.arrow")
 
 
 def open_work_folder(data_dir) -> str:
@@ -74,7 +74,7 @@ def open_work_folder(data_dir) -> str:
                            "(pairs.work may link to a folder, e.g. on a scratch disk)")
     if top.exists() and not top.is_dir():
         raise DatagenError(f"{top}: exists and is not a folder")
-    storage.refuse_link(folder, *(storage.join(folder, k) for k in KINDS))
+    storage.refuse_link(folder, *(storage.join(folder, k) for k in FILE_KINDS))
     return folder
 
 
