@@ -222,6 +222,8 @@ MUTANTS = [
       [("    for s in STOP_SIGNALS:\n        signal.signal(s, signal.SIG_IGN)",
         "    for s in STOP_SIGNALS[:1]:\n        signal.signal(s, signal.SIG_IGN)")],
       ("tests/test_executor.py", "tests/test_interrupt.py")),
+    m("driver-never-wakes", "the driver waits on a unit without waking (a signal another thread takes waits for the unit)",
+      [("wait([f], timeout=WAKE_S)", "wait([f])")], ("tests/test_interrupt.py",)),
     m("stop-sends-sigterm", "stopping the workers sends SIGTERM, which they ignore",
       [("p.kill()  # SIGKILL", "p.terminate()  # SIGKILL")], ("tests/test_interrupt.py",)),
     m("scratch-temporaries-kept", "a stopped pair leaves its killed workers' temporaries in a linked pairs.work",

@@ -12,7 +12,7 @@ import os
 import signal
 import socket
 import threading
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, wait
 from typing import Callable, Iterator, Sequence, TypeVar
 
 from datagen import DatagenError
@@ -89,6 +89,8 @@ def _map_local(fn, units, workers, on_done):
             for f in futures:
                 f.add_done_callback(lambda f: _report(f, on_done))
         for f in futures:
+            while not f.done():  # wake now and then: see WAKE_S
+                wait([f], timeout=WAKE_S)
             yield f.result()
     except BaseException:
         # Fail fast: a broken unit, Ctrl-C or an abandoned generator stops the queued units and
@@ -97,6 +99,13 @@ def _map_local(fn, units, workers, on_done):
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+# CPython runs signal handlers in the main thread only, and a signal the kernel hands to another
+# thread (a library's thread pool; it happens when the main thread already has one pending, or
+# after a stopped process resumes) does not interrupt the main thread's wait: it would act only
+# when the next unit ends. The driver waits WAKE_S at a time, so a stop signal acts within it.
+WAKE_S = 0.2
 
 
 def _report(future, on_done) -> None:

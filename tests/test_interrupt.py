@@ -104,6 +104,12 @@ if spec:
             time.sleep(3600)
     held.__module__, held.__qualname__ = module, name
     setattr(mod, name, held)
+    if multiprocessing.parent_process() is None:  # the command: a thread that lets signals in (as
+        import threading                          # a library's thread pool may)
+        def idle():
+            open(os.path.join(marks, "thread-%d" % threading.get_native_id()), "w").close()
+            time.sleep(3600)
+        threading.Thread(target=idle, daemon=True).start()
 '''
 
 
@@ -213,6 +219,26 @@ def test_an_ignored_sighup_stays_ignored(many_panos, tmp_path):
         os.kill(p.pid, signal.SIGHUP)
         os.kill(p.pid, signal.SIGTERM)
         os.kill(p.pid, signal.SIGCONT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 143 and "interrupted by SIGTERM" in err, err
+
+
+def test_a_signal_another_thread_takes_still_stops_the_command(many_panos, tmp_path):
+    """SIGTERM handed by the kernel to a thread other than the main one (kill(2) on that thread's id
+    prefers it): CPython runs the handler in the main thread only, which waits on its units; it
+    wakes every executor.WAKE_S, so the command still stops as it should instead of waiting for the
+    (here endless) unit."""
+    out = tmp_path / "out"
+    args = ["render", "--panoramas", str(many_panos), "--out", str(out), "--views-per-pano", "8", "--size", "64",
+            "--panos-per-shard", "1", "--workers", "2"]
+    p = _held_run(tmp_path, args, "datagen.views.render;render_unit")
+    try:
+        tid = int(next((tmp_path / "marks").glob("thread-*")).name.split("-")[1])
+        assert tid != p.pid
+        os.kill(tid, signal.SIGTERM)
         _, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
