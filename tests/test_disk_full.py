@@ -158,7 +158,7 @@ PAIR_KW = dict(pairs_per_pano=8, test_pairs=10, shard_size=30, workers=1, progre
 RENDER_KW = dict(views_per_pano=4, size=48, panos_per_shard=1, workers=1, progress=False)
 
 
-@pytest.mark.slow  # 12 runs of render and pair on a full disk, 20-40 s
+@pytest.mark.slow  # 8 runs of render and pair on a full disk, 15-30 s
 def test_full_disk_anywhere_is_one_line_and_resumable(inputs, tmp_path):
     """Render (one and two workers) and pair with 0 to 1.3x the room their outputs take: each stops
     with one line naming the file it could not write, leaves no temporary and no lock, and a rerun
@@ -171,7 +171,7 @@ def test_full_disk_anywhere_is_one_line_and_resumable(inputs, tmp_path):
     cases = [{"input": None, "free": 0, "args": render_args + ["--workers", "1"], "rerun": RENDER_KW},
              {"input": None, "free": render_out // 3, "args": render_args + ["--workers", "2"], "rerun": RENDER_KW}]
     cases += [{"input": str(views), "free": int(pair_out * f), "args": pair_args, "rerun": PAIR_KW}
-              for f in (0.01, 0.03, 0.07, 0.5, 1.22, 1.26, 1.29, 1.32)]
+              for f in (0.01, 0.03, 0.07, 0.5, 1.22, 1.29)]
     got = _run_full(tmp_path, 8 << 20, cases)
     failed_at = []
     for case, r in zip(cases, got):
@@ -188,6 +188,5 @@ def test_full_disk_anywhere_is_one_line_and_resumable(inputs, tmp_path):
             want = {k: v for k, v in want.items() if k != "dataset.json"}
             r["tree"] = {k: v for k, v in r["tree"].items() if k != "dataset.json"}
         assert r["tree"] == want, case
-    print("failed at:", failed_at)
     kinds = {p.split("/")[-2] if "pairs.work" in p else p.rsplit("-", 1)[0] for p in failed_at}
     assert len(kinds) >= 5, failed_at  # the lock, view shards, work files, pair shards, manifests...

@@ -107,7 +107,7 @@ if spec:
     if multiprocessing.parent_process() is None:  # the command: a thread that lets signals in (as
         import threading                          # a library's thread pool may)
         def idle():
-            open(os.path.join(marks, "thread-%d" % threading.get_native_id()), "w").close()
+            open(os.path.join(marks, "thread-%d-%d" % (os.getpid(), threading.get_native_id())), "w").close()
             time.sleep(3600)
         threading.Thread(target=idle, daemon=True).start()
 '''
@@ -236,7 +236,8 @@ def test_a_signal_another_thread_takes_still_stops_the_command(many_panos, tmp_p
             "--panos-per-shard", "1", "--workers", "2"]
     p = _held_run(tmp_path, args, "datagen.views.render;render_unit")
     try:
-        tid = int(next((tmp_path / "marks").glob("thread-*")).name.split("-")[1])
+        # the command's thread (multiprocessing's resource tracker, started without a parent, has one too)
+        tid = int(next((tmp_path / "marks").glob(f"thread-{p.pid}-*")).name.split("-")[2])
         assert tid != p.pid
         os.kill(tid, signal.SIGTERM)
         _, err = p.communicate(timeout=60)
