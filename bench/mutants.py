@@ -214,7 +214,7 @@ MUTANTS = [
       [('return stamp == {"kind": os.path.basename(os.path.dirname(os.fspath(path))), "plan": plan}',
         'return stamp["kind"] == os.path.basename(os.path.dirname(os.fspath(path)))')], WORK_TESTS),
     m("sigterm-not-handled", "the command line leaves SIGTERM and SIGHUP to their default (the process dies, its workers go on)",
-      [("old[s] = signal.signal(s, _stop)", "pass")],
+      [("old[s] = signal.signal(s, _stopped)", "pass")],
       ("tests/test_interrupt.py",)),
     m("sighup-ignore-overridden", "the command line handles SIGHUP even where it was ignored (nohup)",
       [("if signal.getsignal(s) == signal.SIG_DFL:", "if True:")], ("tests/test_interrupt.py",)),

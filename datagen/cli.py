@@ -1,17 +1,12 @@
 """The `datagen` command line: a thin layer over library functions.
 
-Each command parses options, calls one function of the library and prints its summary.
-Errors a user can act on (DatagenError) print as one line and exit with status 2, and so does a
-full disk anywhere. Ctrl-C, SIGTERM and SIGHUP print one line and exit with 128 + the signal's
-number (130, 143, 129, the shell's codes), after the workers are stopped and the temporaries
-removed.
+Each command parses options, calls one function of the library and prints its summary; how it
+ends when it cannot finish (one line, exit 2 for a user's error or a full disk, 128 + the signal
+for Ctrl-C, SIGTERM, SIGHUP) is datagen.exits.
 """
 from __future__ import annotations
 
-import errno
-import signal
 import sys
-from contextlib import contextmanager, suppress
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -19,66 +14,10 @@ from typing import Optional
 import typer
 
 from datagen import DatagenError
+from datagen.exits import user_errors as _user_errors
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Perspective crops of 360-degree panoramas, pairs and shards for relative-rotation learning.")
-
-FULL_DISK = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}  # no room: never a bug, always one line
-
-
-class Stopped(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised in the main thread: every cleanup Ctrl-C gets, this gets too."""
-
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
-
-
-def _stop(signum, frame):
-    for s in (signal.SIGTERM, signal.SIGHUP):  # a second one must not cut the cleanup short
-        signal.signal(s, signal.SIG_IGN)
-    raise Stopped(signum)
-
-
-@contextmanager
-def _stop_signals():
-    """SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt) for the block; the main thread only.
-    A signal already handled or ignored (`nohup` ignores SIGHUP) is left as it is."""
-    old = {}
-    try:
-        for s in (signal.SIGTERM, signal.SIGHUP):
-            if signal.getsignal(s) == signal.SIG_DFL:
-                old[s] = signal.signal(s, _stop)
-    except ValueError:  # not the main thread (an embedding application): leave its signals alone
-        pass
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
-@contextmanager
-def _user_errors(resume: str = "rerun the same command to resume"):
-    try:
-        with _stop_signals():
-            yield
-    except DatagenError as e:
-        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2)
-    except OSError as e:
-        if e.errno not in FULL_DISK:
-            raise
-        where = f"{e.filename}: " if e.filename else ""
-        typer.secho(f"error: {where}cannot write: {e.strerror or e}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2)
-    except KeyboardInterrupt as e:
-        # Workers are stopped and temporaries removed by then; complete shards are kept.
-        signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
-        how = "" if signum == signal.SIGINT else f" by {signal.Signals(signum).name}"
-        with suppress(OSError):  # after SIGHUP the terminal may be gone
-            typer.secho(f"interrupted{how}: {resume}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(128 + signum)
 
 
 def main() -> None:  # pragma: no cover - entry point

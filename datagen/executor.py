@@ -115,10 +115,42 @@ def _report(future, on_done) -> None:
 
 # What stops a command: Ctrl-C (the terminal's whole process group), SIGTERM (`kill`, a scheduler,
 # a container's stop; to the parent or the whole group) and SIGHUP (the terminal closed). The parent
-# handles them (the command line turns SIGTERM and SIGHUP into KeyboardInterrupt) and stops its
-# workers; the workers ignore them, so a signal to the whole group cannot kill one mid-unit before
-# the parent knows.
+# handles them (the command line runs under stop_signals, which turns SIGTERM and SIGHUP into
+# KeyboardInterrupt) and stops its workers; the workers ignore them, so a signal to the whole group
+# cannot kill one mid-unit before the parent knows.
 STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread: every cleanup Ctrl-C gets, this gets too."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stopped(signum, frame):
+    for s in (signal.SIGTERM, signal.SIGHUP):  # a second one must not cut the cleanup short
+        signal.signal(s, signal.SIG_IGN)
+    raise Stopped(signum)
+
+
+@contextlib.contextmanager
+def stop_signals():
+    """SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt) for the block; the main thread only.
+    A signal already handled or ignored (`nohup` ignores SIGHUP) is left as it is."""
+    old = {}
+    try:
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            if signal.getsignal(s) == signal.SIG_DFL:
+                old[s] = signal.signal(s, _stopped)
+    except ValueError:  # not the main thread (an embedding application): leave its signals alone
+        pass
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _worker_init() -> None:

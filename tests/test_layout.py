@@ -15,7 +15,7 @@ LAYERS = [
     ("loader", ("datagen.loader",)),
     ("model", ("datagen.model",)),
     ("tools", ("datagen.train", "datagen.evaluate", "datagen.baseline", "datagen.presets", "datagen.demo",
-               "datagen.demo_train", "datagen.cli", "datagen.__main__")),
+               "datagen.demo_train", "datagen.cli", "datagen.exits", "datagen.__main__")),
 ]
 MAX_LINES = 400
 

@@ -113,7 +113,7 @@ def test_s3_failed_multipart_upload_leaves_nothing(bucket, monkeypatch, call):
     _drop(monkeypatch, {call})
     with pytest.raises(DatagenError, match=r"z/pairs\.parquet: cannot write: .*" + call):
         with storage.atomic_write(path) as f:
-            for _ in range(3 * storage.files.REMOTE_BLOCK >> 20):
+            for _ in range(3 * storage.uploads.REMOTE_BLOCK >> 20):
                 f.write(b"y" * (1 << 20))
     monkeypatch.undo()
     assert storage.read_bytes(path) == b"old"
@@ -126,7 +126,7 @@ def test_s3_exception_mid_write_aborts_the_upload(bucket):
     path = storage.join(bucket, "w", "runs.arrow")
     with pytest.raises(RuntimeError, match="killed"):
         with storage.atomic_write(path) as f:
-            for _ in range(2 * storage.files.REMOTE_BLOCK >> 20):
+            for _ in range(2 * storage.uploads.REMOTE_BLOCK >> 20):
                 f.write(b"z" * (1 << 20))
             assert _uploads(bucket), "no part went out: the test does not test streaming"
             raise RuntimeError("killed mid-write")
@@ -137,7 +137,7 @@ STREAM_CHILD = r"""
 import hashlib, os, sys
 from datagen import storage
 from datagen.pairs.work import peak_rss
-storage.files.REMOTE_BLOCK = 5 << 20  # S3's smallest part: the tightest bound
+storage.uploads.REMOTE_BLOCK = 5 << 20  # S3's smallest part: the tightest bound
 url, mib, hold = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "hold"
 storage.write_bytes(url + ".warm", os.urandom(1 << 20))  # imports, the connection pool
 base, h = peak_rss(), hashlib.sha256()

@@ -6,8 +6,9 @@ as a multipart upload, to other object stores as one PUT (an object appears whol
 S3 endpoints come from the usual places: AWS_ENDPOINT_URL / AWS_ENDPOINT_URL_S3 (botocore), or
 fsspec's config (e.g. FSSPEC_S3_ENDPOINT_URL); credentials from AWS_* variables or ~/.aws.
 
-urls.py: what is local, how paths join; files.py: reads, atomic writes, listing; paths.py: UrlPath;
-ranges.py: random-access byte ranges of many files (RangeReader).
+urls.py: what is local, how paths join; files.py: reads, atomic writes, listing, removal; uploads.py:
+writes to object storage; paths.py: UrlPath; ranges.py: random-access byte ranges of many files
+(RangeReader).
 """
 import os  # noqa: F401  (tests patch os/tempfile calls through this module)
 import tempfile  # noqa: F401

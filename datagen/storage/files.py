@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import re
 import shutil
@@ -10,6 +9,7 @@ import tempfile
 from typing import IO, Iterator
 
 from datagen import DatagenError
+from datagen.storage.uploads import atomic_upload
 from datagen.storage.urls import filesystem, is_http, is_url, join, local_path, reason
 
 # Stores where a "folder" is only a key prefix: makedirs must not create buckets there.
@@ -36,13 +36,13 @@ _UMASK = _read_umask()
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     """Write to a temporary file beside `path`, fsync, then rename onto `path`.
 
-    On S3 the bytes stream out as a multipart upload (REMOTE_BLOCK at a time), which S3 makes
-    visible under `path` only when it completes; other object stores get the bytes in one PUT
-    when the block ends. On any exception the temporary file is removed, the upload is aborted
-    (nothing appears), and `path` is untouched.
+    For a URL see storage.uploads: on S3 a multipart upload, visible only once complete. On any
+    exception the temporary file is removed, the upload is aborted (nothing appears), and `path`
+    is untouched.
     """
     if is_url(path):
-        yield from _atomic_write_remote(path, mode)
+        with atomic_upload(path, mode) as f:
+            yield f
         return
     path = local_path(path)
     try:
@@ -63,74 +63,6 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     except BaseException:
         _unlink(tmp)
         raise
-
-
-# A multipart upload's part: what a writer holds in memory (plus one copy while a part is sent).
-# S3 takes parts of 5 MiB to 5 GiB and at most 10,000 of them: 16 MiB parts allow 156 GiB objects.
-REMOTE_BLOCK = 16 << 20
-STREAMED = {"s3", "s3a"}  # stores whose uploads appear only when complete (S3: PUT, CompleteMultipartUpload)
-
-
-def _atomic_write_remote(path, mode):
-    fs, p = filesystem(path)
-    if os.fspath(path).split("://", 1)[0] not in STREAMED:
-        yield from _buffered_put(path, fs, p, mode)
-        return
-    try:
-        raw = fs.open(p, "wb", block_size=REMOTE_BLOCK)
-    except Exception as e:
-        raise DatagenError(f"{path}: cannot write: {reason(e)}") from e
-    up = _Upload(raw, path)
-    try:
-        yield up if "b" in mode else io.TextIOWrapper(up, encoding="utf-8", write_through=True)
-        up.finish()  # the last part, then CompleteMultipartUpload (or one PUT when small)
-    except BaseException:
-        # never raw.close() here: s3fs's close() (and its `with`) commits what was written so far
-        with contextlib.suppress(Exception):
-            raw.discard()  # AbortMultipartUpload: the parts sent are dropped
-        raw.closed = True
-        raise
-
-
-class _Upload(io.RawIOBase):
-    """The writer of one S3 upload: its errors (a part that fails to go) are DatagenError naming
-    the object; the writer's own exceptions pass through unchanged."""
-
-    def __init__(self, raw, path):
-        self.raw, self.path = raw, path
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, data) -> int:
-        try:
-            return self.raw.write(data)
-        except Exception as e:
-            raise DatagenError(f"{self.path}: cannot write: {reason(e)}") from e
-
-    def tell(self) -> int:
-        return self.raw.tell()
-
-    def finish(self) -> None:
-        try:
-            self.raw.close()
-        except Exception as e:
-            raise DatagenError(f"{self.path}: cannot write: {reason(e)}") from e
-
-    def close(self) -> None:  # a wrapper's close (TextIOWrapper, pyarrow) never commits
-        super().close()
-
-
-def _buffered_put(path, fs, p, mode):
-    buf = io.BytesIO() if "b" in mode else io.StringIO()
-    yield buf
-    data = buf.getvalue()
-    if isinstance(data, str):
-        data = data.encode("utf-8")
-    try:
-        fs.pipe_file(p, data)  # one PUT
-    except Exception as e:
-        raise DatagenError(f"{path}: cannot write: {reason(e)}") from e
 
 
 def create_exclusive(path: str | os.PathLike, data: bytes) -> None:
