@@ -1,13 +1,12 @@
 """The `datagen` command line: a thin layer over library functions.
 
-Each command parses options, calls one function of the library and prints its summary.
-Errors a user can act on (DatagenError) print as one line and exit with status 2; Ctrl-C prints
-one line and exits with 130 (the shell's code for SIGINT).
+Each command parses options, calls one function of the library and prints its summary; how it
+ends when it cannot finish (one line, exit 2 for a user's error or a full disk, 128 + the signal
+for Ctrl-C, SIGTERM, SIGHUP) is datagen.exits.
 """
 from __future__ import annotations
 
 import sys
-from contextlib import contextmanager
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -16,22 +15,10 @@ import typer
 
 from datagen import DatagenError
 from datagen.cli_render import register_render
+from datagen.exits import user_errors as _user_errors
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Perspective crops of 360-degree panoramas, pairs and shards for relative-rotation learning.")
-
-
-@contextmanager
-def _user_errors(resume: str = "rerun the same command to resume"):
-    try:
-        yield
-    except DatagenError as e:
-        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2)
-    except KeyboardInterrupt:
-        # Workers are stopped and temporaries removed by then; complete shards are kept.
-        typer.secho(f"interrupted: {resume}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(130)
 
 
 def main() -> None:  # pragma: no cover - entry point

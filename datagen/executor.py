@@ -12,7 +12,7 @@ import os
 import signal
 import socket
 import threading
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, wait
 from typing import Callable, Iterator, Sequence, TypeVar
 
 from datagen import DatagenError
@@ -83,12 +83,14 @@ def _map_local(fn, units, workers, on_done):
     ctx = mp.get_context("spawn")  # torch/OpenCV threads and fork do not mix
     pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_worker_init)
     try:
-        with _sigint_blocked():  # the workers start (spawn) inside submit
+        with _signals_blocked():  # the workers start (spawn) inside submit
             futures = [pool.submit(fn, u) for u in units]
         if on_done:
             for f in futures:
                 f.add_done_callback(lambda f: _report(f, on_done))
         for f in futures:
+            while not f.done():  # wake now and then: see WAKE_S
+                wait([f], timeout=WAKE_S)
             yield f.result()
     except BaseException:
         # Fail fast: a broken unit, Ctrl-C or an abandoned generator stops the queued units and
@@ -99,28 +101,76 @@ def _map_local(fn, units, workers, on_done):
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+# CPython runs signal handlers in the main thread only, and a signal the kernel hands to another
+# thread (a library's thread pool; it happens when the main thread already has one pending, or
+# after a stopped process resumes) does not interrupt the main thread's wait: it would act only
+# when the next unit ends. The driver waits WAKE_S at a time, so a stop signal acts within it.
+WAKE_S = 0.2
+
+
 def _report(future, on_done) -> None:
     if not future.cancelled() and future.exception() is None:
         on_done(future.result())
 
 
-def _worker_init() -> None:
-    """Ctrl-C reaches the whole process group: the parent alone handles it, workers ignore it."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if hasattr(signal, "pthread_sigmask"):
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+# What stops a command: Ctrl-C (the terminal's whole process group), SIGTERM (`kill`, a scheduler,
+# a container's stop; to the parent or the whole group) and SIGHUP (the terminal closed). The parent
+# handles them (the command line runs under stop_signals, which turns SIGTERM and SIGHUP into
+# KeyboardInterrupt) and stops its workers; the workers ignore them, so a signal to the whole group
+# cannot kill one mid-unit before the parent knows.
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread: every cleanup Ctrl-C gets, this gets too."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stopped(signum, frame):
+    for s in (signal.SIGTERM, signal.SIGHUP):  # a second one must not cut the cleanup short
+        signal.signal(s, signal.SIG_IGN)
+    raise Stopped(signum)
 
 
 @contextlib.contextmanager
-def _sigint_blocked():
-    """Start child processes with SIGINT blocked (the mask survives exec), so a Ctrl-C while a
-    worker is still importing cannot print its traceback; _worker_init then ignores SIGINT.
-    Only this thread's mask changes: the parent still sees a Ctrl-C (through another thread
-    at once, or when the mask is restored)."""
+def stop_signals():
+    """SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt) for the block; the main thread only.
+    A signal already handled or ignored (`nohup` ignores SIGHUP) is left as it is."""
+    old = {}
+    try:
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            if signal.getsignal(s) == signal.SIG_DFL:
+                old[s] = signal.signal(s, _stopped)
+    except ValueError:  # not the main thread (an embedding application): leave its signals alone
+        pass
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _worker_init() -> None:
+    """Workers ignore the stop signals; the parent alone handles them and stops the workers."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, set(STOP_SIGNALS))
+
+
+@contextlib.contextmanager
+def _signals_blocked():
+    """Start child processes with the stop signals blocked (the mask survives exec), so a Ctrl-C
+    while a worker is still importing cannot print its traceback, nor a SIGTERM to the group kill
+    it; _worker_init then ignores them. Only this thread's mask changes: the parent still sees a
+    signal (through another thread at once, or when the mask is restored)."""
     if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
     try:
         yield
     finally:
@@ -135,7 +185,7 @@ def _stop(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         with contextlib.suppress(Exception):
-            p.terminate()
+            p.kill()  # SIGKILL: workers ignore SIGTERM (the outputs they leave are temporaries)
     for p in procs:
         with contextlib.suppress(Exception):
             p.join(10)

@@ -111,6 +111,7 @@ def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
                               "y": float(np.deg2rad(pairs[f"pitch{n}_deg"][k]))}
         split = out[pairs["split"][k]]
         split[len(split)] = rec
+    storage.refuse_link(*sorted({dest / views["pano_id"][i] for i in used.values()}))  # never write through one
     makedirs(dest)
     with atomic_write(dest / RECORD) as f:  # first: what a resumed export checks its --dest against
         f.write(manifest.json_bytes(record, indent=2) + b"\n")

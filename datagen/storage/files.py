@@ -2,13 +2,14 @@
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import re
+import shutil
 import tempfile
 from typing import IO, Iterator
 
 from datagen import DatagenError
+from datagen.storage.uploads import atomic_upload
 from datagen.storage.urls import filesystem, is_http, is_url, join, local_path, reason
 
 # Stores where a "folder" is only a key prefix: makedirs must not create buckets there.
@@ -35,11 +36,13 @@ _UMASK = _read_umask()
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     """Write to a temporary file beside `path`, fsync, then rename onto `path`.
 
-    For a URL the bytes are buffered and sent in one PUT when the block ends. On any exception
-    the temporary file is removed, nothing is uploaded, and `path` is untouched.
+    For a URL see storage.uploads: on S3 a multipart upload, visible only once complete. On any
+    exception the temporary file is removed, the upload is aborted (nothing appears), and `path`
+    is untouched.
     """
     if is_url(path):
-        yield from _atomic_write_remote(path, mode)
+        with atomic_upload(path, mode) as f:
+            yield f
         return
     path = local_path(path)
     try:
@@ -60,19 +63,6 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     except BaseException:
         _unlink(tmp)
         raise
-
-
-def _atomic_write_remote(path, mode):
-    buf = io.BytesIO() if "b" in mode else io.StringIO()
-    yield buf
-    data = buf.getvalue()
-    if isinstance(data, str):
-        data = data.encode("utf-8")
-    fs, p = filesystem(path)
-    try:
-        fs.pipe_file(p, data)  # one PUT (multipart above 100 MB, which also appears whole)
-    except Exception as e:
-        raise DatagenError(f"{path}: cannot write: {reason(e)}") from e
 
 
 def create_exclusive(path: str | os.PathLike, data: bytes) -> None:
@@ -263,11 +253,43 @@ def list_sizes(path: str | os.PathLike) -> dict[str, int]:
 
 
 def remove_temporaries(path: str | os.PathLike) -> list[str]:
-    """Delete a killed run's temporary files in a folder; returns their names."""
+    """Delete a killed run's temporary files in a folder; returns their names. A folder that is a
+    symbolic link is refused (what it points at was not made by this command)."""
+    refuse_link(path)
     stale = [n for n in listdir(path, temporary=True) if is_temporary(n)]
     for n in stale:
         remove(join(path, n))
     return stale
+
+
+def refuse_link(*paths: str | os.PathLike) -> None:
+    """Refuse, in one line, a folder a command writes or deletes in that is a symbolic link:
+    writing through it would change files this command did not make. (Object stores have none.)"""
+    for path in paths:
+        if not is_url(path) and local_path(path).is_symlink():
+            raise DatagenError(f"{path}: is a symbolic link; datagen writes only into folders it made "
+                               f"(replace the link with a folder)")
+
+
+def remove_tree(folder: str | os.PathLike) -> None:
+    """Delete a folder and everything under it, on disk or object storage. Never through a link: a
+    link inside is removed, not what it points at (shutil.rmtree); a folder that is a link is refused."""
+    if is_url(folder):
+        for name in listdir(folder, temporary=True):
+            p = join(folder, name)
+            fs, q = filesystem(p)
+            if fs.isdir(q):
+                remove_tree(p)
+            else:
+                remove(p)
+        return
+    refuse_link(folder)
+    try:
+        shutil.rmtree(local_path(folder))
+    except FileNotFoundError:
+        pass
+    except OSError as e:
+        raise DatagenError(f"{folder}: cannot remove: {reason(e)}") from e
 
 
 def remove(path: str | os.PathLike) -> None:
