@@ -171,7 +171,9 @@ def test_export_and_synth_refuse_links(views, tmp_path):
     dest = tmp_path / "dest"
     dest.mkdir()
     (dest / "p00").symlink_to(elsewhere)
-    res = cli("export", "extremerotation", d, "--dest", dest)
+    res = cli("export", "extremerotation", d, "--dest", dest)  # a --dest holding files export did not write
+    assert res.exit_code == 2 and "not written by an export" in res.output, res.output
+    res = cli("export", "extremerotation", d, "--dest", dest, "--overwrite")  # over files, never through a link
     assert res.exit_code == 2 and str(dest / "p00") in res.output and "link" in res.output, res.output
     assert files(elsewhere) == theirs and files(dest) == {"p00": f"-> {elsewhere}"}
     out = tmp_path / "synth"
