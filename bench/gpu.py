@@ -23,13 +23,13 @@ from pathlib import Path
 
 import torch
 
-from datagen.evaluate import evaluate
+from datagen.training.evaluate import evaluate
 from datagen.loader import PairLoader
 from datagen.model import rotation_loss
 from datagen.model.checkpoint import build_model
 from datagen.model.device import amp_dtype
 from datagen.pairs.stage import pair_dataset
-from datagen.train import DEFAULTS, train
+from datagen.training.train import DEFAULTS, train
 from datagen.views.render import render_dataset
 
 TEST_SCENE = "interior"

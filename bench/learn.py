@@ -39,13 +39,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from datagen import geometry as geo  # noqa: E402
 from datagen import storage  # noqa: E402
-from datagen.baseline import sift_baseline  # noqa: E402
-from datagen.demo_train import demo_catalog  # noqa: E402
-from datagen.evaluate import constant_table, eval_loader, predict, table_from_logits, true_angles_for  # noqa: E402
+from datagen.training.baseline import sift_baseline  # noqa: E402
+from datagen.training.demo import demo_catalog  # noqa: E402
+from datagen.training.evaluate import constant_table, eval_loader, predict, table_from_logits, true_angles_for  # noqa: E402
 from datagen.model import HEADS  # noqa: E402
 from datagen.model.checkpoint import CHECKPOINT, load_checkpoint, model_from_checkpoint  # noqa: E402
 from datagen.pairs.stage import pair_dataset  # noqa: E402
-from datagen.train import make_loader, train  # noqa: E402
+from datagen.training.train import make_loader, train  # noqa: E402
 from datagen.views.render import render_dataset  # noqa: E402
 
 LEARN = dict(steps=1500, twin_steps=400, image_size=64, width=0.125, skips=True, batch_size=16, lr=2e-3,

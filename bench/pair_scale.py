@@ -185,7 +185,7 @@ def main() -> None:
 
 def import_baseline(env) -> int:
     """VmRSS of a fresh process that imported what a unit needs: the floor under every unit's peak."""
-    code = ("import datagen.pairs.units, datagen.executor; print(next(int(l.split()[1]) for l in "
+    code = ("import datagen.pairs.units, datagen.runtime.executor; print(next(int(l.split()[1]) for l in "
             "open('/proc/self/status') if l.startswith('VmRSS:')))")
     return int(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                               check=True).stdout) * 1024

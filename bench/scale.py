@@ -22,7 +22,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from datagen.executor import map_units, ray_init  # noqa: E402
+from datagen.runtime.executor import map_units, ray_init  # noqa: E402
 from datagen.views.render import render_dataset  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "panoramas"

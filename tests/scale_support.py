@@ -56,7 +56,7 @@ def new_bucket() -> str:
 def start_ray():
     """One local Ray with 2 CPUs for the whole session (started after S3, so workers see AWS_*)."""
     start_s3()
-    from datagen.executor import ray_init
+    from datagen.runtime.executor import ray_init
     ray = ray_init(None, 2)
     return ray
 

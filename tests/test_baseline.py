@@ -9,7 +9,7 @@ import pytest
 
 from datagen import DatagenError
 from datagen import geometry as geo
-from datagen.baseline import _angles_of, estimate_rotation, kabsch, ransac_rotation, sift_baseline
+from datagen.training.baseline import _angles_of, estimate_rotation, kabsch, ransac_rotation, sift_baseline
 from datagen.shards.manifest import write_table
 from datagen.views.perspective import PanoramaSampler
 from datagen.shards.tar import write_shard

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from datagen import DatagenError, seeding
+from datagen import DatagenError
+from datagen.runtime import seeding
 from datagen.views.distributions import Dist, parse_dist
 from datagen.views.draws import ViewSpec, draw_views
 from datagen.views.inputs import check_params

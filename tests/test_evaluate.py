@@ -6,7 +6,7 @@ import torch
 
 from datagen import DatagenError
 from datagen import geometry as geo
-from datagen.evaluate import (constant_table, decode_logits, evaluate_model, metrics_table, predict,
+from datagen.training.evaluate import (constant_table, decode_logits, evaluate_model, metrics_table, predict,
                               render_table, table_from_logits)
 from datagen.model import RotationModel
 
@@ -121,7 +121,7 @@ def test_true_angles_come_from_a_version_checked_pairs_table(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from datagen.evaluate import true_angles_for
+    from datagen.training.evaluate import true_angles_for
     from datagen.shards.manifest import write_table
     table = pa.table({"pair_id": ["a", "b"], "rel_yaw_deg": [12.25, -170.5], "pitch1_deg": [3.5, -7.0],
                       "pitch2_deg": [0.125, 20.0]})
@@ -158,7 +158,7 @@ def two_methods():
 
 
 def test_comparison_table_markdown_and_json(tmp_path):
-    from datagen.evaluate import comparison_table, write_comparison
+    from datagen.training.evaluate import comparison_table, write_comparison
     model, sift = two_methods()
     comp = comparison_table({"model": model, "sift": sift})
     assert comp["methods"] == ["model", "sift"]
@@ -179,7 +179,7 @@ def test_comparison_table_markdown_and_json(tmp_path):
 def test_error_curves_png(tmp_path):
     import cv2
 
-    from datagen.evaluate import error_curve, plot_error_curves
+    from datagen.training.evaluate import error_curve, plot_error_curves
     g = np.random.default_rng(0)
     angle = g.uniform(0, 180, 300)
     model = {"angle_deg": angle, "error_deg": angle / 10}      # error grows with the angle

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from datagen import DatagenError
 from datagen.cli import app
-from datagen.executor import check_workers, map_units, probe_ray_address
+from datagen.runtime.executor import check_workers, map_units, probe_ray_address
 from scale_support import ray_session  # noqa: F401  (fixture)
 
 # Ray workers cannot import this test module: ship its functions by value.
@@ -99,7 +99,7 @@ def test_ray_does_not_retry_user_errors(ray_session, tmp_path):
 
 
 def test_ray_missing_is_a_clear_error(monkeypatch):
-    import datagen.executor as ex
+    import datagen.runtime.executor as ex
     monkeypatch.setitem(sys.modules, "ray", None)  # as if `pip install .[ray]` was not run
     with pytest.raises(DatagenError, match=r"needs Ray: pip install"):
         list(ex.map_units(abs, [1, 2], 2, executor="ray"))
@@ -150,7 +150,7 @@ if __name__ == "__mp_main__":  # a worker re-imports this file before its initia
     Path(sys.argv[1], f"boot-{os.getpid()}").write_text(str(blocked))
     time.sleep(float(sys.argv[2]))
 if __name__ == "__main__":
-    from datagen.executor import map_units
+    from datagen.runtime.executor import map_units
     import units
     print("mapping", flush=True)
     try:

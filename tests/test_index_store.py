@@ -174,7 +174,7 @@ def test_train_and_eval_read_the_index_store(stores, tmp_path):
 
 
 def test_sift_baseline_reads_the_index_store(stores):
-    from datagen.baseline import read_pairs, sift_baseline
+    from datagen.training.baseline import read_pairs, sift_baseline
     shards, index = stores
     a, b = list(read_pairs(shards)), list(read_pairs(index))
     assert len(a) == 20 and a == b

@@ -7,15 +7,18 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "datagen"
 # Lower layers never import higher ones. A module's layer is its first matching prefix.
 LAYERS = [
-    ("base", ("datagen", "datagen.geometry", "datagen.seeding", "datagen.progress", "datagen.storage")),
-    ("shards", ("datagen.shards", "datagen.locks", "datagen.executor")),
+    ("base", ("datagen", "datagen.geometry", "datagen.storage", "datagen.cameras", "datagen.runtime.seeding",
+              "datagen.runtime.progress")),
+    ("runtime", ("datagen.runtime",)),  # the output lock and the executor of work units
+    ("shards", ("datagen.shards",)),
     ("sources", ("datagen.sources",)),
     ("views", ("datagen.views",)),
     ("pairs", ("datagen.pairs",)),
     ("loader", ("datagen.loader",)),
     ("model", ("datagen.model",)),
-    ("tools", ("datagen.train", "datagen.evaluate", "datagen.baseline", "datagen.presets", "datagen.demo",
-               "datagen.demo_train", "datagen.cli", "datagen.cli_render", "datagen.exits", "datagen.__main__")),
+    ("training", ("datagen.training",)),
+    ("pipelines", ("datagen.pipelines",)),
+    ("cli", ("datagen.cli", "datagen.__main__")),
 ]
 MAX_LINES = 400
 

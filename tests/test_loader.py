@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from datagen import DatagenError
-from datagen import seeding
+from datagen.runtime import seeding
 from datagen.loader import PairLoader, decode, plan, slots, sources, stages
 from datagen.shards.manifest import write_table
 from datagen.shards.tar import read_shard, tar_samples, write_shard

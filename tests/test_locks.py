@@ -17,14 +17,14 @@ from typer.testing import CliRunner
 
 from datagen import DatagenError, storage
 from datagen.cli import app
-from datagen.locks import STALE_LOCK_HOURS, output_lock
+from datagen.runtime.locks import STALE_LOCK_HOURS, output_lock
 from datagen.storage import LOCK_NAME
 from datagen.views.render import render_dataset
 from scale_support import bucket, panos, s3_endpoint  # noqa: F401  (fixtures)
 
 HOLD = """
 import sys, time
-from datagen.locks import output_lock
+from datagen.runtime.locks import output_lock
 with output_lock(sys.argv[1], command=sys.argv[2]):
     print("held", flush=True)
     time.sleep(120)

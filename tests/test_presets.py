@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from datagen import DatagenError
 from datagen.cli import app
-from datagen.presets import load_preset, preset_names, run_preset
+from datagen.pipelines.presets import load_preset, preset_names, run_preset
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

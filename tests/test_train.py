@@ -6,7 +6,7 @@ import torch
 
 from datagen import DatagenError
 from datagen.model.checkpoint import load_checkpoint
-from datagen.train import lr_factor, train
+from datagen.training.train import lr_factor, train
 
 torch.set_num_threads(2)
 
@@ -71,7 +71,7 @@ def test_lr_schedule_holds_then_decays_linearly_to_min():
 def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
     # "half": the reference schedule laid out on 6 steps would decay from the third one.
     summary = train(None, tmp_path / "run", loader=FixedBatch(batch_size=4), steps=6, image_size=64, log_every=1,
-                    checkpoint_every=0, progress=True, lr_schedule="half")  # the bar (datagen.progress) on stderr
+                    checkpoint_every=0, progress=True, lr_schedule="half")  # the bar (datagen.runtime.progress) on stderr
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == list(range(1, 7))
     assert lines[-1]["loss"] < 0.5 * lines[0]["loss"]
@@ -165,7 +165,7 @@ def test_demo_data_holds_out_the_fixed_scenes_and_tables_split_real_from_synth(t
 
     from datagen.pairs.stage import pair_dataset
     from datagen.views.render import render_dataset
-    from datagen.demo_train import demo_catalog, demo_test_scenes, split_tables
+    from datagen.training.demo import demo_catalog, demo_test_scenes, split_tables
     from datagen.model.checkpoint import build_model
 
     catalog = demo_catalog(tmp_path / "panos", synth_scenes=2, synth_width=64, synth_seed=5)
@@ -281,7 +281,7 @@ def test_seed_follows_the_one_seed_rule(tmp_path):
     from typer.testing import CliRunner
 
     from datagen.cli import app
-    from datagen.demo_train import demo_train
+    from datagen.training.demo import demo_train
     for bad in (-1, 2 ** 63, True, 1.5):
         with pytest.raises(DatagenError, match="seed"):
             train(None, tmp_path / "run", loader=TinyLoader(), steps=1, image_size=64, seed=bad)
@@ -319,7 +319,7 @@ def reference_lambda(ep, step_size=REF_STEP_EPOCH):
 
 @pytest.mark.parametrize("name", ["sun360", "interiornet", "streetlearn"])
 def test_each_preset_is_its_reference_configuration(name):
-    from datagen.model.presets import PRESETS
+    from datagen.training.recipes import PRESETS
     p = PRESETS[name]
     assert (p["batch_size"], p["image_size"], p["epochs"], p["seed"]) == (REF_BATCH, REF_HEIGHT, REF_EPOCHS, REF_SEED)
     assert (p["lr"], p["beta1"], p["beta2"], p["weight_decay"]) == (REF_LR, REF_BETA1, REF_BETA2, REF_WD)
@@ -334,7 +334,7 @@ def test_reference_schedule_steps_like_the_reference_scheduler():
     step(epoch=e) at the end of each epoch e (train.py:134 -> rotation_trainer.py:73)."""
     import warnings
 
-    from datagen.train import reference_lr_factor
+    from datagen.training.train import reference_lr_factor
     per_epoch = 3
     opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=REF_LR)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, reference_lambda)
@@ -352,7 +352,7 @@ def test_reference_schedule_steps_like_the_reference_scheduler():
 
 
 def test_train_uses_the_preset_betas_and_schedule(tmp_path):
-    from datagen.train import reference_lr_factor
+    from datagen.training.train import reference_lr_factor
     train(None, tmp_path / "run", loader=FixedBatch(batch_size=2), steps=6, preset="sun360", image_size=64,
           log_every=1, checkpoint_every=0)
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt", keys=("optimizer", "config"))
@@ -379,7 +379,7 @@ def test_cli_preset_and_baseline_choices_are_one_line_errors(tmp_path):
 
 def test_resuming_a_run_saved_before_the_reference_options_keeps_its_old_settings(tmp_path):
     from datagen.model.checkpoint import save_checkpoint
-    from datagen.train import LEGACY, RESUME_KEYS
+    from datagen.training.train import LEGACY, RESUME_KEYS
     run = tmp_path / "run"
     train(None, run, loader=TinyLoader(), steps=2, image_size=64, stop_after=1, checkpoint_every=0)
     state = load_checkpoint(run / "checkpoint.pt", keys=RESUME_KEYS)

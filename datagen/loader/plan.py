@@ -12,7 +12,7 @@ import random
 from dataclasses import dataclass
 from typing import Sequence
 
-from datagen import seeding
+from datagen.runtime import seeding
 
 RAGGED = ("drop", "pad")
 

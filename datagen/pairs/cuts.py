@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from datagen import DatagenError, seeding
+from datagen import DatagenError
+from datagen.runtime import seeding
 from datagen import geometry as geo
 from datagen.pairs.keys import combine, key_order, purpose
 

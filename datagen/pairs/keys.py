@@ -12,7 +12,7 @@ import hashlib
 
 import numpy as np
 
-from datagen import seeding
+from datagen.runtime import seeding
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)

@@ -13,7 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen import DatagenError, seeding
+from datagen import DatagenError
+from datagen.runtime import seeding
 from datagen import geometry as geo
 from datagen.pairs.select import stream
 from datagen.shards import manifest

@@ -21,7 +21,8 @@ from typing import Mapping
 
 import numpy as np
 
-from datagen import DatagenError, seeding
+from datagen import DatagenError
+from datagen.runtime import seeding
 from datagen import geometry as geo
 from datagen.pairs import keys as K
 from datagen.pairs.cuts import apply_cuts, plan_cuts, stratum_counts

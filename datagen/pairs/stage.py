@@ -24,8 +24,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from datagen import DatagenError, __version__
-from datagen import executor as ex
-from datagen import locks, seeding, storage
+from datagen.runtime import executor as ex
+from datagen import storage
+from datagen.runtime import locks, seeding
 from datagen.pairs import inputs as I
 from datagen.pairs import units as U
 from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
@@ -35,7 +36,7 @@ from datagen.pairs import work as W
 from datagen.pairs.work import unit_environment
 from datagen.pairs.select import (merge_stats, mix_targets, pair_params, parse_test_scenes, selection_notes,
                                   test_rule)
-from datagen.progress import Bar
+from datagen.runtime.progress import Bar
 from datagen.shards import manifest
 from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEWS_PARQUET
 from datagen.shards.tar import sha256_file, shard_name

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datagen import DatagenError, locks, storage
+from datagen import DatagenError, storage
+from datagen.runtime import locks
 from datagen.shards import manifest
 from datagen.shards.index import CRC_COLUMNS, ViewReader
 from datagen.shards.layout import PAIRS_PARQUET, VIEWS_PARQUET

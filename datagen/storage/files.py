@@ -15,7 +15,7 @@ from datagen.storage.urls import filesystem, is_http, is_url, join, local_path, 
 # Stores where a "folder" is only a key prefix: makedirs must not create buckets there.
 OBJECT_STORES = {"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "oss", "r2"}
 _TMP = re.compile(r"\.tmp-")  # marks a temporary name (left behind only by a killed process)
-LOCK_NAME = ".datagen.lock"  # in an output folder while a command writes there (datagen/locks.py)
+LOCK_NAME = ".datagen.lock"  # in an output folder while a command writes there (datagen/runtime/locks.py)
 
 
 def is_temporary(name: str) -> bool:

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datagen import DatagenError, seeding
+from datagen import DatagenError
+from datagen.runtime import seeding
 from datagen.cameras import FOV_AXES, FOV_KINDS, Camera, camera_class
 from datagen.views.distributions import Dist, parse_dist
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import DatagenError, seeding, storage
+from datagen import DatagenError, storage
+from datagen.runtime import seeding
 from datagen.sources.catalog import Catalog, Panorama
 from datagen.sources.panorama import check_resolution, probe_panorama
 from datagen.views.draws import ViewSpec, check_view_params

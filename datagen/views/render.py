@@ -31,10 +31,11 @@ from datagen.sources.catalog import Catalog, Panorama, load_catalog
 from datagen.sources.panorama import content_sha256, read_file
 from datagen.views.inputs import check_headers, check_out_outside_panoramas, check_params, map_io
 from datagen.views.samples import render_panorama, views_table
-from datagen.executor import check_executor, check_workers, default_workers, map_units
+from datagen.runtime.executor import check_executor, check_workers, default_workers, map_units
 from datagen.shards.tar import sha256_file, shard_name, write_shard
-from datagen import locks, storage
-from datagen.progress import Bar
+from datagen import storage
+from datagen.runtime import locks
+from datagen.runtime.progress import Bar
 from datagen.storage import listdir, makedirs, remove, remove_temporaries
 
 UNIT_KEY = "datagen_unit"

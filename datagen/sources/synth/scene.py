@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen import DatagenError
-from datagen import seeding
+from datagen.runtime import seeding
 
 SCENE_KINDS = ("street", "room")
 

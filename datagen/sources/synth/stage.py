@@ -17,8 +17,9 @@ import numpy as np
 
 from datagen import DatagenError, __version__
 from datagen import geometry as g
-from datagen import locks, seeding, storage
-from datagen.executor import check_workers, map_units
+from datagen import storage
+from datagen.runtime import locks, seeding
+from datagen.runtime.executor import check_workers, map_units
 from datagen.sources.synth.camera import render_equirect
 from datagen.sources.synth.raycast import near_boxes
 from datagen.sources.synth.scene import SCENE_KINDS, Scene, make_scene

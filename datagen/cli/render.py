@@ -1,5 +1,5 @@
 """`datagen render` on the command line: its options (the per-view cameras make them many), registered
-on the app by datagen/cli.py, which passes its error handling and option enums in. (No postponed
+on the app by datagen/cli/app.py, which passes its error handling and option enums in. (No postponed
 annotations here: typer reads them, and the enums are this function's arguments.)"""
 
 import sys

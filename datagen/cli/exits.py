@@ -14,7 +14,7 @@ from contextlib import contextmanager, suppress
 import typer
 
 from datagen import DatagenError
-from datagen.executor import Stopped, stop_signals
+from datagen.runtime.executor import Stopped, stop_signals
 
 FULL_DISK = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}  # no room: never a bug, always one line
 

@@ -31,9 +31,9 @@ from datagen.model import HEADS, count_parameters, rotation_loss
 from datagen.model.checkpoint import (CHECKPOINT, CONFIG, MODEL_KEYS, build_model, check_resume_state, load_checkpoint,
                                       save_checkpoint)
 from datagen.model.device import amp_dtype, pick_device
-from datagen.model.presets import preset_options
-from datagen.progress import Bar
-from datagen.seeding import check_seed
+from datagen.training.recipes import preset_options
+from datagen.runtime.progress import Bar
+from datagen.runtime.seeding import check_seed
 
 METRICS = "metrics.jsonl"
 RESUME_KEYS = (*MODEL_KEYS, "optimizer", "scheduler", "scaler", "epoch", "rng")
@@ -356,7 +356,7 @@ def train(data, out, *, loader: Iterable | None = None, resume: bool = False, ov
     lr_min, beta1, beta2, weight_decay, lr_schedule ("reference": the reference's epoch-wise linear
     decay laid out on `epochs` (default 20) with step_epoch; "half": held for half the steps, then
     linear to lr_min), image_size, encoder_pass, feat_channels, zdim, workers, seed, shuffle_buffer,
-    skips, log_every, checkpoint_every, threads. `preset` (a key of datagen.model.presets.PRESETS)
+    skips, log_every, checkpoint_every, threads. `preset` (a key of datagen.training.recipes.PRESETS)
     sets a reference configuration's options first; those given override it.
     `loader` replaces the PairLoader (any iterable of batch dicts; set_epoch / state_dict /
     load_state_dict / len are used when present). Checkpoints: every `checkpoint_every` steps and at

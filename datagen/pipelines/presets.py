@@ -17,7 +17,7 @@ from datagen.shards import manifest
 from datagen.views.render import render_dataset
 
 # Presets ship beside the package in a source checkout (`pipelines/`).
-PRESET_DIR = Path(__file__).resolve().parents[1] / "pipelines"
+PRESET_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 _NOT_IN_PRESETS = {"out", "data_dir", "progress", "overwrite"}  # per-run choices, given on the command line
 
 

@@ -2,7 +2,7 @@
 
 Each command parses options, calls one function of the library and prints its summary; how it
 ends when it cannot finish (one line, exit 2 for a user's error or a full disk, 128 + the signal
-for Ctrl-C, SIGTERM, SIGHUP) is datagen.exits.
+for Ctrl-C, SIGTERM, SIGHUP) is datagen.cli.exits.
 """
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from typing import Optional
 import typer
 
 from datagen import DatagenError
-from datagen.cli_render import register_render
-from datagen.exits import user_errors as _user_errors
+from datagen.cli.render import register_render
+from datagen.cli.exits import user_errors as _user_errors
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Perspective crops of 360-degree panoramas, pairs and shards for relative-rotation learning.")
@@ -43,7 +43,7 @@ class Store(str, Enum):
     index = "index"
 
 
-# `datagen render` (its many view options live in datagen/cli_render.py)
+# `datagen render` (its many view options live in datagen/cli/render.py)
 register_render(app, _user_errors, OnError, Executor)
 
 
@@ -58,7 +58,7 @@ def run(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a different dataset already in --out."),
 ) -> None:
     """Run a pipeline preset: render, then pair if the preset has a pair table."""
-    from datagen.presets import run_preset
+    from datagen.pipelines.presets import run_preset
     with _user_errors():
         summary = run_preset(preset, out, panoramas=panoramas, seed=seed, workers=workers,
                              overwrite=overwrite, progress=sys.stderr.isatty())
@@ -131,7 +131,7 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a catalog already in --out."),
 ) -> None:
     """Render panoramas of a procedural textured world along a path; write a catalog with positions."""
-    from datagen.executor import default_workers
+    from datagen.runtime.executor import default_workers
     from datagen.sources.synth import synth_dataset
     with _user_errors():
         try:
@@ -219,7 +219,7 @@ def train_cmd(
     """Train the dense-correlation-volume rotation model (multi-GPU: torchrun --nproc-per-node N)."""
     import os
 
-    from datagen.train import train
+    from datagen.training.train import train
     with _user_errors(resume="rerun with --resume to continue from the last checkpoint"):
         s = train(data, out, epochs=epochs, steps=steps, batch_size=batch_size, lr=lr, image_size=image_size,
                   workers=workers, seed=seed, resume=resume, overwrite=overwrite,
@@ -248,7 +248,7 @@ def eval_cmd(
     """Geodesic error per overlap class (mean, median, share <= 10 deg), top-2 and per-angle errors."""
     from rich.console import Console
 
-    from datagen.evaluate import evaluate, plot_error_curves, render_table, write_comparison
+    from datagen.training.evaluate import evaluate, plot_error_curves, render_table, write_comparison
     with _user_errors():
         if baseline not in (None, "sift"):
             raise DatagenError(f"--baseline {baseline!r}: the only baseline is sift")
@@ -257,7 +257,7 @@ def eval_cmd(
                      json_path=json_out, per_pair=model_pairs)
         tables, curves = {"model": t}, {"model": model_pairs}
         if baseline == "sift":
-            from datagen.baseline import sift_baseline
+            from datagen.training.baseline import sift_baseline
             sift_pairs: dict = {}
             tables["sift"] = sift_baseline(data, split=split, per_pair=sift_pairs)
             curves["sift"] = sift_pairs
@@ -292,8 +292,8 @@ def baseline_sift_cmd(
     """SIFT + ratio test + RANSAC (rotation-only for same-panorama pairs, essential matrix otherwise)."""
     from rich.console import Console
 
-    from datagen.baseline import sift_baseline
-    from datagen.evaluate import GROUPS, evaluate, render_table, write_comparison
+    from datagen.training.baseline import sift_baseline
+    from datagen.training.evaluate import GROUPS, evaluate, render_table, write_comparison
     with _user_errors():
         if run is not None and limit is not None:
             raise DatagenError("--run with --limit: the model would see other pairs than SIFT; drop --limit")
@@ -319,7 +319,7 @@ def demo_train_cmd(
 ) -> None:
     """A CPU-sized training on data from the embedded default (real + procedural scenes): errors of
     constant, untrained and trained model on held-out scenes."""
-    from datagen.demo_train import demo_lines, demo_train
+    from datagen.training.demo import demo_lines, demo_train
     with _user_errors():
         r = demo_train(out, overwrite=overwrite, seed=seed, steps=steps, image_size=image_size,
                        batch_size=batch_size, progress=sys.stderr.isatty())
@@ -353,7 +353,7 @@ def demo(
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: all cores)."),
 ) -> None:
     """The pipeline on embedded data (no download): the sample panoramas and a procedural street world."""
-    from datagen.demo import run_demo
+    from datagen.pipelines.demo import run_demo
     with _user_errors():
         summary = run_demo(out, workers=workers, overwrite=overwrite, progress=sys.stderr.isatty())
     typer.echo(str(summary))

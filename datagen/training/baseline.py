@@ -6,7 +6,7 @@ Per pair: OpenCV SIFT on both images, Lowe's ratio test (0.75), then
     the inliers (twice);
   - different panoramas: cv2.findEssentialMat (RANSAC) and cv2.recoverPose.
 Fewer than `min_inliers` (10) inliers, or too few matches to try, counts as a failure. The table
-(datagen.evaluate.metrics_table) is over the successful pairs only, as for SIFT in Cai et al.;
+(datagen.training.evaluate.metrics_table) is over the successful pairs only, as for SIFT in Cai et al.;
 success and failure counts per overlap class come beside it.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from datagen import DatagenError, storage
 from datagen import geometry as geo
-from datagen.evaluate import GROUPS, metrics_table, pair_errors
+from datagen.training.evaluate import GROUPS, metrics_table, pair_errors
 from datagen.shards.index import CRC_COLUMNS, crc_problem
 from datagen.shards.layout import PAIR_MEMBERS, PAIRS_PARQUET
 from datagen.shards.manifest import check_finished, read_table

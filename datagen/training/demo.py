@@ -17,16 +17,16 @@ import torch
 from torch import nn
 
 from datagen import DatagenError, storage
-from datagen.evaluate import constant_table, eval_loader, predict, table_from_logits, true_angles_for
+from datagen.training.evaluate import constant_table, eval_loader, predict, table_from_logits, true_angles_for
 from datagen.model import HEADS
 from datagen.model.checkpoint import CHECKPOINT, build_model, load_checkpoint, model_from_checkpoint
 from datagen.pairs.stage import pair_dataset
-from datagen.seeding import check_seed
+from datagen.runtime.seeding import check_seed
 from datagen.shards.layout import PAIRS_PARQUET
 from datagen.shards.manifest import read_table
 from datagen.sources.catalog import load_catalog
 from datagen.sources.synth import synth_dataset
-from datagen.train import DEFAULTS, train
+from datagen.training.train import DEFAULTS, train
 from datagen.views.render import render_dataset
 
 # workers=0: decoding 64-px JPEGs is cheap beside the model, and a forked loader worker can hang in

@@ -29,9 +29,9 @@ class DemoSummary:
 
 def run_demo(out: str | Path = "demo-out", *, workers: int | None = None, overwrite: bool = False,
              progress: bool = True) -> DemoSummary:
-    from datagen.presets import run_preset
+    from datagen.pipelines.presets import run_preset
     from datagen.pairs.stats import dataset_stats
-    from datagen.executor import default_workers
+    from datagen.runtime.executor import default_workers
     from datagen.sources.synth import synth_dataset
 
     out = Path(out)

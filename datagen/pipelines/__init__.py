@@ -1,0 +1,1 @@
+"""Pipelines: `datagen run` presets (the TOML files in the repository's pipelines/) and `datagen demo`."""
