@@ -140,6 +140,11 @@ class Camera:
         """Incidence angle (radians) of the ray seen at normalised radius r < r_max."""
         raise NotImplementedError
 
+    def dradius(self, theta):
+        """d radius / d theta on the valid field (1 at theta = 0): what a tangent of the sphere
+        becomes in the image (the fields' Jacobian, `datagen.cameras.fields`)."""
+        raise NotImplementedError
+
     @property
     def theta_max(self) -> float:
         """The valid field: rays with theta < theta_max (radians) have a pixel."""

@@ -21,6 +21,10 @@ class Pinhole(Camera):
     def theta(self, r):
         return np.arctan(r)
 
+    def dradius(self, theta):
+        c = np.cos(theta)
+        return 1.0 / (c * c)
+
     @property
     def theta_max(self) -> float:
         return math.pi / 2
@@ -54,6 +58,10 @@ class Radial(Camera):
     def radius(self, theta):
         return self._g(np.tan(theta))
 
+    def dradius(self, theta):
+        t = np.tan(theta)
+        return self._dg(t) * (1.0 + t * t)
+
     def theta(self, r):
         k1, k2 = self.params
         r = np.asarray(r, np.float64)
@@ -84,6 +92,14 @@ class Division(Camera):
     def theta(self, r):
         (k,) = self.params
         return np.arctan2(r, 1.0 + k * r * r)
+
+    def dradius(self, theta):
+        # 1 / (d theta / d r) of theta = atan2(r, 1 + k r^2)
+        (k,) = self.params
+        r = self.radius(theta)
+        q = 1.0 + k * r * r
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (q * q + r * r) / (1.0 - k * r * r)
 
     @property
     def theta_max(self) -> float:
@@ -119,6 +135,9 @@ class KannalaBrandt(Camera):
     def radius(self, theta):
         return self._g(theta)
 
+    def dradius(self, theta):
+        return self._dg(theta)
+
     def theta(self, r):
         return solve_monotone(self._g, self._dg, r, self.theta_max)
 
@@ -135,6 +154,11 @@ class Unified(Camera):
     def radius(self, theta):
         (xi,) = self.params
         return np.sin(theta) / (xi + np.cos(theta))
+
+    def dradius(self, theta):
+        (xi,) = self.params
+        c = np.cos(theta)
+        return (1.0 + xi * c) / ((xi + c) ** 2)
 
     def theta(self, r):
         (xi,) = self.params
