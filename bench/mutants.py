@@ -46,6 +46,9 @@ VIEW_LABEL_TESTS = ("tests/test_render.py", "tests/test_default_render.py")
 LINK_TESTS = ("tests/test_links.py",)
 WORK_TESTS = ("tests/test_pair_work.py",)
 DISK_TESTS = ("tests/test_disk_full.py",)
+OVERLAP_TESTS = ("tests/test_overlap.py",)
+FIELD_TESTS = ("tests/test_fields.py",)
+LETTERBOX_TESTS = ("tests/test_letterbox.py",)
 
 
 @dataclass(frozen=True)
@@ -135,6 +138,31 @@ MUTANTS = [
     m("portrait-transposed", "portrait views drawn landscape and landscape ones portrait",
       [("w, h = (short, spec.size) if portrait[k] else (spec.size, short)",
         "w, h = (spec.size, short) if portrait[k] else (short, spec.size)")], ("tests/test_distributions.py",)),
+    # --- cameras (issue 18): overlap as a fraction, Perspective Fields ---
+    m("overlap-direction-swapped", "pair_overlaps returns (image 2 in image 1, image 1 in image 2)",
+      [("return overlap_fraction(cams1, cams2, r, **kw), overlap_fraction(cams2, cams1, np.swapaxes(r, -1, -2), **kw)",
+        "return overlap_fraction(cams2, cams1, np.swapaxes(r, -1, -2), **kw), overlap_fraction(cams1, cams2, r, **kw)")],
+      OVERLAP_TESTS),
+    m("overlap-rotation-transposed", "the exact overlap carries camera 2's planes into camera 1 with R, not R^T",
+      [("lines.append(tuple(n0 * r[:, 0, k] + n1 * r[:, 1, k] + n2 * r[:, 2, k] for k in range(3)))",
+        "lines.append(tuple(n0 * r[:, k, 0] + n1 * r[:, k, 1] + n2 * r[:, k, 2] for k in range(3)))")], OVERLAP_TESTS),
+    m("overlap-half-pixel", "camera 2's left edge at u = 0 instead of -1/2 (exact and pinhole grid)",
+      [("return [(c.fx, z, c.cx + 0.5), (-c.fx, z, c.width - 0.5 - c.cx),",
+        "return [(c.fx, z, c.cx + 0.0), (-c.fx, z, c.width - 0.5 - c.cx),")], OVERLAP_TESTS),
+    m("overlap-grid-unrefined", "the grid takes the boundary's crossings from the linear estimate for every lens",
+      [("REFINE_STEPS = 6", "REFINE_STEPS = 0")], OVERLAP_TESTS),
+    m("up-field-sign", "the up vector (and latitude) from gravity rather than its negative",
+      [("return -g / n", "return g / n")], FIELD_TESTS),
+    m("up-field-azimuthal-sign", "the up field's azimuthal component turned the other way",
+      [("e_phi = -e[..., 0] * sp + e[..., 1] * cp", "e_phi = e[..., 0] * sp + e[..., 1] * cp")], FIELD_TESTS),
+    m("ucm-jacobian", "the unified lens's radial Jacobian drops xi cos theta",
+      [("return (1.0 + xi * c) / ((xi + c) ** 2)", "return (1.0 + xi) / ((xi + c) ** 2)")], FIELD_TESTS),
+    m("letterbox-mask-off-by-one", "the letterbox's valid-pixel mask one row below the image",
+      [("mask[oy:oy + nh, ox:ox + nw] = True", "mask[oy + 1:oy + nh + 1, ox:ox + nw] = True")], LETTERBOX_TESTS),
+    m("letterbox-K-unscaled", "the letterboxed camera keeps the focal length and principal point of before the resize",
+      [("    c = camera.resized(nw, nh)\n", "    c = camera\n")], LETTERBOX_TESTS),
+    m("letterbox-no-offset", "the letterboxed camera's principal point not moved by the horizontal offset",
+      [("cx=c.cx + ox, cy=c.cy + oy", "cx=c.cx, cy=c.cy + oy")], LETTERBOX_TESTS),
     m("portrait-transposed-labels", "views.parquet swaps each view's width and height",
       [('"width": [c.width for c in cams], "height": [c.height for c in cams]',
         '"width": [c.height for c in cams], "height": [c.width for c in cams]')], VIEW_LABEL_TESTS),

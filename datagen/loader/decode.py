@@ -12,11 +12,16 @@ import json
 import math
 from typing import Mapping
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
+from datagen import DatagenError
+from datagen.cameras.fields import FIELDS, perspective_fields
 from datagen.geometry import NUM_BINS, OVERLAP_CLASSES
 from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem
+from datagen.loader import letterbox
 from datagen.sources.panorama import jpeg_size
 
 BINS = ("rel_yaw_bin", "pitch1_bin", "pitch2_bin")
@@ -85,6 +90,11 @@ def parse_labels(data: bytes) -> dict:
     (row-major 3x3). json.loads of the whole JSON, ~15 us for the ~900 bytes `datagen pair` writes,
     1-2 % of the loader's CPU per pair (bench/loader.py prints it): a regex that picks out the
     labels is ~2x faster but takes text that is not JSON, and one that validates JSON is slower."""
+    return labels_of(load_json(data))
+
+
+def load_json(data: bytes) -> dict:
+    """A sample's JSON as a dict, or SampleError."""
     try:
         meta = json.loads(data)
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
@@ -93,6 +103,11 @@ def parse_labels(data: bytes) -> dict:
         raise SampleError("JSON is nested too deep") from None
     if type(meta) is not dict:
         raise SampleError(f"JSON is a {type(meta).__name__}, not an object")
+    return meta
+
+
+def labels_of(meta: dict) -> dict:
+    """parse_labels' checks and fields, of a JSON already loaded."""
     missing = [k for k in (*BINS, "overlap", "rotation", *CRC_COLUMNS) if k not in meta]
     if missing:
         raise SampleError(f"JSON lacks {', '.join(missing)}")
@@ -134,3 +149,103 @@ def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = Tru
         "img2": decode_image(parts["img2.jpg"], size, dct),
         "pair_id": key,
     }
+
+
+def decode_pair_views(key: str, parts: Mapping[str, bytes], size: int, views: ViewOptions, dct: bool = True,
+                      crc: bool = True) -> dict:
+    """decode_pair with the view options (PairLoader resize=, intrinsics=, fields=): images
+    letterboxed (with masks `mask1`, `mask2`) or stretched, and on request each view's K (`K1`, `K2`,
+    of the image as returned) and Perspective Fields (`up1`, `latitude1`, ...), from the cameras the
+    sample's JSON carries. A sample without cameras, asked for them, is a DatagenError (the dataset's
+    fault, not one sample's: it needs re-pairing); a JPEG whose size is not its camera's a SampleError."""
+    meta = load_json(parts["json"])
+    labels = labels_of(meta)
+    if crc:
+        for member, name in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
+            problem = crc_problem(parts[member], labels[name])
+            if problem:
+                raise SampleError(f"{member}: {problem}")
+    out = {**labels, "pair_id": key}
+    for k in (1, 2):
+        data = parts[f"img{k}.jpg"]
+        cam = None
+        if views.needs_camera:
+            try:
+                cam = letterbox.sample_camera(meta, k)
+            except DatagenError as e:
+                raise SampleError(str(e)) from None
+            if cam is None:
+                raise views.missing()
+        if views.resize == "letterbox":
+            img = _decode_full(data)
+            if cam is not None and img.shape[:2] != (cam.height, cam.width):
+                raise SampleError(f"img{k}.jpg is {img.shape[1]}x{img.shape[0]}, its camera {cam.width}x{cam.height}")
+            out[f"img{k}"], mask = letterbox.letterbox(img, size)
+            out[f"mask{k}"] = mask
+            cam = letterbox.letterbox_camera(cam, size) if cam is not None else None
+        else:
+            if cam is not None:
+                hw = jpeg_size(data)
+                if hw is not None and hw != (cam.height, cam.width):
+                    raise SampleError(f"img{k}.jpg is {hw[1]}x{hw[0]}, its camera {cam.width}x{cam.height}")
+            out[f"img{k}"] = decode_image(data, size, dct)
+            mask = None
+            cam = letterbox.stretch_camera(cam, size) if cam is not None else None
+        if views.intrinsics:
+            out[f"K{k}"] = cam.K.astype(np.float32)
+        if views.fields:
+            try:
+                gravity = letterbox.sample_gravity(meta, k)
+            except DatagenError as e:
+                raise SampleError(str(e)) from None
+            if gravity is None:
+                raise views.missing()
+            f = perspective_fields(cam, gravity)
+            up, lat = f.up.astype(np.float32), f.latitude.astype(np.float32)
+            if mask is not None:
+                up[~mask], lat[~mask] = np.nan, np.nan
+            if "up" in views.fields:
+                out[f"up{k}"] = up
+            if "latitude" in views.fields:
+                out[f"latitude{k}"] = lat
+    return out
+
+
+def _decode_full(data: bytes) -> np.ndarray:
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error as e:
+        raise SampleError(f"undecodable image ({str(e).strip().splitlines()[-1]})") from e
+    if img is None:
+        raise SampleError("undecodable image")
+    return img
+
+
+@dataclass(frozen=True)
+class ViewOptions:
+    """PairLoader's resize=, intrinsics=, fields= (plain data: a worker gets it in its EpochSpec)."""
+    resize: str = "stretch"
+    intrinsics: bool = False
+    fields: tuple = ()
+    dataset: str = ""  # named in the error for a dataset whose samples carry no camera
+
+    @property
+    def needs_camera(self) -> bool:
+        return self.intrinsics or bool(self.fields)
+
+    @property
+    def default(self) -> bool:
+        return self.resize == "stretch" and not self.needs_camera
+
+    def missing(self) -> DatagenError:
+        return letterbox.missing_camera_error(self.dataset)
+
+    @classmethod
+    def checked(cls, resize, intrinsics, fields, dataset: str) -> "ViewOptions":
+        if resize not in letterbox.RESIZE_MODES:
+            raise DatagenError(f"resize={resize!r}: expected one of {', '.join(letterbox.RESIZE_MODES)}")
+        fields = (fields,) if isinstance(fields, str) else tuple(fields or ())
+        bad = [f for f in fields if f not in FIELDS]
+        if bad:
+            raise DatagenError(f"fields={bad[0]!r}: expected some of {', '.join(FIELDS)}")
+        return cls(resize, bool(intrinsics), fields, str(dataset))

@@ -36,6 +36,7 @@ import torch
 import webdataset as wds
 
 from datagen import DatagenError
+from datagen.loader.decode import ViewOptions
 from datagen.loader.plan import RAGGED, EpochSpec, batches_per_rank, worker_plan
 from datagen.loader.slots import BufferPool, SlotRing, blob_params, collate, to_tensors
 from datagen.loader.index import read_index_samples
@@ -86,7 +87,7 @@ class PairDataset(torch.utils.data.IterableDataset):
             (lambda src: read_index_samples(src, counters, s.index, plan.fallback, s.run)) if s.index is not None else
             (lambda src: read_samples(src, counters, plan.fallback, s.run)),
             lambda src: shuffled(src, plan.out_order, plan.skip),
-            lambda src: decoded(src, s.image_size, counters, s.dct, crc=s.index is None, run=s.run),
+            lambda src: decoded(src, s.image_size, counters, s.dct, crc=s.index is None, run=s.run, views=s.views),
             wds.batched(s.batch_size, collation_fn=batch, partial=False),
         )
         return iter(pipeline) if info is None else _reported(iter(pipeline))
@@ -134,12 +135,18 @@ class PairLoader:
     `stats`: samples and batches delivered; corrupt_shards (an index store: unreadable view shards);
     skipped_samples (lost to a corrupt shard or bad data), of which bad_samples (an undecodable image or invalid JSON/labels); padded_samples
     (repeats standing in for them, and the "pad" policy's); dropped_samples (the "drop" policy's).
+    `resize`, `intrinsics`, `fields`: views of other sizes than square (docs/loader.md): "stretch"
+    (default) or "letterbox" (adds `mask1`, `mask2`: bool (B, S, S)); `intrinsics=True` adds `K1`, `K2`
+    (float32 (B, 3, 3), of the images as batched); `fields=("up", "latitude")` adds `up1`, `up2`
+    (float32 (B, S, S, 2)) and `latitude1`, `latitude2` (float32 (B, S, S), radians), NaN where the
+    pixel has no ray or is padding. Both need the cameras a sample's JSON carries.
     """
 
     def __init__(self, source, *, split: str = "train", batch_size: int = 20, image_size: int = 128,
                  shuffle: bool = True, shuffle_buffer: int = 1000, seed: int = 0, num_workers: int = 2,
                  rank: int | None = None, world_size: int | None = None, ragged: str = "drop",
-                 normalize: bool = True, device=None, dct_scaling: bool = True):
+                 normalize: bool = True, device=None, dct_scaling: bool = True, resize: str = "stretch",
+                 intrinsics: bool = False, fields=()):
         if ragged not in RAGGED:
             raise DatagenError(f"ragged={ragged!r}: expected one of {', '.join(RAGGED)}")
         for name, v in (("batch_size", batch_size), ("image_size", image_size), ("shuffle_buffer", shuffle_buffer)):
@@ -154,6 +161,8 @@ class PairLoader:
         if self.device is not None and self.device.type == "cuda" and not torch.cuda.is_available():
             raise DatagenError(f"device={device!r} but CUDA is not available (use device=None or 'cpu')")
         self.rank, self.world_size = rank_and_world(rank, world_size)
+        self.views = ViewOptions.checked(resize, intrinsics, fields, source if isinstance(source, (str, os.PathLike))
+                                         else "this loader's shards")
         self.stats = {"samples": 0, "batches": 0, "corrupt_shards": 0, "skipped_samples": 0,
                       "padded_samples": 0, "dropped_samples": 0, "bad_samples": 0}
         self._corrupt: set[str] = set()
@@ -217,7 +226,7 @@ class PairLoader:
                          self._consumed, self.seed, self.shuffle, self.shuffle_buffer, self.rank,
                          self.world_size, max(1, self.num_workers), self.batch_size, self.image_size,
                          self.ragged, self.normalize, "uint8" if self._cuda() else "float32", self.dct_scaling,
-                         self.index, self.run)
+                         self.index, self.run, None if self.views.default else self.views)
 
     def _cuda(self) -> bool:
         return self.device is not None and self.device.type == "cuda"

@@ -38,6 +38,7 @@ class EpochSpec:
     dct: bool = True  # decode_image's DCT scaling
     index: object = None  # sources.IndexSource: the urls are an index store's virtual shards
     run: object = None  # sources.PairRun: the pair run every sample must come from (a data folder)
+    views: object = None  # decode.ViewOptions: resize, intrinsics, fields (None: the default)
 
 
 @dataclass(frozen=True)

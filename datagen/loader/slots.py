@@ -59,7 +59,12 @@ def collate(samples: list[dict], images: np.ndarray, params) -> dict:
         "rotation": np.array([s["rotation"] for s in samples], np.float32).reshape(-1, 3, 3),
         "overlap": np.array([s["overlap"] for s in samples], np.int64),
         "pair_id": [s["pair_id"] for s in samples],
+        **{k: np.stack([s[k] for s in samples]) for k in VIEW_OUTPUTS if k in samples[0]},
     }
+
+
+# what PairLoader's resize="letterbox", intrinsics=True and fields= add to a sample (decode_pair_views)
+VIEW_OUTPUTS = ("mask1", "mask2", "K1", "K2", "up1", "up2", "latitude1", "latitude2")
 
 
 class SlotRing:

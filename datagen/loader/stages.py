@@ -129,18 +129,22 @@ _UNSET = object()
 
 
 def decoded(samples: Iterable[tuple[str, str, dict]], size: int, counters: Counters,
-            dct: bool = True, crc: bool = True, run: PairRun | None = None) -> Iterator[dict]:
+            dct: bool = True, crc: bool = True, run: PairRun | None = None,
+            views: decode.ViewOptions | None = None) -> Iterator[dict]:
     """Decoded samples; one whose data is bad (decode.SampleError: undecodable image, invalid JSON
     or labels, with `crc` an image whose crc32 is not the one its JSON records) is replaced by the
     previous good one, counted and named. Any other error is a bug and propagates.
 
     Every sample must carry the pair run's token `run.token` (without one, the first sample's):
-    another is DatasetChanged, the folder re-paired under the loader."""
+    another is DatasetChanged, the folder re-paired under the loader. `views`: PairLoader's resize,
+    intrinsics and fields (decode.decode_pair_views); None or the default: decode.decode_pair."""
     last, pending = None, 0
     want = run.token if run is not None and run.token is not None else _UNSET
+    plain = views is None or views.default
     for url, key, parts in samples:
         try:
-            out = decode.decode_pair(key, parts, size, dct, crc)
+            out = (decode.decode_pair(key, parts, size, dct, crc) if plain else
+                   decode.decode_pair_views(key, parts, size, views, dct, crc))
         except decode.SampleError as e:
             counters.add("bad_samples")
             counters.add("skipped_samples")
