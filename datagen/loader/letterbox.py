@@ -13,7 +13,7 @@ scale with the resize (`Camera.resized`), then the letterbox shifts the principa
 offsets. `sample_camera(meta, k)` reads view k's camera from a pair sample's JSON (the names
 `camera{k}_model`, `fx{k}`, `fy{k}`, `cx{k}`, `cy{k}`, `camera{k}_params`, `width{k}`, `height{k}`;
 views.parquet's index convention for cx, cy) and `sample_gravity(meta, k)` its `gravity{k}`.
-Not yet wired into PairLoader (see docs/loader.md).
+PairLoader's resize=, intrinsics=, fields= (decode.decode_pair_views) use them; docs/loader.md.
 """
 from __future__ import annotations
 
