@@ -155,6 +155,8 @@ MUTANTS = [
       [("return -g / n", "return g / n")], FIELD_TESTS),
     m("up-field-azimuthal-sign", "the up field's azimuthal component turned the other way",
       [("e_phi = -e[..., 0] * sp + e[..., 1] * cp", "e_phi = e[..., 0] * sp + e[..., 1] * cp")], FIELD_TESTS),
+    m("up-field-fx-fy-swapped", "the up field scales the image directions by fy, fx instead of fx, fy",
+      [("du, dv = camera.fx * dx, camera.fy * dy", "du, dv = camera.fy * dx, camera.fx * dy")], FIELD_TESTS),
     m("ucm-jacobian", "the unified lens's radial Jacobian drops xi cos theta",
       [("return (1.0 + xi * c) / ((xi + c) ** 2)", "return (1.0 + xi) / ((xi + c) ** 2)")], FIELD_TESTS),
     m("letterbox-mask-off-by-one", "the letterbox's valid-pixel mask one row below the image",

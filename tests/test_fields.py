@@ -75,6 +75,26 @@ def test_fields_match_finite_differences_of_the_reference(case):
     assert np.isnan(got.latitude[~got.valid]).all() and np.isnan(got.up[~got.valid]).all()
 
 
+@pytest.mark.parametrize("model,params", [("pinhole", ()), ("kb", (0.01, -0.002, 0.0, 0.0))])
+def test_fields_with_non_square_pixels_and_an_off_centre_principal_point(model, params):
+    w, h, fx, fy, cx, cy = 256, 192, 120.0, 150.0, 140.0, 80.0
+    cls = Pinhole if model == "pinhole" else KannalaBrandt
+    cam = cls(w, h, fx, fy, cx, cy, params)
+    lens = ref.Lens(model, params, f=fx, fy=fy, width=w, height=h)
+    lens.px, lens.py = cx + 0.5, cy + 0.5  # index convention + 1/2
+    basis = ref.camera_basis(0, 25, 30)
+    rng = np.random.default_rng(1)
+    u, v = rng.uniform(-0.5, w - 0.5, 3000), rng.uniform(-0.5, h - 0.5, 3000)
+    got = perspective_fields(cam, basis.T @ np.array([0.0, 1.0, 0.0]), u, v)
+    want_up, want_lat, ok = oracle(lens, basis, u + 0.5, v + 0.5)
+    use = got.valid & ok & ~(np.abs(np.abs(want_lat) - math.pi / 2) < 1e-3)
+    assert use.sum() > 2500
+    cos = (got.up[use] * want_up[use]).sum(-1)
+    sin = got.up[use, 0] * want_up[use, 1] - got.up[use, 1] * want_up[use, 0]
+    assert np.abs(np.arctan2(sin, cos)).max() <= UP_RAD
+    assert np.abs(got.latitude[use] - want_lat[use]).max() <= LAT_RAD
+
+
 def test_every_pixel_and_known_values():
     level = Pinhole.from_fov(64, 48, 90.0)
     f = perspective_fields(level, (0.0, 1.0, 0.0))
