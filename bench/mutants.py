@@ -49,6 +49,7 @@ DISK_TESTS = ("tests/test_disk_full.py",)
 OVERLAP_TESTS = ("tests/test_overlap.py",)
 FIELD_TESTS = ("tests/test_fields.py",)
 LETTERBOX_TESTS = ("tests/test_letterbox.py",)
+WILD_TESTS = ("tests/test_export_wild.py",)
 
 
 @dataclass(frozen=True)
@@ -389,6 +390,24 @@ MUTANTS = [
       [('STREAMED = {"s3", "s3a"}', "STREAMED = set()")], ("tests/test_storage.py",)),
     m("s3-commit-on-failure", "a failed S3 write completes its upload (what was written appears under the final name)",
       [("raw.discard()  # AbortMultipartUpload", "raw.close()  # AbortMultipartUpload")], ("tests/test_storage.py",)),
+    # --- issue 18, item 7: the in-the-wild and calibration exports ---
+    m("wild-fov-degrees", "the in-the-wild export writes fov in degrees (its loader takes radians)",
+      [('"fov": float(np.deg2rad(views["vfov_deg"][i]))}', '"fov": float(views["vfov_deg"][i])}')], WILD_TESTS),
+    m("wild-xy-swapped", "the in-the-wild export writes pitch as x and yaw as y",
+      [('"x": float(np.deg2rad(pairs[f"world_yaw{n}_deg"][k])),\n                              "y": float(np.deg2rad(pairs[f"pitch{n}_deg"][k])),\n                              "fov"',
+        '"x": float(np.deg2rad(pairs[f"pitch{n}_deg"][k])),\n                              "y": float(np.deg2rad(pairs[f"world_yaw{n}_deg"][k])),\n                              "fov"')],
+      WILD_TESTS),
+    m("wild-overlap-directions-swapped", "the in-the-wild export's overlap fractions name the wrong direction",
+      [('rec["overlap_fraction_12"], rec["overlap_fraction_21"] = float(f12[j]), float(f21[j])',
+        'rec["overlap_fraction_12"], rec["overlap_fraction_21"] = float(f21[j]), float(f12[j])')], WILD_TESTS),
+    m("wild-roll-unchecked", "the in-the-wild export writes views with roll (its x, y cannot say it)",
+      [('(views["roll_deg"][rows].astype(float) != 0, "has roll', '(np.zeros(len(rows), bool), "has roll')],
+      WILD_TESTS),
+    m("wild-resume-trusts-files", "a resumed in-the-wild export keeps an image already there unchecked",
+      [("and zlib.crc32(target.read_bytes()) == crc:", ":")], WILD_TESTS),
+    m("calibration-hfov-is-vfov", "the calibration table's hfov_deg is the vertical fov",
+      [('fl(views["fov_deg"][i]), views["camera_model"][i]', 'fl(views["vfov_deg"][i]), views["camera_model"][i]')],
+      WILD_TESTS),
 ]
 
 

@@ -162,6 +162,32 @@ def export_extremerotation_cmd(
     typer.echo(str(summary))
 
 
+@export_app.command("extremerotation-wild")
+def export_extremerotation_wild_cmd(
+    data_dir: str = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet (after `datagen pair`)."),
+    dest: str = typer.Option(..., "--dest", help="Output folder: {train,test}_pair_rotation.npy, <pano_id>/*.jpg."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an export already in --dest."),
+) -> None:
+    """The layout of TAU-VAILab/ExtremeRotationsInTheWild (its 90_fov and d_fov stages read it unchanged)."""
+    from datagen.shards.export import export_extremerotation_wild
+    with _user_errors():
+        summary = export_extremerotation_wild(data_dir, dest, overwrite=overwrite)
+    typer.echo(str(summary))
+
+
+@export_app.command("calibration")
+def export_calibration_cmd(
+    data_dir: str = typer.Argument(..., metavar="DIR", help="Folder with views.parquet (after `datagen render`)."),
+    dest: str = typer.Option(..., "--dest", help="Output folder: calibration.csv, <pano_id>/*.jpg."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an export already in --dest."),
+) -> None:
+    """A per-image calibration table (roll, pitch, fov, camera model and parameters, gravity) and the images."""
+    from datagen.shards.export import export_calibration
+    with _user_errors():
+        summary = export_calibration(data_dir, dest, overwrite=overwrite)
+    typer.echo(str(summary))
+
+
 @app.command()
 def stats(
     data_dir: str = typer.Argument(..., metavar="DIR", help="Folder with pairs.parquet."),

@@ -30,7 +30,7 @@ from datagen.shards.manifest import read_views
 from datagen.shards.tar import sha256_file
 from datagen.storage import atomic_write, makedirs
 
-FORMATS = ("extremerotation",)
+FORMATS = ("extremerotation", "extremerotation-wild", "calibration")
 RECORD = "datagen-export.json"
 
 
@@ -149,6 +149,240 @@ def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
 
 
 def export_dataset(fmt: str, data_dir, dest, *, overwrite: bool = False) -> ExportSummary:
-    if fmt != "extremerotation":
+    if fmt not in FORMATS:
         raise DatagenError(f"unknown export format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    return export_extremerotation(data_dir, dest, overwrite=overwrite)
+    fn = {"extremerotation": export_extremerotation, "extremerotation-wild": export_extremerotation_wild,
+          "calibration": export_calibration}[fmt]
+    return fn(data_dir, dest, overwrite=overwrite)
+
+
+# --- shared by the exports below: the views' cameras and their images ---
+
+CAMERA_COLUMNS = ("camera_model", "width", "height", "fx", "fy", "cx", "cy", "camera_params", "fov_deg",
+                  "vfov_deg", "gravity")
+
+
+def _need_cameras(data_dir, views: dict, fmt: str) -> None:
+    missing = [c for c in CAMERA_COLUMNS if c not in views]
+    if missing:
+        raise DatagenError(f"{data_dir / VIEWS_PARQUET}: no {', '.join(missing)} column(s) (rendered before views "
+                           f"recorded their cameras): the {fmt} export needs them; rerun `datagen render`")
+
+
+def _copy_images(data_dir, dest, doc: dict, views: dict, used: dict, overwrite: bool) -> int:
+    """Copy the views `used` ({view_id: row}) to DEST/<pano_id>/<view_id>.jpg, each read by offset
+    and crc-checked (ViewReader), written atomically; an image already there with the view's crc32
+    is kept (a resumed export). Returns how many were kept."""
+    by_shard: dict[str, list[str]] = {}
+    for vid, i in used.items():
+        by_shard.setdefault(views["shard"][i], []).append(vid)
+    sizes = {r["path"]: int(r["size"]) for r in (doc.get("render") or {}).get("shards", [])} or None
+    kept = 0
+    with ViewReader(data_dir, sizes) as reader:
+        for shard, vids in sorted(by_shard.items()):
+            todo = []
+            for v in sorted(vids):
+                i = used[v]
+                crc = int(views["crc32"][i])
+                ref = (shard, int(views["offset"][i]), int(views["size"][i]), crc)
+                target = dest / views["pano_id"][i] / f"{v}.jpg"
+                if not overwrite and target.is_file() and zlib.crc32(target.read_bytes()) == crc:
+                    kept += 1
+                    continue
+                todo.append((target, v, ref))
+            for (target, v, ref), (data, bad, lost) in zip(todo, reader.read([r for _, _, r in todo])):
+                if bad or lost:
+                    raise DatagenError(f"{reader.url(shard)}: view {v} at offset {ref[1]}: {bad or lost}; "
+                                       "rerun datagen render")
+                with atomic_write(target) as f:
+                    f.write(data)
+    return kept
+
+
+def _start(dest, record: dict, targets, used: dict, views: dict, overwrite: bool) -> None:
+    """Refuse a --dest that is not ours, then write the record first (what a resume checks)."""
+    if not overwrite and any(t.exists() for t in targets):
+        raise DatagenError(f"{dest}: already holds an export; pass --overwrite to replace it")
+    _check_dest(dest, record, overwrite=overwrite)
+    storage.refuse_link(*sorted({dest / views["pano_id"][i] for i in used.values()}))
+    makedirs(dest)
+    with atomic_write(dest / RECORD) as f:
+        f.write(manifest.json_bytes(record, indent=2) + b"\n")
+
+
+# --- `datagen export extremerotation-wild` ---
+
+WILD = "extremerotation-wild (TAU-VAILab/ExtremeRotationsInTheWild)"
+
+
+def export_extremerotation_wild(data_dir, dest, *, overwrite: bool = False) -> ExportSummary:
+    """DEST/{train,test}_pair_rotation.npy and DEST/<pano_id>/<view_id>.jpg for the in-the-wild code.
+
+    Its datasets/pairwise_dataloader.py (data_type "panorama", stages 90_fov and d_fov) reads a
+    pickled dict {i: {'img1': {'path', 'x', 'y', 'fov'}, 'img2': {...}, 'overlap_amount'}} with
+    np.load(..., allow_pickle=True).item(), opens os.path.join(root, path), takes fov in radians
+    (np.rad2deg), and forms the ground truth M2 M1^T from x, y exactly as RuojinCai's code does
+    (see export_extremerotation). Its evaluation compares overlap_amount with the strings "large",
+    "small", "none": it is the pair's `overlap` class from pairs.parquet. Beside it each pair has
+    `overlap_fraction_12` / `overlap_fraction_21` (datagen.cameras.overlap, exact for pinholes: the
+    share of image 1 whose rays fall in image 2, and the reverse; keys that loader does not read).
+
+    What its format cannot say is refused: roll (x, y have none), lenses other than pinhole (its
+    d_fov crop builds a pinhole from fov), non-square images (its crop reads `W, H, C = image.shape`
+    and pads to (H, W): square only; fov is then both the vertical and the horizontal one),
+    fx != fy or an off-centre principal point (its intrinsics are fl, fl, the image centre)."""
+    data_dir, dest = storage.local_folder(data_dir, "DIR", "export"), storage.local_folder(dest, "--dest", "export")
+    return _export_wild(data_dir, dest, overwrite)
+
+
+def _check_wild_views(path, views: dict, rows: np.ndarray) -> None:
+    """One line naming the first view the in-the-wild format cannot express."""
+    rows = np.asarray(rows, np.int64)
+    w, h = views["width"][rows].astype(np.int64), views["height"][rows].astype(np.int64)
+    fx, fy = views["fx"][rows].astype(float), views["fy"][rows].astype(float)
+    cx, cy = views["cx"][rows].astype(float), views["cy"][rows].astype(float)
+    checks = [
+        (views["roll_deg"][rows].astype(float) != 0, "has roll {roll_deg}° (its x, y are yaw and pitch only)"),
+        (views["camera_model"][rows] != "pinhole", "is a {camera_model} camera (its crop assumes a pinhole)"),
+        (w != h, "is {width}x{height} (its d_fov crop reads square images only)"),
+        (~np.isclose(fx, fy, rtol=1e-12, atol=0), "has fx {fx} != fy {fy} (its intrinsics have one focal length)"),
+        ((np.abs(cx - (w - 1) / 2) > 1e-9) | (np.abs(cy - (h - 1) / 2) > 1e-9),
+         "has its principal point ({cx}, {cy}) off the image centre"),
+    ]
+    for bad, what in checks:
+        if bad.any():
+            i = int(rows[np.flatnonzero(bad)[0]])
+            vals = {k: views[k][i] for k in ("roll_deg", "camera_model", "width", "height", "fx", "fy", "cx", "cy")}
+            raise DatagenError(f"{path}: view {views['view_id'][i]} " + what.format(**vals)
+                               + f": the {WILD} layout cannot express it")
+
+
+@locks.locks_output("dest", command="export", option="--dest")
+def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
+    from datagen.cameras.overlap import Cameras, pair_overlaps  # here only: the other exports need no lens code
+
+    pairs_path = data_dir / PAIRS_PARQUET
+    if not pairs_path.exists():
+        raise DatagenError(f"{pairs_path}: does not exist (run `datagen pair` first)")
+    doc = manifest.check_finished(data_dir, "pair", what="export")
+    pairs = manifest.read_table(pairs_path, kind="pairs", required=[
+        "view1", "view2", "pano1", "pano2", "split", "world_yaw1_deg", "world_yaw2_deg",
+        "pitch1_deg", "pitch2_deg", "rotation", "overlap", "shard", "index", *CRC_COLUMNS]).to_pydict()
+    views = read_views(data_dir)
+    _need_cameras(data_dir, views, WILD)
+    where = str(pairs_path)
+    row_of = {v: i for i, v in enumerate(views["view_id"])}
+    order = sorted(range(len(pairs["view1"])), key=lambda k: (pairs["split"][k], pairs["shard"][k], pairs["index"][k]))
+    rows = {"1": [], "2": []}
+    used: dict[str, int] = {}
+    for k in order:
+        for n in ("1", "2"):
+            vid = pairs[f"view{n}"][k]
+            i = row_of.get(vid)
+            if i is None:
+                raise DatagenError(f"{where}: view {vid!r} is not in views.parquet (re-run `datagen pair`)")
+            if pairs[f"pano{n}"][k] != views["pano_id"][i] or pairs[f"view{n}_crc32"][k] != int(views["crc32"][i]):
+                raise DatagenError(f"{where}: view {vid!r} is not the one views.parquet holds (panorama or "
+                                   "crc32 differs): the views changed since pairing; rerun `datagen pair`")
+            storage.check_name(views["pano_id"][i], "pano id", where)  # both become a path under --dest
+            storage.check_name(vid + ".jpg", "view id", where)
+            used[vid] = i
+            rows[n].append(i)
+        if pairs["overlap"][k] not in ("large", "small", "none"):
+            raise DatagenError(f"{where}: pair {k} has overlap {pairs['overlap'][k]!r}: expected large, small or none")
+    _check_wild_views(data_dir / VIEWS_PARQUET, views, np.asarray(rows["1"] + rows["2"], np.int64))
+    r1, r2 = (np.asarray(rows[n], np.int64) for n in ("1", "2"))
+    cams = [Cameras.from_columns("pinhole", views["width"][r].astype(np.int64), views["height"][r].astype(np.int64),
+                                 views["fx"][r], views["fy"][r], views["cx"][r], views["cy"][r]) for r in (r1, r2)]
+    r_rel = np.asarray([pairs["rotation"][k] for k in order], np.float64).reshape(-1, 3, 3)
+    f12, f21 = pair_overlaps(cams[0], cams[1], r_rel, method="exact") if order else (np.zeros(0), np.zeros(0))
+    out: dict[str, dict] = {"train": {}, "test": {}}
+    for j, k in enumerate(order):
+        rec = {}
+        for n, r in (("1", r1), ("2", r2)):
+            i = int(r[j])
+            rec[f"img{n}"] = {"path": f"{views['pano_id'][i]}/{views['view_id'][i]}.jpg",
+                              "x": float(np.deg2rad(pairs[f"world_yaw{n}_deg"][k])),
+                              "y": float(np.deg2rad(pairs[f"pitch{n}_deg"][k])),
+                              "fov": float(np.deg2rad(views["vfov_deg"][i]))}
+        rec["overlap_amount"] = str(pairs["overlap"][k])
+        rec["overlap_fraction_12"], rec["overlap_fraction_21"] = float(f12[j]), float(f21[j])
+        split = out[pairs["split"][k]]
+        split[len(split)] = rec
+    targets = [dest / f"{s}_pair_rotation.npy" for s in ("train", "test")]
+    run = (doc.get("pair") or {}).get("run")
+    record = {"format": "extremerotation-wild",
+              **({"pair_run": run} if run else {"pairs_sha256": sha256_file(pairs_path)}),
+              "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
+    _start(dest, record, targets, used, views, overwrite)
+    kept = _copy_images(data_dir, dest, doc, views, used, overwrite)
+    for split, target in zip(("train", "test"), targets):  # last: their presence means a finished export
+        buf = io.BytesIO()
+        np.save(buf, np.array(out[split], dtype=object), allow_pickle=True)
+        with atomic_write(target) as f:
+            f.write(buf.getvalue())
+    return ExportSummary(str(dest), {s: len(out[s]) for s in out}, len(used), kept)
+
+
+# --- `datagen export calibration` ---
+
+CALIBRATION_CSV = "calibration.csv"
+CALIBRATION_FIELDS = ("image", "view_id", "width", "height", "roll_deg", "pitch_deg", "vfov_deg", "hfov_deg",
+                      "camera_model", "fx", "fy", "cx", "cy", "params", "gravity_x", "gravity_y", "gravity_z")
+
+
+@dataclass
+class CalibrationSummary:
+    dest: str
+    images: int
+    kept: int = 0
+
+    def __str__(self) -> str:
+        kept = f" ({self.kept} already there)" if self.kept else ""
+        return f"exported {self.images} images{kept} and {CALIBRATION_CSV} to {self.dest}"
+
+
+def export_calibration(data_dir, dest, *, overwrite: bool = False) -> CalibrationSummary:
+    """DEST/calibration.csv (one row per view: CALIBRATION_FIELDS) and DEST/<pano_id>/<view_id>.jpg.
+
+    CSV, since calibration code (GeoCalib, AnyCalib, Perspective Fields) reads images plus a table
+    with the standard library or pandas; floats are written as Python's repr, which reads back to the
+    same float64. `params` is the model's parameters in its order, space-separated (empty for a
+    pinhole); cx, cy in views.parquet's convention (pixel centres at integers); gravity is the
+    world's down direction in camera coordinates (OpenCV axes)."""
+    data_dir, dest = storage.local_folder(data_dir, "DIR", "export"), storage.local_folder(dest, "--dest", "export")
+    return _export_calibration(data_dir, dest, overwrite)
+
+
+@locks.locks_output("dest", command="export", option="--dest")
+def _export_calibration(data_dir, dest, overwrite: bool) -> CalibrationSummary:
+    import csv
+
+    doc = manifest.check_finished(data_dir, "render", what="export")
+    views = read_views(data_dir)
+    _need_cameras(data_dir, views, "calibration")
+    where = str(data_dir / VIEWS_PARQUET)
+    used: dict[str, int] = {}
+    text = io.StringIO()
+    w = csv.writer(text, lineterminator="\n")
+    w.writerow(CALIBRATION_FIELDS)
+    fl = lambda x: repr(float(x))  # noqa: E731  (round-trips exactly)
+    for i, vid in enumerate(views["view_id"]):
+        pano = views["pano_id"][i]
+        storage.check_name(pano, "pano id", where)
+        name = f"{vid}.jpg"
+        storage.check_name(name, "view id", where)
+        used[str(vid)] = i
+        g = np.asarray(views["gravity"][i], float)
+        w.writerow([f"{pano}/{vid}.jpg", vid, int(views["width"][i]), int(views["height"][i]),
+                    fl(views["roll_deg"][i]), fl(views["pitch_deg"][i]), fl(views["vfov_deg"][i]),
+                    fl(views["fov_deg"][i]), views["camera_model"][i], fl(views["fx"][i]), fl(views["fy"][i]),
+                    fl(views["cx"][i]), fl(views["cy"][i]),
+                    " ".join(fl(p) for p in np.asarray(views["camera_params"][i], float)), *(fl(x) for x in g)])
+    record = {"format": "calibration", "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
+    target = dest / CALIBRATION_CSV
+    _start(dest, record, [target], used, views, overwrite)
+    kept = _copy_images(data_dir, dest, doc, views, used, overwrite)
+    with atomic_write(target) as f:  # last: its presence means a finished export
+        f.write(text.getvalue().encode())
+    return CalibrationSummary(str(dest), len(used), kept)
