@@ -215,3 +215,20 @@ def test_calibration_vfov_from_fy_for_pinholes(wild, tmp_path):
     assert {r["params"] for r in rows} == {""}
     with pytest.raises(DatagenError, match="already holds an export"):
         export_calibration(wild, tmp_path / "out")
+
+
+def test_new_exports_never_write_through_a_link(wild, tmp_path):
+    """A pano folder of --dest that is a symbolic link: refused with one line (even with --overwrite),
+    the folder it points at untouched."""
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "keep.txt").write_text("theirs")
+    pano = pq.read_table(wild / "views.parquet").column("pano_id")[0].as_py()
+    for fmt in ("extremerotation-wild", "calibration"):
+        dest = tmp_path / fmt
+        dest.mkdir()
+        (dest / pano).symlink_to(elsewhere)
+        res = CliRunner().invoke(app, ["export", fmt, str(wild), "--dest", str(dest), "--overwrite"])
+        assert res.exit_code == 2 and str(dest / pano) in res.output and "link" in res.output, res.output
+        assert sorted(p.name for p in elsewhere.iterdir()) == ["keep.txt"]
+        assert sorted(p.name for p in dest.iterdir()) == [pano]
