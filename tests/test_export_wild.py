@@ -232,3 +232,21 @@ def test_new_exports_never_write_through_a_link(wild, tmp_path):
         assert res.exit_code == 2 and str(dest / pano) in res.output and "link" in res.output, res.output
         assert sorted(p.name for p in elsewhere.iterdir()) == ["keep.txt"]
         assert sorted(p.name for p in dest.iterdir()) == [pano]
+
+
+@pytest.mark.parametrize("column, value, what", [
+    ("fy", 1.001, r"has fx [0-9.]+ != fy [0-9.]+ \(its intrinsics have one focal length\)"),
+    ("cx", 1.0, r"has its principal point \(16\.5, 15\.5\) off the image centre")])
+def test_wild_export_refuses_cameras_render_never_draws(wild, tmp_path, column, value, what):
+    """Non-square pixels or an off-centre principal point (a hand-edited or foreign views.parquet)."""
+    import pyarrow as pa
+    from datagen.shards.export import export_extremerotation_wild
+    d = tmp_path / "d"
+    shutil.copytree(wild, d)
+    t = pq.read_table(d / "views.parquet")
+    col = t.column(column).to_numpy().copy()
+    col = col * value if column == "fy" else col + value  # every view: whichever the pairs use
+    pq.write_table(t.set_column(t.schema.get_field_index(column), column, pa.array(col)), d / "views.parquet")
+    with pytest.raises(DatagenError, match=what):
+        export_extremerotation_wild(d, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
