@@ -50,17 +50,17 @@ def main() -> None:
         got = [r for f in files for r in tp.compare_with_reference(read_panorama(f), w, h, fov, views)]
         print(f"  {crop:14s} {len(got):3d} crops: PSNR >= {min(p for p, _ in got):.2f} dB (test: {min_psnr}), "
               f"shift <= {max(s for _, s in got):.4f} px (test: {max_shift})")
-    tex = tp.textured_panorama()
+    tex = ref.textured_panorama()
     print("textured synthetic panorama, both source layouts:")
     for crop, ((w, h, fov), min_psnr, max_shift) in tp.TEXTURED_CROPS.items():
-        views = list(tp.random_views(12, 5))
+        views = list(ref.random_views(12, 5))
         got = [r for _ in layouts() for r in tp.compare_with_reference(tex, w, h, fov, views)]
         print(f"  {crop:14s} {len(got):3d} crops: PSNR >= {min(p for p, _ in got):.2f} dB (test: {min_psnr}), "
               f"shift <= {max(s for _, s in got):.4f} px (test: {max_shift})")
     cal = [ref.registration(ref.render(tex, *v, heading_deg=t[0], pano_pitch_deg=t[1], pano_roll_deg=t[2]),
                             ref.render(tex, *v, centre=0.75, heading_deg=t[0], pano_pitch_deg=t[1],
                                        pano_roll_deg=t[2]))
-           for v, t in tp.random_views(8, 7)]
+           for v, t in ref.random_views(8, 7)]
     print(f"  known -0.25 px shift read within {max(max(abs(x + 0.25), abs(y + 0.25)) for x, y in cal):.4f} px")
     print("sampled directions vs reference rays (level px), worst over 40 views:")
     for mark in tp.test_sampled_directions_match_the_reference_rays.pytestmark:
@@ -69,8 +69,8 @@ def main() -> None:
         for width, height, fov, pano_width, _, tol in mark.args[1]:
             worst = {}
             for name in layouts():
-                s = PanoramaSampler(tp.direction_panorama(pano_width), width, height, fov)
-                worst[name] = max(tp.sampled_direction_error_px(s, v, p) for v, p in tp.random_views(40, 3))
+                s = PanoramaSampler(ref.direction_panorama(pano_width), width, height, fov)
+                worst[name] = max(ref.sampled_direction_error_px(s, v, p) for v, p in ref.random_views(40, 3))
             print(f"  {width}x{height} fov {fov:g} from {pano_width}: " +
                   ", ".join(f"{k} {v:.4f}" for k, v in worst.items()) + f" (test: {tol})")
     conv, ora = [], []

@@ -308,3 +308,59 @@ def registration(a: np.ndarray, b: np.ndarray, max_freq: float = 0.25) -> tuple[
         iy, ix = np.unravel_index(np.argmax(fine), fine.shape)
         y, x = y + offs[iy], x + offs[ix]
     return float(x), float(y)
+
+
+# ---- test panoramas and views (pure numpy, from the conventions) --------------------------------
+
+def pixel_centres(width: int):
+    """(lon, lat) grids of an equirectangular panorama's pixel centres, from the stated convention."""
+    lon = (np.arange(width) + 0.5) / width * 360.0 - 180.0
+    lat = 90.0 - (np.arange(width // 2) + 0.5) / (width // 2) * 180.0
+    return np.meshgrid(lon, lat)
+
+
+def direction_panorama(width: int) -> np.ndarray:
+    """A float32 panorama whose pixels hold their own unit direction (x, y, z).
+
+    Bilinear interpolation of these between pixel centres is the direction at the sampled point
+    to ~1e-5 rad, and across a pole the padding's opposite-meridian rows continue it exactly, so a
+    crop of it shows, per pixel, where the renderer really sampled: the map, the padding and the
+    remap together, with no knowledge of the sampler's internal offsets.
+    """
+    return direction(*pixel_centres(width)).astype(np.float32)
+
+
+def random_views(n: int, seed: int):
+    """(yaw, pitch, roll), (heading, pano pitch, pano roll): every third near a pole, every other
+    one rolled, every fourth from a turned and tilted panorama."""
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        view = (rng.uniform(-180, 180), rng.uniform(-90, 90) if i % 3 == 0 else rng.uniform(-30, 30),
+                rng.uniform(-180, 180) if i % 2 else 0.0)
+        pano = (rng.uniform(-180, 180), rng.uniform(-20, 20), rng.uniform(-20, 20)) if i % 4 == 1 else (0.0, 0.0, 0.0)
+        yield view, pano
+
+
+def sampled_direction_error_px(sampler, view, pano) -> float:
+    """Largest angle, in level pixels, between where a crop of `direction_panorama` sampled and
+    the reference renderer's ray through the same pixel."""
+    got = sampler.render(*view, heading_deg=pano[0], pano_pitch_deg=pano[1], pano_roll_deg=pano[2])
+    got = got.astype(np.float64)
+    want = camera_rays(sampler.width, sampler.height, sampler.fov_deg) @ camera_to_panorama(*view, *pano).T
+    ang = np.arctan2(np.linalg.norm(np.cross(got, want), axis=-1), (got * want).sum(-1))  # exact for small angles
+    return float(ang.max() * sampler.level_shape[1] / (2 * np.pi))
+
+
+def textured_panorama(width: int = 1024, seed: int = 0) -> np.ndarray:
+    """Band-limited random texture (24 spherical waves per channel, periods of ~8 to 50 pixels):
+    continuous over the seam and the poles, and detailed enough to register to 1e-3 px."""
+    rng = np.random.default_rng(seed)
+    d = direction(*pixel_centres(width)).astype(np.float32)
+    chans = []
+    for _ in range(3):
+        k = rng.normal(size=(24, 3))
+        k *= rng.uniform(20, 120, (24, 1)) / np.linalg.norm(k, axis=1, keepdims=True)
+        ph = rng.uniform(0, 2 * np.pi, 24)
+        chans.append(np.sin(d @ k.T.astype(np.float32) + ph.astype(np.float32)).sum(-1, dtype=np.float64))
+    img = np.dstack(chans)
+    return np.round((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)

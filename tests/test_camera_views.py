@@ -19,7 +19,6 @@ from conftest import sample_panorama_files
 from datagen.cameras import Division, KannalaBrandt, Pinhole, Radial, Unified
 from datagen.sources.panorama import read_panorama
 from datagen.views.perspective import FILL, PanoramaSampler
-from test_perspective import direction_panorama, textured_panorama
 
 # (name, camera class, params, width, height, fov, axis): every model, portrait and landscape, both fov axes
 CAMERAS = [
@@ -72,7 +71,7 @@ DIRECTION_TOL = {"pinhole-landscape-vfov": 0.1, "pinhole-portrait": 0.1, "pinhol
 @pytest.mark.parametrize("coarse_check", [False, True], ids=["bound", "checked"])
 def test_sampled_directions_match_the_reference_lens(case, coarse_check):
     cam, lens = make(case)
-    s = PanoramaSampler(direction_panorama(1024), camera=cam, coarse_check=coarse_check)
+    s = PanoramaSampler(ref.direction_panorama(1024), camera=cam, coarse_check=coarse_check)
     want_rays, valid = lens.pixel_rays()
     worst = 0.0
     for view, pano in VIEWS:
@@ -93,7 +92,7 @@ TEXTURED_MIN_PSNR, TEXTURED_MAX_SHIFT = 52.4, 0.015  # 2.5x the MSE, 2.6x the sh
 
 @pytest.fixture(scope="module")
 def textured():
-    return textured_panorama()
+    return ref.textured_panorama()
 
 
 @pytest.mark.parametrize("case", CAMERAS, ids=lambda c: c[0])
@@ -131,7 +130,7 @@ def test_pixels_outside_the_valid_field_are_filled():
     are FILL and exactly the reference lens's invalid ones; the rest is picture."""
     cam = Radial.from_fov(256, 256, 100.0, kind="focal", params=(-0.3, 0.0))
     lens = ref.Lens("radial", (-0.3, 0.0), f=cam.fx, width=256, height=256)
-    img = textured_panorama(512)
+    img = ref.textured_panorama(512)
     crop = PanoramaSampler(img, camera=cam).render(20.0, 10.0, 15.0, camera=cam)
     _, valid = lens.pixel_rays()
     assert 0.2 < (~valid).mean() < 0.9
@@ -141,7 +140,7 @@ def test_pixels_outside_the_valid_field_are_filled():
 def test_default_camera_is_the_pinhole_path():
     """The sampler's default (width, height, fov) and the same Pinhole given as a camera cut the same bytes,
     and a view's own camera overrides the sampler's."""
-    img = textured_panorama(512)
+    img = ref.textured_panorama(512)
     a = PanoramaSampler(img, 200, 120, 60.0)
     cam = Pinhole.from_fov(200, 120, 60.0)
     b = PanoramaSampler(img, camera=Pinhole.from_fov(64, 64, 90.0))
@@ -156,12 +155,11 @@ def test_measured_coarse_maps_stay_within_the_bound():
     the cells' centres is small -- and the sampled directions stay as accurate. Measured on 40 random
     views (a third near a pole, half rolled, some of tilted panoramas) at 120 deg: 1 coarse map by
     the bound alone, 19 with the check; worst direction error 0.082 and 0.084 level px."""
-    from test_perspective import random_views, sampled_direction_error_px
     cam = Pinhole.from_fov(256, 256, 120.0)
     counts, worst = [], []
     for check in (False, True):
-        s = PanoramaSampler(direction_panorama(1024), camera=cam, coarse_check=check)
-        worst.append(max(sampled_direction_error_px(s, view, pano) for view, pano in random_views(40, 11)))
+        s = PanoramaSampler(ref.direction_panorama(1024), camera=cam, coarse_check=check)
+        worst.append(max(ref.sampled_direction_error_px(s, view, pano) for view, pano in ref.random_views(40, 11)))
         counts.append(s.coarse_views)
     assert counts[1] >= counts[0] + 10, counts
     assert max(worst) < 0.2, worst

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from datagen import DatagenError
 from datagen.cli import app
 from datagen.runtime.executor import check_workers, map_units, probe_ray_address
-from scale_support import ray_session  # noqa: F401  (fixture)
+from conftest import live_members, pid_alive
 
 # Ray workers cannot import this test module: ship its functions by value.
 try:
@@ -110,34 +110,47 @@ def test_unknown_executor():
         map_units(abs, [1], executor="spark")
 
 
-def fail_first_else_sleep(args) -> int:
+STOPPABLE_S = 30  # a unit's "work": the test has failed if it ever ends
+
+
+def fail_while_another_runs(args) -> int:
+    """Unit 0 fails once another unit is running; the others record their pid, then work."""
     folder, i = args
     if i == 0:
+        deadline = time.monotonic() + 120  # a hang guard: the event is another unit's start
+        while not list(Path(folder).glob("start-*")) and time.monotonic() < deadline:
+            time.sleep(0.01)
         raise ValueError("unit 0 is broken")
-    time.sleep(0.5)
+    Path(folder, f"start-{i}").write_text(str(os.getpid()))
+    time.sleep(STOPPABLE_S)
     Path(folder, f"ran-{i}").touch()
     return i
 
 
-def test_local_pool_fails_fast_without_running_the_queue(tmp_path):
+def test_local_pool_fails_fast_and_stops_the_running_units(tmp_path):
+    """A unit fails while another runs: map_units raises at once, the running unit's worker is
+    ended (not left to finish its work), and the queued units never start."""
     units = [(str(tmp_path), i) for i in range(12)]
     with pytest.raises(ValueError, match="unit 0 is broken"):
-        list(map_units(fail_first_else_sleep, units, workers=2))
-    # queued units are cancelled: only those already handed to a worker may still run
-    time.sleep(1.5)
-    assert len(list(tmp_path.glob("ran-*"))) < 8
+        list(map_units(fail_while_another_runs, units, workers=2))
+    started = {p.name: int(p.read_text()) for p in tmp_path.glob("start-*")}
+    assert started, "no unit was running when unit 0 failed"
+    # 2 workers: unit 1, and at most the one the failed worker took next
+    assert set(started) <= {"start-1", "start-2"}, sorted(started)
+    assert not [pid for pid in started.values() if pid_alive(pid)], "a running unit's worker outlived the failure"
+    assert not list(tmp_path.glob("ran-*")), "a running unit was waited for instead of stopped"
 
 
 # ---- Ctrl-C -----------------------------------------------------------------------------------
 
 UNITS_PY = '''
-import time
+import os, time
 from pathlib import Path
 
 def sleepy(args):
     folder, i = args
-    Path(folder, f"start-{i}").touch()
-    time.sleep(30)
+    Path(folder, f"start-{i}").write_text(str(os.getpid()))
+    time.sleep(3600)  # never ends within the test: stopped, or the test times out
     Path(folder, f"done-{i}").touch()
     return i
 '''
@@ -148,7 +161,8 @@ from pathlib import Path
 if __name__ == "__mp_main__":  # a worker re-imports this file before its initializer runs
     blocked = signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
     Path(sys.argv[1], f"boot-{os.getpid()}").write_text(str(blocked))
-    time.sleep(float(sys.argv[2]))
+    if sys.argv[2] == "hold":
+        time.sleep(3600)
 if __name__ == "__main__":
     from datagen.runtime.executor import map_units
     import units
@@ -158,76 +172,60 @@ if __name__ == "__main__":
     except KeyboardInterrupt:
         sys.exit(130)
 '''
+HANG_GUARD_S = 120  # waits below are for events; this only ends a run that hangs
 
 
-def live_members(pgid: int) -> list[int]:
-    """Processes of a process group that are not zombies (reaping one is up to init)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        try:
-            stat = (d / "stat").read_text()
-        except (OSError, ValueError):
-            continue
-        fields = stat.rsplit(")", 1)[1].split()  # state, ppid, pgrp, ...
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            out.append(int(d.name))
-    return out
+def wait_for(predicate, what: str) -> None:
+    deadline = time.monotonic() + HANG_GUARD_S
+    while not predicate():
+        assert time.monotonic() < deadline, f"gave up waiting: {what}"
+        time.sleep(0.01)
 
 
-def _interrupt(tmp_path, worker_boot_s: float, when) -> tuple[subprocess.CompletedProcess, float]:
+def _interrupt(tmp_path, boot: str, ready) -> subprocess.CompletedProcess:
+    """Run DRIVER_PY (workers held at boot or in their units), wait for `ready(marks)`, Ctrl-C the
+    group; return when the parent has exited and its group is empty."""
     (tmp_path / "units.py").write_text(UNITS_PY)
     (tmp_path / "driver.py").write_text(DRIVER_PY)
     marks = tmp_path / "marks"
     marks.mkdir()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
-    p = subprocess.Popen([sys.executable, str(tmp_path / "driver.py"), str(marks), str(worker_boot_s)],
+    p = subprocess.Popen([sys.executable, str(tmp_path / "driver.py"), str(marks), boot],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
                          start_new_session=True)  # its own group: the signal a terminal sends on Ctrl-C
     try:
         assert p.stdout.readline() == "mapping\n"
-        when(marks)
-        t = time.monotonic()
+        wait_for(lambda: ready(marks), "the workers")
         os.killpg(p.pid, signal.SIGINT)
-        out, err = p.communicate(timeout=20)
-        took = time.monotonic() - t
-        deadline = time.monotonic() + 5
-        while live_members(p.pid) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not live_members(p.pid), "a worker outlived the interrupted parent"
+        out, err = p.communicate(timeout=HANG_GUARD_S)  # the units never end: only a stop ends the run
+        wait_for(lambda: not live_members(p.pid), "the process group to empty")
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
-    return subprocess.CompletedProcess(p.args, p.returncode, out, err), took
+    return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
 def test_ctrl_c_stops_busy_local_workers(tmp_path):
-    """Ctrl-C while both workers run a 30 s unit: the parent stops them at once, no tracebacks
+    """Ctrl-C while both workers run a unit that never ends: the parent stops them, no tracebacks
     (workers ignore SIGINT; no CancelledError from the on_done callbacks of cancelled units)."""
-    def both_started(marks):
-        deadline = time.monotonic() + 30
-        while len(list(marks.glob("start-*"))) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
-    r, took = _interrupt(tmp_path, 0, both_started)
+    r = _interrupt(tmp_path, "run", lambda marks: len(list(marks.glob("start-*"))) == 2)
     assert r.returncode == 130, r.stderr
     assert r.stderr == "", r.stderr
-    assert took < 10  # the units sleep 30 s: they were stopped, not waited for
-    time.sleep(0.5)
+    pids = [int(p.read_text()) for p in (tmp_path / "marks").glob("start-*")]
+    assert len(pids) == 2 and not [pid for pid in pids if pid_alive(pid)]
     assert not list((tmp_path / "marks").glob("done-*"))
 
 
 def test_ctrl_c_while_workers_start(tmp_path):
-    """Ctrl-C while the workers are still booting: they start with SIGINT blocked, so none
-    prints a KeyboardInterrupt (the parent stops them)."""
-    def booting(marks):
-        deadline = time.monotonic() + 30
-        while len(list(marks.glob("boot-*"))) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
-    r, took = _interrupt(tmp_path, 30, booting)
+    """Ctrl-C while the workers are still booting (held in their import): they start with SIGINT
+    blocked, so none prints a KeyboardInterrupt (the parent stops them)."""
+    r = _interrupt(tmp_path, "hold", lambda marks: len(list(marks.glob("boot-*"))) == 2)
     assert r.returncode == 130, r.stderr
     assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr
-    boots = [p.read_text() for p in (tmp_path / "marks").glob("boot-*")]
-    assert boots == ["True", "True"]  # SIGINT blocked from the first instruction on
-    assert not list((tmp_path / "marks").glob("start-*")) and took < 10
+    boots = {int(p.name.split("-")[1]): p.read_text() for p in (tmp_path / "marks").glob("boot-*")}
+    assert list(boots.values()) == ["True", "True"]  # SIGINT blocked from the first instruction on
+    assert not [pid for pid in boots if pid_alive(pid)]
+    assert not list((tmp_path / "marks").glob("start-*"))
 
 
 def sigint_state(_) -> tuple[bool, bool]:

@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 
 from datagen.storage import LOCK_NAME
-from scale_support import PANORAMAS
-from test_executor import live_members
+from conftest import SAMPLE_PANORAMAS as PANORAMAS, live_members
 
 DATAGEN = [sys.executable, "-m", "datagen"]
+HANG_GUARD_S = 120  # waits here are for events (a unit done, a worker inside a write); this ends a hang
 
 
 def tree(d: Path) -> dict[str, str]:
@@ -35,64 +35,23 @@ def many_panos(tmp_path_factory):
     return folder
 
 
-def _args(panos, out):
-    return ["render", "--panoramas", str(panos), "--out", str(out), "--views-per-pano", "60",
-            "--size", "96", "--panos-per-shard", "1", "--workers", "2"]
-
-
-@pytest.mark.slow  # three renders: ~6 s quiet, ~14 s on a loaded machine
-def test_ctrl_c_during_render_then_resume(many_panos, tmp_path):
-    ref, out = tmp_path / "ref", tmp_path / "out"
-    r = subprocess.run(DATAGEN + _args(many_panos, ref), capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-
-    p = subprocess.Popen(DATAGEN + _args(many_panos, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)  # a group of its own, as a terminal's job
-    try:
-        first = out / "parts" / "views-000000.parquet"  # a unit's last file: one unit is complete
-        deadline = time.monotonic() + 120
-        while not first.exists() and p.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert p.poll() is None, "finished before the interrupt"
-        os.killpg(p.pid, signal.SIGINT)  # what Ctrl-C does: the parent and its workers get it
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-    assert p.returncode == 130, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert "interrupted" in err and "rerun" in err
-    deadline = time.monotonic() + 5
-    while live_members(p.pid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not live_members(p.pid), "a worker outlived the interrupted render"
-    assert not list(out.rglob("*.tmp-*")), "temporaries left behind"
-    assert not (out / LOCK_NAME).exists()
-    kept = len(list((out / "parts").glob("views-*.parquet")))  # a unit's last file
-    assert 1 <= kept < 8
-
-    r = subprocess.run(DATAGEN + _args(many_panos, out), capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert f"resumed: {kept} of 8" in r.stdout
-    assert tree(out) == tree(ref)
-
-
 # ---- SIGTERM and SIGHUP (issue 16, item 9): like Ctrl-C ---------------------------------------------
 
 # Loaded at start-up by the command and by each of its workers (PYTHONPATH): in a worker, the unit
 # function named by DATAGEN_TEST_HOLD opens its output (a temporary file), says so, then waits to be
-# stopped; the command itself runs as it is.
+# stopped; the command itself runs as it is. A fourth field N lets render units 0..N-1 run as they are.
 HOLD_PY = '''
 import os
 spec = os.environ.get("DATAGEN_TEST_HOLD")
 if spec:
     import importlib, multiprocessing, time
-    module, name, marks = spec.split(";")
+    module, name, marks, *first = spec.split(";")
+    first = int(first[0]) if first else 0
     mod = importlib.import_module(module)
     real = getattr(mod, name)
 
     def held(unit):
-        if multiprocessing.parent_process() is None:
+        if multiprocessing.parent_process() is None or (name == "render_unit" and unit.index < first):
             return real(unit)
         from datagen import storage
         target = (storage.path(unit.out, "views", "views-%06d.tar" % unit.index) if name == "render_unit"
@@ -113,34 +72,61 @@ if spec:
 '''
 
 
-def _held_run(tmp_path, args, hold: str, preexec_fn=None):
-    """Start the command with a worker that will hold inside a write; wait until one does."""
+def _held_run(tmp_path, args, hold: str, preexec_fn=None, ready=lambda: True, first: int = 0):
+    """Start the command with a worker that will hold inside a write (render units from `first`
+    on); wait until one does and `ready()` holds."""
     hook, marks = tmp_path / "hook", tmp_path / "marks"
     hook.mkdir()
     marks.mkdir()
     (hook / "sitecustomize.py").write_text(HOLD_PY)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), *sys.path]),
-           "DATAGEN_TEST_HOLD": f"{hold};{marks}"}
+           "DATAGEN_TEST_HOLD": f"{hold};{marks};{first}"}
     p = subprocess.Popen(DATAGEN + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                          start_new_session=True, preexec_fn=preexec_fn)
-    deadline = time.monotonic() + 120
-    while not list(marks.glob("started-*")) and p.poll() is None and time.monotonic() < deadline:
+    deadline = time.monotonic() + HANG_GUARD_S
+    while not (list(marks.glob("started-*")) and ready()) and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert p.poll() is None and list(marks.glob("started-*")), "no worker started its unit"
+    assert p.poll() is None and list(marks.glob("started-*")) and ready(), "no worker started its unit"
     return p
 
 
 def _stopped(p, sig, group: bool):
     try:
         (os.killpg if group else os.kill)(p.pid, sig)  # `kill PID`, or a scheduler's kill of the group
-        _, err = p.communicate(timeout=60)
+        _, err = p.communicate(timeout=HANG_GUARD_S)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + HANG_GUARD_S
     while live_members(p.pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     return err
+
+
+def test_ctrl_c_during_render_then_resume(many_panos, tmp_path):
+    """Ctrl-C to the whole group once a unit is complete and a worker is half-way through writing
+    another's shard: exit 130, one line, no worker left, no temporaries, the lock released, exactly
+    the complete unit kept; a rerun resumes it and gives the bytes of an uninterrupted run."""
+    args = lambda out, w: ["render", "--panoramas", str(many_panos), "--out", str(out), "--views-per-pano",  # noqa: E731
+                           "8", "--size", "64", "--panos-per-shard", "1", "--workers", w]
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    r = subprocess.run(DATAGEN + args(ref, "1"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    first = out / "parts" / "views-000000.parquet"  # unit 0 runs as it is; its part is its last file
+    p = _held_run(tmp_path, args(out, "2"), "datagen.views.render;render_unit", ready=first.exists, first=1)
+    assert list(out.rglob("*.tmp-*")), "no worker was writing"
+    err = _stopped(p, signal.SIGINT, group=True)  # what Ctrl-C does: the parent and its workers get it
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "interrupted" in err and "rerun" in err
+    assert not live_members(p.pid), "a worker outlived the interrupted render"
+    assert not list(out.rglob("*.tmp-*")), "temporaries left behind"
+    assert not (out / LOCK_NAME).exists()
+    assert sorted(q.name for q in (out / "parts").glob("views-*.parquet")) == ["views-000000.parquet"]
+    r = subprocess.run(DATAGEN + args(out, "2"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "resumed: 1 of 8" in r.stdout
+    assert tree(out) == tree(ref)
 
 
 def _views_in_row_groups(out: Path, rows: int) -> None:
@@ -219,7 +205,7 @@ def test_an_ignored_sighup_stays_ignored(many_panos, tmp_path):
         os.kill(p.pid, signal.SIGHUP)
         os.kill(p.pid, signal.SIGTERM)
         os.kill(p.pid, signal.SIGCONT)
-        _, err = p.communicate(timeout=60)
+        _, err = p.communicate(timeout=HANG_GUARD_S)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
@@ -240,7 +226,7 @@ def test_a_signal_another_thread_takes_still_stops_the_command(many_panos, tmp_p
         tid = int(next((tmp_path / "marks").glob(f"thread-{p.pid}-*")).name.split("-")[2])
         assert tid != p.pid
         os.kill(tid, signal.SIGTERM)
-        _, err = p.communicate(timeout=60)
+        _, err = p.communicate(timeout=HANG_GUARD_S)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)

@@ -30,7 +30,6 @@ from datagen.shards.tar import read_shard
 from datagen.views.render import render_dataset
 
 from conftest import sample_dir
-from scale_support import bucket, s3_endpoint  # noqa: F401  (fixtures)
 
 PAIR = dict(shard_size=16, test_pairs=10, seed=7, workers=1, progress=False)
 BATCH_KEYS = ("img1", "img2", "rel_yaw_bin", "pitch1_bin", "pitch2_bin", "rotation", "overlap")

@@ -20,7 +20,6 @@ from datagen.cli import app
 from datagen.runtime.locks import STALE_LOCK_HOURS, output_lock
 from datagen.storage import LOCK_NAME
 from datagen.views.render import render_dataset
-from scale_support import bucket, panos, s3_endpoint  # noqa: F401  (fixtures)
 
 HOLD = """
 import sys, time

@@ -25,7 +25,6 @@ from datagen.pairs.select import select_pairs
 from datagen.pairs.stage import pair_dataset
 from datagen.shards import manifest
 from datagen.shards.layout import VIEW_SCHEMA
-from scale_support import ray_session  # noqa: F401  (fixture)
 from test_pair import load_pairs, street_dir  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -29,20 +29,13 @@ def sample_panorama(name: str = "interior") -> np.ndarray:
     return read_panorama(sample_panorama_path(name))
 
 
-def pixel_centres(width: int):
-    """(lon, lat) grids of an equirectangular panorama's pixel centres, from the stated convention."""
-    lon = (np.arange(width) + 0.5) / width * 360.0 - 180.0
-    lat = 90.0 - (np.arange(width // 2) + 0.5) / (width // 2) * 180.0
-    return np.meshgrid(lon, lat)
-
-
 def marker_panorama(lon: float, lat: float, width: int = 1024, sigma_px: float = 1.2) -> np.ndarray:
     """Black panorama with a small round spot centred exactly at (lon, lat).
 
     The spot is round on the sphere (its intensity falls with the angle to the centre), so
     near a pole it is wide in the panorama but still round, and centred, in any crop.
     """
-    cos = ref.direction(*pixel_centres(width)) @ ref.direction(lon, lat)
+    cos = ref.direction(*ref.pixel_centres(width)) @ ref.direction(lon, lat)
     ang = np.arccos(np.clip(cos, -1, 1))
     sigma = sigma_px * 2 * np.pi / width
     img = np.round(255 * np.exp(-(ang ** 2) / (2 * sigma ** 2))).astype(np.uint8)
@@ -123,7 +116,7 @@ def test_yaw_pitch_roll_move_content_as_the_conventions_say():
 def smooth_panorama(width: int = 1024, seed: int = 0) -> np.ndarray:
     """Random but smooth, continuous across the seam and over the poles (a sum of spherical waves)."""
     rng = np.random.default_rng(seed)
-    d = ref.direction(*pixel_centres(width))
+    d = ref.direction(*ref.pixel_centres(width))
     chans = []
     for _ in range(3):
         k = rng.normal(size=(6, 3)) * 4
@@ -251,50 +244,18 @@ def test_fine_checkerboard_does_not_alias(monkeypatch):
     assert naive.std() > 40
 
 
-def direction_panorama(width: int) -> np.ndarray:
-    """A float32 panorama whose pixels hold their own unit direction (x, y, z).
-
-    Bilinear interpolation of these between pixel centres is the direction at the sampled point
-    to ~1e-5 rad, and across a pole the padding's opposite-meridian rows continue it exactly, so a
-    crop of it shows, per pixel, where the renderer really sampled: the map, the padding and the
-    remap together, with no knowledge of the sampler's internal offsets.
-    """
-    return ref.direction(*pixel_centres(width)).astype(np.float32)
-
-
-def random_views(n: int, seed: int):
-    """(yaw, pitch, roll), (heading, pano pitch, pano roll): every third near a pole, every other
-    one rolled, every fourth from a turned and tilted panorama."""
-    rng = np.random.default_rng(seed)
-    for i in range(n):
-        view = (rng.uniform(-180, 180), rng.uniform(-90, 90) if i % 3 == 0 else rng.uniform(-30, 30),
-                rng.uniform(-180, 180) if i % 2 else 0.0)
-        pano = (rng.uniform(-180, 180), rng.uniform(-20, 20), rng.uniform(-20, 20)) if i % 4 == 1 else (0.0, 0.0, 0.0)
-        yield view, pano
-
-
-def sampled_direction_error_px(sampler: PanoramaSampler, view, pano) -> float:
-    """Largest angle, in level pixels, between where a crop of `direction_panorama` sampled and
-    the reference renderer's ray through the same pixel."""
-    got = sampler.render(*view, heading_deg=pano[0], pano_pitch_deg=pano[1], pano_roll_deg=pano[2])
-    got = got.astype(np.float64)
-    want = ref.camera_rays(sampler.width, sampler.height, sampler.fov_deg) @ ref.camera_to_panorama(*view, *pano).T
-    ang = np.arctan2(np.linalg.norm(np.cross(got, want), axis=-1), (got * want).sum(-1))  # exact for small angles
-    return float(ang.max() * sampler.level_shape[1] / (2 * np.pi))
-
-
 # worst error measured (wide source with coarse map / one-turn source), in level pixels: cv2.remap
 # quantises positions to 1/32 px, cv2's atan2 errs by ~1e-4 rad, the coarse map by <0.05 px
 @pytest.mark.parametrize("width,height,fov,pano_width,coarse,tol", [(256, 256, 90.0, 1024, True, 0.13),   # 0.052
                                                                     (200, 120, 60.0, 2048, True, 0.2),    # 0.080
                                                                     (64, 64, 150.0, 512, False, 0.025)])  # 0.0096
 def test_sampled_directions_match_the_reference_rays(width, height, fov, pano_width, coarse, tol, source_mode):
-    s = PanoramaSampler(direction_panorama(pano_width), width, height, fov)
+    s = PanoramaSampler(ref.direction_panorama(pano_width), width, height, fov)
     worst = 0.0
-    for view, pano in random_views(40, 3):
+    for view, pano in ref.random_views(40, 3):
         # the rotation itself, against the reference's camera model built from the stated signs
         assert np.allclose(s.rotation(*view, *pano), ref.camera_to_panorama(*view, *pano), atol=1e-12)
-        worst = max(worst, sampled_direction_error_px(s, view, pano))
+        worst = max(worst, ref.sampled_direction_error_px(s, view, pano))
     assert worst < tol, worst
     if source_mode == "wide" and coarse:
         assert 0 < s.coarse_views < 40  # both map paths were checked
@@ -347,24 +308,9 @@ def test_sample_panorama_crops_match_the_reference(path, crop):
         assert value >= min_psnr and shift <= max_shift, (path.name, view, tilt, round(value, 2), round(shift, 4))
 
 
-def textured_panorama(width: int = 1024, seed: int = 0) -> np.ndarray:
-    """Band-limited random texture (24 spherical waves per channel, periods of ~8 to 50 pixels):
-    continuous over the seam and the poles, and detailed enough to register to 1e-3 px."""
-    rng = np.random.default_rng(seed)
-    d = ref.direction(*pixel_centres(width)).astype(np.float32)
-    chans = []
-    for _ in range(3):
-        k = rng.normal(size=(24, 3))
-        k *= rng.uniform(20, 120, (24, 1)) / np.linalg.norm(k, axis=1, keepdims=True)
-        ph = rng.uniform(0, 2 * np.pi, 24)
-        chans.append(np.sin(d @ k.T.astype(np.float32) + ph.astype(np.float32)).sum(-1, dtype=np.float64))
-    img = np.dstack(chans)
-    return np.round((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
-
-
 @pytest.fixture(scope="module")
 def textured():
-    return textured_panorama()
+    return ref.textured_panorama()
 
 
 # crop -> (min PSNR dB, max shift px); measured over both source layouts: 256 px >= 57.9 dB,
@@ -379,7 +325,7 @@ TEXTURED_CROPS = {"256px-90deg": ((256, 256, 90.0), 54.0, 0.01),
 @pytest.mark.parametrize("crop", TEXTURED_CROPS)
 def test_textured_panorama_crops_match_the_reference(crop, textured, source_mode):
     (width, height, fov), min_psnr, max_shift = TEXTURED_CROPS[crop]
-    views = list(random_views(12, 5))
+    views = list(ref.random_views(12, 5))
     for (view, tilt), (value, shift) in zip(views, compare_with_reference(textured, width, height, fov, views)):
         assert value >= min_psnr and shift <= max_shift, (view, tilt, round(value, 2), round(shift, 4))
 
@@ -387,7 +333,7 @@ def test_textured_panorama_crops_match_the_reference(crop, textured, source_mode
 def test_registration_reads_a_known_quarter_pixel_shift(textured):
     """The measure has teeth: the reference crop with its pixel centres moved by +1/4 px (content
     moves left and up by 1/4 px) is read as (-0.25, -0.25) within 0.01 px (measured: 0.009)."""
-    for view, tilt in list(random_views(8, 7)):
+    for view, tilt in list(ref.random_views(8, 7)):
         kw = dict(heading_deg=tilt[0], pano_pitch_deg=tilt[1], pano_roll_deg=tilt[2])
         a = ref.render(textured, *view, **kw)
         b = ref.render(textured, *view, centre=0.75, **kw)

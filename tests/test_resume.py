@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 
-from scale_support import panos  # noqa: F401  (fixture)
 
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]
 KILLS = 3  # per stage

@@ -13,7 +13,7 @@ from datagen.loader.pairloader import PairLoader
 from datagen.pairs.stage import pair_dataset
 from datagen.views.render import render_dataset
 from datagen.shards.verify import verify_dataset
-from scale_support import PANORAMAS, bucket, ray_session, s3_endpoint  # noqa: F401  (fixtures)
+from conftest import SAMPLE_PANORAMAS as PANORAMAS
 
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]
 RENDER = dict(views_per_pano=4, size=64, panos_per_shard=1, progress=False)

@@ -9,7 +9,6 @@ from pathlib import Path
 from datagen.pairs.stage import pair_dataset
 from datagen.views.render import render_dataset
 from datagen.shards.verify import verify_dataset
-from scale_support import panos, ray_session  # noqa: F401  (fixtures)
 
 
 def tree(d: Path) -> dict[str, str]:

@@ -12,7 +12,6 @@ import pytest
 
 from datagen import DatagenError, storage
 from datagen.shards.tar import read_shard, write_shard
-from scale_support import bucket, s3_endpoint  # noqa: F401  (fixtures)
 
 
 # ---- object storage (moto's S3 server) -----------------------------------------------------------

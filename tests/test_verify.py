@@ -15,7 +15,7 @@ import pytest
 from datagen import DatagenError
 from datagen.shards.tar import read_shard, write_shard
 from datagen.shards.verify import verify_dataset
-from scale_support import PANORAMAS
+from conftest import SAMPLE_PANORAMAS as PANORAMAS
 
 
 @pytest.fixture(scope="module")

@@ -215,6 +215,8 @@ def train_cmd(
                                               "epoch-wise linear decay) or half (held half the steps, then linear)."),
     encoder_pass: Optional[str] = typer.Option(None, "--encoder-pass", help="separate (default, the reference: "
                                                "BatchNorm statistics per image set) or joint (one pass over both)."),
+    width: Optional[float] = typer.Option(None, "--width", help="Encoder width multiplier in (0, 1] (default 1, "
+                                          "the reference; 0.125 for CPU-sized runs)."),
 ) -> None:
     """Train the dense-correlation-volume rotation model (multi-GPU: torchrun --nproc-per-node N)."""
     import os
@@ -224,7 +226,7 @@ def train_cmd(
         s = train(data, out, epochs=epochs, steps=steps, batch_size=batch_size, lr=lr, image_size=image_size,
                   workers=workers, seed=seed, resume=resume, overwrite=overwrite,
                   checkpoint_every=checkpoint_every, device=device, progress=sys.stderr.isatty(),
-                  preset=preset, lr_schedule=lr_schedule, encoder_pass=encoder_pass)
+                  preset=preset, lr_schedule=lr_schedule, encoder_pass=encoder_pass, width=width)
     if int(os.environ.get("RANK", 0)) == 0:
         typer.echo(f"trained {s['steps']}/{s['total_steps']} steps ({s['parameters']:,} parameters, {s['device']}, "
                    f"{s['amp']}) at {s['pairs_per_s']:.1f} pairs/s; last loss {s['loss']:.3f} -> {s['run']}")

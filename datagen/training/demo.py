@@ -35,14 +35,18 @@ DEMO = dict(steps=300, image_size=64, batch_size=8, views_per_pano=100, view_siz
             synth_scenes=20, synth_test=2, synth_width=512, synth_seed=0, real_test="interior",
             test_pairs=400, lr=5e-4, workers=0)
 REAL, SYNTH = "real", "synth"
+# The shipped panoramas the demo trains and tests on: the split rule and the figures in
+# docs/training.md were fixed on these three (two outdoor for training, interior held out).
+DEMO_PANORAMAS = ("city", "courtyard", "interior")
 
 
 def demo_catalog(folder, *, synth_scenes: int, synth_width: int, synth_seed: int) -> Path:
-    """The embedded default's panoramas in one catalog: the shipped real panoramas plus one synthetic
-    panorama in each of `synth_scenes` street and `synth_scenes` room scenes. No positions: the demo
-    pairs views of one panorama only."""
+    """One catalog: the shipped real panoramas of DEMO_PANORAMAS plus one synthetic panorama in each
+    of `synth_scenes` street and `synth_scenes` room scenes. No positions: the demo pairs views of
+    one panorama only."""
     folder = Path(folder)
-    rows = [(p.pano_id, p.path, p.scene_id, p.heading_deg) for p in load_catalog(None).panoramas]
+    rows = [(p.pano_id, p.path, p.scene_id, p.heading_deg) for p in load_catalog(None).panoramas
+            if p.pano_id in DEMO_PANORAMAS]
     for kind in ("street", "room"):
         sub = folder / kind
         synth_dataset(sub, kind=kind, n_panos=synth_scenes, n_scenes=synth_scenes, width=synth_width,

@@ -49,7 +49,7 @@ LR_SCHEDULES = ("reference", "half")
 # What a run saved before these options existed trained with: its resume keeps them.
 LEGACY = dict(beta1=0.5, beta2=0.9, weight_decay=0.0, lr_schedule="half", step_epoch=10, encoder_pass="joint")
 # Architecture and data shape: fixed for a run once it has a checkpoint.
-FIXED_ON_RESUME = ("image_size", "skips", "feat_channels", "zdim")
+FIXED_ON_RESUME = ("image_size", "skips", "width", "feat_channels", "zdim")
 
 
 def reference_lr_factor(step: int, total: int, lr: float, lr_min: float, epochs: int, step_epoch: int) -> float:
@@ -169,6 +169,8 @@ def _options(out: Path, opts: dict, resume: bool, overwrite: bool,
         cfg = {**DEFAULTS, **preset_options(preset), **given}
         if preset:
             cfg["preset"] = preset
+    if isinstance(cfg["width"], bool) or not (isinstance(cfg["width"], (int, float)) and 0 < cfg["width"] <= 1):
+        raise DatagenError(f"width {cfg['width']!r} must lie in (0, 1] (1 is the reference model)")
     if cfg["image_size"] % 64:
         raise DatagenError(f"image size {cfg['image_size']} must be a multiple of 64")
     if cfg["lr_schedule"] not in LR_SCHEDULES:
@@ -356,7 +358,7 @@ def train(data, out, *, loader: Iterable | None = None, resume: bool = False, ov
     lr_min, beta1, beta2, weight_decay, lr_schedule ("reference": the reference's epoch-wise linear
     decay laid out on `epochs` (default 20) with step_epoch; "half": held for half the steps, then
     linear to lr_min), image_size, encoder_pass, feat_channels, zdim, workers, seed, shuffle_buffer,
-    skips, log_every, checkpoint_every, threads. `preset` (a key of datagen.training.recipes.PRESETS)
+    skips, width (the encoder's width multiplier, 1 = the reference), log_every, checkpoint_every, threads. `preset` (a key of datagen.training.recipes.PRESETS)
     sets a reference configuration's options first; those given override it.
     `loader` replaces the PairLoader (any iterable of batch dicts; set_epoch / state_dict /
     load_state_dict / len are used when present). Checkpoints: every `checkpoint_every` steps and at
