@@ -23,7 +23,7 @@ demo-train: install
 	$(DATAGEN) demo-train --out $(DEMO)-train --overwrite
 
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 bench: install
 	$(PY) bench/render.py

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from datagen.loader import PairLoader
-from datagen.loader.slots import IMAGENET_MEAN, IMAGENET_STD, normalise
+from datagen import DatagenError
+from datagen.loader.slots import IMAGENET_MEAN, IMAGENET_STD, normalise, on_device_normalise
 from datagen.model.device import amp_dtype, pick_device
 
 torch.set_num_threads(2)
@@ -68,7 +69,7 @@ def test_amp_dtype_is_none_off_cuda_and_pick_device_honours_cpu():
     assert pick_device("cpu") == torch.device("cpu")
     if not torch.cuda.is_available():
         assert pick_device(None) == torch.device("cpu")
-        with pytest.raises(Exception, match="CUDA is not available"):
+        with pytest.raises(DatagenError, match="CUDA is not available"):
             PairLoader("unused", device="cuda")
 
 
@@ -84,14 +85,17 @@ def test_loader_with_device_cpu_gives_the_same_batches(smoke):
             assert torch.equal(x[k], y[k])
 
 
-def test_on_device_normalisation_formula_matches_the_cpu_planes():
-    """The CUDA branch of slots.to_tensors does x.float() * scale + shift on the device; its CPU twin
-    is the same formula in torch on the CPU, against the CPU path (cv2) and a plain oracle."""
+def test_on_device_normalisation_matches_the_cpu_planes():
+    """The CUDA branch of slots.to_tensors normalises on the device (slots.on_device_normalise); run
+    on the CPU it agrees with the CPU path (cv2) and a plain oracle, with and without normalize."""
     g = np.random.default_rng(0)
     u8 = g.integers(0, 256, (2, 3, 8, 8), dtype=np.uint8)
     oracle = (u8 / 255.0 - IMAGENET_MEAN.reshape(1, 3, 1, 1)) / IMAGENET_STD.reshape(1, 3, 1, 1)
-    scale = torch.as_tensor(1 / (IMAGENET_STD * 255)).reshape(1, 3, 1, 1)
-    shift = torch.as_tensor(-IMAGENET_MEAN / IMAGENET_STD).reshape(1, 3, 1, 1)
-    on_device = torch.from_numpy(u8).float().mul_(scale).add_(shift).numpy()
-    np.testing.assert_allclose(on_device, oracle, atol=1e-5)
+    got = on_device_normalise(torch.from_numpy(u8), torch.device("cpu"))
+    assert got.dtype == torch.float32
+    np.testing.assert_allclose(got.numpy(), oracle, atol=1e-5)
     np.testing.assert_allclose(normalise(u8), oracle, atol=1e-5)
+    plain = on_device_normalise(torch.from_numpy(u8), torch.device("cpu"), normalize=False).numpy()
+    np.testing.assert_allclose(plain, u8 / 255.0, atol=1e-6)
+    np.testing.assert_allclose(normalise(u8, normalize=False), u8 / 255.0, atol=1e-6)
+

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from datagen import storage
+from datagen import DatagenError, storage
 from datagen.loader.pairloader import PairLoader
 from datagen.pairs.stage import pair_dataset
 from datagen.views.render import render_dataset
@@ -90,6 +90,6 @@ def test_csv_catalog_on_s3_and_ray_writes(bucket, panos, ray_session):
 
 def test_missing_remote_panorama_is_a_clear_error(bucket):
     storage.write_text(f"{bucket}/c.csv", "pano_id,path\na,nothere.jpg\n")
-    with pytest.raises(Exception, match="nothere.jpg"):
+    with pytest.raises(DatagenError, match="nothere.jpg"):
         render_dataset(f"{bucket}/c.csv", f"{bucket}/o", workers=1, **RENDER)
     assert storage.listdir(f"{bucket}/o/views") == []

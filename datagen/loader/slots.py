@@ -167,6 +167,14 @@ def normalise(images: np.ndarray, normalize: bool = True, out: np.ndarray | None
     return out
 
 
+def on_device_normalise(images: torch.Tensor, device: torch.device, normalize: bool = True) -> torch.Tensor:
+    """uint8 images (..., 3, H, W) -> float32 on `device`, normalised there: x * scale + shift (the CUDA
+    branch of to_tensors; on the CPU it gives what `normalise` gives, which the tests check)."""
+    scale, shift = ((torch.as_tensor(a, device=device) for a in (_SCALE, _SHIFT)) if normalize else
+                    (torch.tensor(1 / 255, device=device), torch.tensor(0.0, device=device)))
+    return images.to(device, non_blocking=True).float().mul_(scale).add_(shift)
+
+
 def to_tensors(batch: dict, normalize: bool = True, device: torch.device | None = None,
                ring: SlotRing | None = None) -> dict:
     """The numpy batch as torch tensors on `device`. The images are already final on the CPU (the
@@ -186,10 +194,8 @@ def to_tensors(batch: dict, normalize: bool = True, device: torch.device | None 
     for k, v in batch.items():
         out[k] = torch.from_numpy(v) if isinstance(v, np.ndarray) else v
     if cuda:
-        scale, shift = ((torch.as_tensor(a, device=device) for a in (_SCALE, _SHIFT)) if normalize else
-                        (torch.tensor(1 / 255, device=device), torch.tensor(0.0, device=device)))
         for k in ("img1", "img2"):
-            out[k] = out[k].to(device, non_blocking=True).float().mul_(scale).add_(shift)
+            out[k] = on_device_normalise(out[k], device, normalize)
     if device is not None:
         out = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in out.items()}
     return out

@@ -93,7 +93,8 @@ def _label(img: np.ndarray, text: str, y: int = 16) -> None:
 
 
 def choose_pairs(pairs: dict, n: int, seed: int) -> list[int]:
-    """n pairs, cross-panorama ones first in line when there are any, deterministic from seed."""
+    """n pairs, deterministic from seed: same- and cross-panorama ones in turn (a same one first)
+    while both last, then whichever kind is left."""
     k = len(pairs["pair_id"])
     perm = stream(seed, "preview").permutation(k)
     cross = [i for i in perm if pairs["pano1"][i] != pairs["pano2"][i]]
