@@ -16,6 +16,7 @@ from __future__ import annotations
 import re
 import shlex
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -156,3 +157,27 @@ def test_py_small_replacements_all_apply():
     code = "".join(c for _, lang, c, mark in RUN if lang == "python")
     for old in PY_SMALL:
         assert old in code, f"no python block has {old!r}"
+
+
+def test_every_mutant_has_a_recorded_verdict():
+    """docs/reliability.md's table has one row per mutant bench/mutants.py defines, with a verdict."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("bench_mutants", ROOT / "bench" / "mutants.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(mod)
+    finally:
+        del sys.modules[spec.name]
+    rows = {}
+    for line in (ROOT / "docs" / "reliability.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[2] in ("KILLED", "EQUIVALENT", "SURVIVED"):
+            assert cells[0] not in rows, f"two rows for mutant {cells[0]}"
+            rows[cells[0]] = cells[2]
+    names = [m.name for m in mod.MUTANTS]
+    assert len(names) == len(set(names))
+    missing = [n for n in names if n not in rows]
+    assert not missing, f"mutants without a verdict in docs/reliability.md: {missing}"
+    assert not [n for n in rows if n not in names], "rows for mutants bench/mutants.py no longer defines"
+    assert "SURVIVED" not in rows.values()

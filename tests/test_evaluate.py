@@ -111,10 +111,18 @@ def test_predict_keeps_each_pair_once():
     # a padded last batch repeats the first pairs
     p = predict(model, [batch(["a", "b", "a"]), batch(["c", "a"])])
     assert p["pair_id"] == ["a", "b", "c"] and p["rel_yaw"].shape == (3, 360)
-    t = evaluate_model(model, None, loader=[batch(["a", "b"]), batch(["c", "a"])], baselines=True)
+    batches = [batch(["a", "b"]), batch(["c", "a"])]
+    seen = predict(model, [dict(b) for b in batches])
+    t = evaluate_model(model, None, loader=[dict(b) for b in batches], baselines=True)
     assert t["n"] == 3 and t["constant"]["rotation"]["all"]["mean"] == pytest.approx(0.0, abs=1e-5)
-    # true angles fall back to the label bins' centres: (10.5, 0.5, 0.5)
-    assert set(t) >= {"rotation", "rotation_top2", "rel_yaw", "pitch1", "pitch2"}
+    # true angles fall back to the label bins' centres: (10.5, 0.5, 0.5); each head's error, worked
+    # out here from the argmax bin (bin b's centre is b - 179.5 degrees), once per pair
+    for head, true in (("rel_yaw", 10.5), ("pitch1", 0.5), ("pitch2", 0.5)):
+        pred = seen[head].argmax(1) - 179.5
+        err = np.abs((pred - true + 180.0) % 360.0 - 180.0)
+        assert t[head]["all"]["n"] == 3
+        assert t[head]["all"]["mean"] == pytest.approx(err.mean(), abs=1e-9), head
+        assert t[head]["all"]["median"] == pytest.approx(np.median(err), abs=1e-9), head
 
 
 def test_true_angles_come_from_a_version_checked_pairs_table(tmp_path):

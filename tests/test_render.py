@@ -159,20 +159,18 @@ def test_rerun_resumes_completed_units_only(tmp_path, panos):
 
 
 def test_rerun_after_a_panorama_changed_keeps_no_stale_views(tmp_path, panos):
-    """Resume keeps a unit only for the same inputs: a panorama replaced between runs is rendered
-    again (or the rerun is refused naming it, and --overwrite renders it again), and the folder
-    ends as a fresh render of the new panoramas would."""
+    """Resume keeps a unit only for the same inputs: the rerun after a panorama was replaced is
+    refused naming it, --overwrite renders it again, and the folder ends as a fresh render of the
+    new panoramas would."""
     src = tmp_path / "panos"
     shutil.copytree(panos, src)
     out, fresh = tmp_path / "o", tmp_path / "fresh"
     render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
     img = cv2.imread(str(src / "city.jpg"))
     cv2.imwrite(str(src / "city.jpg"), img[:, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])  # other pixels, other size
-    try:
+    with pytest.raises(DatagenError, match=r"city\.jpg: panorama changed since the last run .*use --overwrite"):
         render_dataset(src, out, workers=1, panos_per_shard=1, **SMALL)
-    except DatagenError as e:
-        assert "city.jpg" in str(e)
-        render_dataset(src, out, workers=1, panos_per_shard=1, overwrite=True, **SMALL)
+    render_dataset(src, out, workers=1, panos_per_shard=1, overwrite=True, **SMALL)
     render_dataset(src, fresh, workers=1, panos_per_shard=1, **SMALL)
     assert files(out) == files(fresh)
 
@@ -423,10 +421,7 @@ def test_rerun_after_a_panorama_changed_is_refused_not_resumed(tmp_path, panos, 
     assert f"error: {d / f'interior.{ext}'}: panorama changed since the last run" in r.output
     assert "--overwrite" in r.output and "resumed" not in r.output
     assert files(out) == before  # nothing touched
-    r = cli(*args, "--overwrite")
-    if ext == "jpg" and r.exit_code == 2:  # the flipped bit may also be damage libjpeg reports
-        assert "damaged image data" in r.output
-        return
+    r = cli(*args, "--overwrite")  # the flipped bit is one libjpeg decodes without a warning (measured)
     assert r.exit_code == 0 and "resumed" not in r.output, r.output
     after = files(out)
     assert after["views/views-000000.tar"] == before["views/views-000000.tar"]  # city: same bytes
