@@ -65,9 +65,8 @@ clock = time.perf_counter
 
 
 def panorama_files() -> list[Path]:
-    """The five shared samples (beside the project, or /work/shared), else the three embedded ones."""
-    for folder in (ROOT.parent / "shared" / "panoramas", Path("/work/shared/panoramas"),
-                   ROOT / "datagen" / "data" / "panoramas"):
+    """The five sample panoramas the package ships (copies of the shared CC0 ones)."""
+    for folder in (ROOT / "datagen" / "data" / "panoramas",):
         if folder.is_dir():
             return sorted(folder.glob("*.jpg"))
     raise SystemExit("no sample panoramas found")

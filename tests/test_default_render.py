@@ -1,6 +1,6 @@
 """The default camera's render is byte-identical to the one before per-view cameras existed.
 
-A small default render (the three embedded panoramas, 8 views each, 256 px, 90 deg, pinhole, roll 0)
+A small default render (the three panoramas embedded then, 8 views each, 256 px, 90 deg, pinhole, roll 0)
 is compared with digests recorded from main at commit 22938f5 (the last renderer without cameras):
 the sha256 of its view shards' JPEG members (key + bytes, shard order), and of their JSON members
 with only the fields that render wrote (views.parquet's newer camera columns stripped, the rest
@@ -29,6 +29,7 @@ REFERENCE_COMMIT = "22938f5"
 OPENCV = "5.1.0"  # cv2.__version__ the digests were made with
 JPEG_SHA256 = "05f53398826fe22b2055f922a1cc748ea0aa2598d9793bb5b08ed411a8e27eff"
 JSON_SHA256 = "d3f1254dc8f92b1794ac2c443c3f05ba0b1cc82635afaf98ec24c8de6282ef5d"
+PANORAMAS_THEN = ("city", "courtyard", "interior")
 FIELDS_THEN = ["view_id", "pano_id", "scene_id", "yaw_deg", "pitch_deg", "roll_deg", "fov_deg", "width", "height",
                "heading_deg", "pano_pitch_deg", "pano_roll_deg", "world_yaw_deg", "east_m", "north_m", "up_m",
                "rotation"]
@@ -39,7 +40,13 @@ def default_render_digests(out: Path) -> tuple[str, str, int]:
     from datagen.shards.tar import read_shard
     from datagen.views.render import render_dataset
 
-    render_dataset(None, out, views_per_pano=8, workers=1, progress=False)
+    # the three panoramas the package shipped then (it ships five now), as the embedded default cut them
+    import shutil
+    src = out.parent / "then"
+    src.mkdir()
+    for name in PANORAMAS_THEN:
+        shutil.copy(Path(__file__).resolve().parents[1] / "datagen" / "data" / "panoramas" / f"{name}.jpg", src)
+    render_dataset(src, out, views_per_pano=8, workers=1, progress=False)
     jpg, js, n = hashlib.sha256(), hashlib.sha256(), 0
     for shard in sorted((out / "views").glob("*.tar")):
         for key, parts in read_shard(shard):

@@ -210,17 +210,33 @@ def test_truncated_shard_skipped_and_counted(data, tmp_path, source):
     assert len(batches[0]) == len(batches[1]) == len(ranks[0]) > 0
     got = collections.Counter(flat(batches[0] + batches[1]))
     lost = {f"p{i:04d}" for i in range(7, 20)}
-    for ld in ranks:
-        assert ld.stats["corrupt_shards"] <= 1
-    assert sum(ld.stats["corrupt_shards"] for ld in ranks) >= 1
+    # both ranks' plans hold a part of the cut shard: each meets it once (measured: 1 and 1)
+    assert [ld.stats["corrupt_shards"] for ld in ranks] == [1, 1]
     skipped = sum(ld.stats["skipped_samples"] for ld in ranks)
-    assert 0 < skipped <= 13 and not (set(got) - ALL)
+    assert not (set(got) - ALL)
     if source == "list":  # found by the scan: the shard is left out of the plan
         assert ranks[0].num_samples == N - 13 and not set(got) & lost
     else:  # found while reading: the samples read before the cut are kept, the rest repeated
-        readable = lost & set(got)
-        assert len(readable) == 13 - skipped
-        assert sum(got.values()) - len(got) == sum(ld.stats["padded_samples"] for ld in ranks) - 0
+        whole = whole_samples_before_the_cut(bad.read_bytes())
+        assert len(whole) == 6  # half the bytes of 13 samples
+        assert lost & set(got) == whole and skipped == 13 - len(whole)
+        assert sum(got.values()) - len(got) == sum(ld.stats["padded_samples"] for ld in ranks)
+
+
+def whole_samples_before_the_cut(data: bytes) -> set[str]:
+    """The oracle, by Python's tarfile: the keys all of whose members (img1, img2, json) end
+    before the truncation."""
+    import io
+    import tarfile
+    members = collections.defaultdict(set)
+    with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tf:
+        try:
+            for m in tf:
+                if m.offset_data + m.size <= len(data):
+                    members[m.name.split(".", 1)[0]].add(m.name.split(".", 1)[1])
+        except tarfile.ReadError:
+            pass
+    return {k for k, v in members.items() if v == {"img1.jpg", "img2.jpg", "json"}}
 
 
 def test_tensors_rgb_and_normalisation(tmp_path):

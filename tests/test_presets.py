@@ -11,6 +11,9 @@ from typer.testing import CliRunner
 from datagen import DatagenError
 from datagen.cli import app
 from datagen.pipelines.presets import load_preset, preset_names, run_preset
+from conftest import sample_panorama_files
+
+EMBEDDED = len(sample_panorama_files())  # the panoramas the package ships: the embedded default
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -79,7 +82,7 @@ def test_run_render_only_preset_with_overrides(tmp_path):
     r = runner.invoke(app, ["run", str(p), "--out", str(out), "--seed", "7"])
     assert r.exit_code == 0, r.output
     render = json.loads((out / "dataset.json").read_text())["render"]
-    assert render["params"]["seed"] == 7 and render["params"]["size"] == 32 and render["views"] == 9
+    assert render["params"]["seed"] == 7 and render["params"]["size"] == 32 and render["views"] == 3 * EMBEDDED
     pitch = pq.read_table(out / "views.parquet")["pitch_deg"].to_numpy()
     assert pitch.min() >= -5 and pitch.max() <= 5
     assert not (out / "pairs.parquet").exists()
@@ -90,7 +93,7 @@ def test_run_renders_then_pairs(tmp_path):
     p.write_text("[render]\nviews_per_pano = 6\nsize = 32\nworkers = 1\n"
                  "[pair]\nmax_translation = 3.0\npairs_per_pano = 5\ntest_pairs = 2\nshard_size = 10\n")
     s = run_preset(p, tmp_path / "o", progress=False)
-    assert s.render.views == 18 and s.pair is not None
+    assert s.render.views == 6 * EMBEDDED and s.pair is not None
     pairs = pq.read_table(tmp_path / "o" / "pairs.parquet")
     assert pairs.num_rows > 0
     # the embedded samples have no positions: every pair is within one panorama
