@@ -104,7 +104,7 @@ def test_predict_keeps_each_pair_once():
     def batch(ids):
         n = len(ids)
         return {"img1": torch.randn(n, 3, 64, 64, generator=g), "img2": torch.randn(n, 3, 64, 64, generator=g),
-                "rel_yaw_bin": torch.full((n,), 190), "pitch1_bin": torch.full((n,), 180),
+                "rel_yaw_bin": torch.full((n,), 2), "pitch1_bin": torch.full((n,), 180),
                 "pitch2_bin": torch.full((n,), 180), "rotation": torch.eye(3).repeat(n, 1, 1),
                 "overlap": torch.zeros(n, dtype=torch.int64), "pair_id": ids}
 
@@ -115,9 +115,10 @@ def test_predict_keeps_each_pair_once():
     seen = predict(model, [dict(b) for b in batches])
     t = evaluate_model(model, None, loader=[dict(b) for b in batches], baselines=True)
     assert t["n"] == 3 and t["constant"]["rotation"]["all"]["mean"] == pytest.approx(0.0, abs=1e-5)
-    # true angles fall back to the label bins' centres: (10.5, 0.5, 0.5); each head's error, worked
-    # out here from the argmax bin (bin b's centre is b - 179.5 degrees), once per pair
-    for head, true in (("rel_yaw", 10.5), ("pitch1", 0.5), ("pitch2", 0.5)):
+    # true angles fall back to the label bins' centres: (-177.5, 0.5, 0.5), a yaw beside the seam so
+    # the errors must wrap; each head's error, worked out here from the argmax bin (bin b's centre
+    # is b - 179.5 degrees), once per pair
+    for head, true in (("rel_yaw", -177.5), ("pitch1", 0.5), ("pitch2", 0.5)):
         pred = seen[head].argmax(1) - 179.5
         err = np.abs((pred - true + 180.0) % 360.0 - 180.0)
         assert t[head]["all"]["n"] == 3

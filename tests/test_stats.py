@@ -41,9 +41,39 @@ def test_stats_counts_and_png(paired, tmp_path):
     assert lines[("train", "cross")][-1] == str(s.total(split="train", kind="cross"))
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 400 and img.shape[1] > 800
-    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 3  # something was drawn
+    # the first panel (top left) is the relative yaw's histogram: its train bars are the train
+    # pairs' shares per 5-degree bin, counted here from pairs.parquet, on the scale of the largest
+    # share of either split
+    share = {}
+    for split in ("train", "test"):
+        yaw = [r["rel_yaw_deg"] for r in recs if r["split"] == split]
+        share[split] = np.histogram(np.clip(yaw, -180, 180), bins=np.linspace(-180, 180, 73))[0] / len(yaw)
+    want = share["train"] / max(share["train"].max(), share["test"].max()) * PLOT_H
+    assert np.abs(train_bar_heights(img[:300, :640], 72) - want).max() <= 1.0
     dataset_stats(paired)
     assert (paired / "stats.png").exists()
+
+
+PLOT_LEFT, PLOT_TOP, PLOT_W, PLOT_H = 50, 30, 580, 230  # a 640 x 300 panel's plot area
+
+
+def train_bar_heights(panel: np.ndarray, bins: int) -> np.ndarray:
+    """Height in pixels of the train-coloured bar at each bin's middle column (0 where none)."""
+    from datagen.pairs.stats import SPLIT_COLOURS
+    heights = []
+    for i in range(bins):
+        x = PLOT_LEFT + int(round((i + 0.5) * PLOT_W / bins))
+        col = panel[PLOT_TOP:PLOT_TOP + PLOT_H + 1, x]
+        rows = np.flatnonzero(np.all(col == SPLIT_COLOURS["train"], axis=-1))
+        heights.append(PLOT_H - rows.min() if rows.size else 0)
+    return np.array(heights, float)
+
+
+def test_histogram_bars_are_the_shares_per_bin():
+    """Hand-made values: shares 1/4, 1/2, 0, 1/4 over four bins; the tallest bar spans the plot."""
+    from datagen.pairs.stats import histogram_panel
+    img = histogram_panel({"train": np.array([0.5, 1.5, 1.5, 3.5])}, 0, 4, 4, "t")
+    np.testing.assert_allclose(train_bar_heights(img, 4), [PLOT_H / 2, PLOT_H, 0, PLOT_H / 2], atol=1.0)
 
 
 def test_stats_missing(tmp_path):
