@@ -9,6 +9,9 @@ from datagen.model.checkpoint import load_checkpoint
 from datagen.training.train import lr_factor, train
 
 torch.set_num_threads(2)
+# The reduced-width encoder for tests of plumbing (resume, CLI, options), not of learning: the
+# same code paths at a fraction of the convolutions.
+PLUMBING_WIDTH = 0.125
 
 
 class TinyLoader:
@@ -85,7 +88,7 @@ def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
 def test_resume_continues_exactly(tmp_path, stop):
     # 4 steps over 3-batch epochs straight, vs `stop` steps (mid-epoch 0, or at its very end: the
     # loader is spent and the epoch not yet counted), then resumed to 4.
-    opts = dict(steps=4, image_size=64, log_every=1, checkpoint_every=0, seed=3)
+    opts = dict(steps=4, image_size=64, log_every=1, checkpoint_every=0, seed=3, width=PLUMBING_WIDTH)
     train(None, tmp_path / "a", loader=TinyLoader(noise=True), **opts)
     first = train(None, tmp_path / "b", loader=TinyLoader(noise=True), stop_after=stop, **opts)
     assert first["stopped_early"] and first["steps"] == stop
@@ -135,7 +138,7 @@ def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
     run = tmp_path / "run"
     cli = CliRunner()
     args = ["train", str(data), "--out", str(run), "--steps", "3", "--batch-size", "4", "--image-size", "64",
-            "--workers", "0", "--checkpoint-every", "0"]
+            "--workers", "0", "--checkpoint-every", "0", "--width", str(PLUMBING_WIDTH)]
     r = cli.invoke(app, args[:5] + ["2"] + args[6:])
     assert r.exit_code == 0, r.output
     assert "trained 2/2 steps" in r.output
@@ -147,6 +150,7 @@ def test_cli_train_resume_and_eval_on_real_pair_shards(tmp_path):
     ck = load_checkpoint(run / "checkpoint.pt")
     # the resumed run went on from the loader's saved place (a fresh loader would stand at batch 1)
     assert ck["step"] == 3 and (ck["loader"]["epoch"], ck["loader"]["batches"]) == divmod(3, nb)
+    assert json.loads((run / "config.json").read_text())["width"] == PLUMBING_WIDTH  # kept on resume
     r = cli.invoke(app, ["eval", str(run), str(data), "--workers", "0"])
     assert r.exit_code == 0, r.output
     table = json.loads((run / "eval.json").read_text())
@@ -354,7 +358,7 @@ def test_reference_schedule_steps_like_the_reference_scheduler():
 def test_train_uses_the_preset_betas_and_schedule(tmp_path):
     from datagen.training.train import reference_lr_factor
     train(None, tmp_path / "run", loader=FixedBatch(batch_size=2), steps=6, preset="sun360", image_size=64,
-          log_every=1, checkpoint_every=0)
+          log_every=1, checkpoint_every=0, width=PLUMBING_WIDTH)
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt", keys=("optimizer", "config"))
     group = state["optimizer"]["param_groups"][0]
     assert group["betas"] == (REF_BETA1, REF_BETA2) and group["weight_decay"] == REF_WD
