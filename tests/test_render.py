@@ -239,9 +239,9 @@ def test_cli_embedded_default_needs_no_panoramas(tmp_path):
     out = tmp_path / "o"
     r = cli("render", "--out", out, "--views-per-pano", 2, "--size", 32, "--workers", 1)
     assert r.exit_code == 0, r.output
-    assert "rendered 6 views of 3 panoramas" in r.output
+    assert "rendered 10 views of 5 panoramas" in r.output  # the five the package ships
     t = pq.read_table(out / "views.parquet")
-    assert sorted(set(t["pano_id"].to_pylist())) == ["city", "courtyard", "interior"]
+    assert sorted(set(t["pano_id"].to_pylist())) == ["city", "courtyard", "forest", "interior", "studio"]
     assert json.loads((out / "dataset.json").read_text())["render"]["catalog"]["kind"] == "embedded"
 
 
