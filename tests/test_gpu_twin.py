@@ -2,6 +2,7 @@
 the loader with an explicit device, amp_dtype off CUDA, the on-device normalisation's formula."""
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,9 @@ def test_smoke_run_trains_resumes_evaluates_and_reports(smoke):
     # On the CPU the "device" side is the same fp32 computation: the check must agree exactly.
     c = r["loss_check"]
     assert c["device_dtype"] == "fp32" and c["rel_diff"] == 0.0 and c["match"]
-    assert c["cpu_fp32"] == pytest.approx(log[0]["loss"], rel=0.3)  # same model init, another batch order
+    # The oracle for an untrained model: near-uniform logits give each of the three heads a cross-
+    # entropy of ln 360 (measured: 17.693 against 17.658, first step and loss check alike).
+    assert abs(log[0]["loss"] - 3 * math.log(360)) < 0.1 and abs(c["cpu_fp32"] - 3 * math.log(360)) < 0.1
 
 
 def test_loss_check_flags_a_mismatch(smoke, monkeypatch):
