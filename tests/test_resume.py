@@ -11,8 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-
-
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]
 KILLS = 3  # per stage
 
