@@ -67,9 +67,11 @@ RUN = [b for b in BLOCKS if b[1] in ("bash", "python") and b[3] is None]
 
 
 def commands(code: str) -> list[list[str]]:
-    """The datagen commands of a bash block (continuations joined, comments dropped, && split)."""
+    """The datagen commands of a bash block (continuations joined, also a synopsis's indented
+    `[--option]` lines, comments dropped, && split)."""
     out = []
-    for line in code.replace("\\\n", " ").splitlines():
+    code = re.sub(r"\n[ \t]+(?=\[)", " ", code.replace("\\\n", " "))
+    for line in code.splitlines():
         words = shlex.split(line, comments=True)
         while words:
             cut = words.index("&&") if "&&" in words else len(words)
