@@ -11,9 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-
-from scale_support import panos  # noqa: F401  (fixture)
-
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]
 KILLS = 3  # per stage
 

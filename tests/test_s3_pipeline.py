@@ -8,12 +8,12 @@ import sys
 
 import pytest
 
-from datagen import storage
+from datagen import DatagenError, storage
 from datagen.loader.pairloader import PairLoader
 from datagen.pairs.stage import pair_dataset
 from datagen.views.render import render_dataset
 from datagen.shards.verify import verify_dataset
-from scale_support import PANORAMAS, bucket, ray_session, s3_endpoint  # noqa: F401  (fixtures)
+from conftest import SAMPLE_PANORAMAS as PANORAMAS
 
 DATAGEN = [sys.executable, "-c", "from datagen.cli import app; app()"]
 RENDER = dict(views_per_pano=4, size=64, panos_per_shard=1, progress=False)
@@ -90,6 +90,6 @@ def test_csv_catalog_on_s3_and_ray_writes(bucket, panos, ray_session):
 
 def test_missing_remote_panorama_is_a_clear_error(bucket):
     storage.write_text(f"{bucket}/c.csv", "pano_id,path\na,nothere.jpg\n")
-    with pytest.raises(Exception, match="nothere.jpg"):
+    with pytest.raises(DatagenError, match="nothere.jpg"):
         render_dataset(f"{bucket}/c.csv", f"{bucket}/o", workers=1, **RENDER)
     assert storage.listdir(f"{bucket}/o/views") == []
