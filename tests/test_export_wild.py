@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from conftest import sample_panorama_files
 from datagen import DatagenError
 from datagen.cli import app
 from datagen.pairs.stage import pair_dataset
@@ -187,7 +188,7 @@ def test_calibration_table_and_images(tmp_path):
     views = pq.read_table(d / "views.parquet").to_pylist()
     with open(dest / "calibration.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [r["view_id"] for r in rows] == [v["view_id"] for v in views] and len(rows) == 24
+    assert [r["view_id"] for r in rows] == [v["view_id"] for v in views] and len(rows) == 8 * len(sample_panorama_files())
     assert {(int(r["width"]), int(r["height"])) for r in rows} == {(32, 32), (32, 24), (24, 32)}
     for r, v in zip(rows, views):
         assert r["image"] == f"{v['pano_id']}/{v['view_id']}.jpg" and r["camera_model"] == v["camera_model"]
@@ -206,7 +207,7 @@ def test_calibration_vfov_from_fy_for_pinholes(wild, tmp_path):
     s = export_calibration(wild, tmp_path / "out")
     with open(tmp_path / "out" / "calibration.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert s.images == len(rows) == 24
+    assert s.images == len(rows) == 8 * len(sample_panorama_files())
     err = max(max(abs(float(r["vfov_deg"]) - math.degrees(2 * math.atan(int(r["height"]) / 2 / float(r["fy"])))),
                   abs(float(r["hfov_deg"]) - math.degrees(2 * math.atan(int(r["width"]) / 2 / float(r["fx"])))))
               for r in rows)
