@@ -39,3 +39,7 @@ def sample_panorama_files() -> list[Path]:
 def sample_panoramas() -> Path:
     """The folder of sample panoramas (see the module docstring)."""
     return SAMPLE_PANORAMAS
+
+
+# The pair tests' data-folder fixtures (defined in pair_support, which reads SAMPLE_PANORAMAS above).
+from pair_support import street_dir, streets_dir  # noqa: E402, F401

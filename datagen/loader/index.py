@@ -18,7 +18,8 @@ import pyarrow as pa
 from datagen import DatagenError
 from datagen.loader.sources import READ_ERRORS, DatasetChanged, IndexSource, PairRun, check_run, open_pairs
 from datagen.loader.stages import BadSample, Counters
-from datagen.shards.index import INDEX_COLUMNS, ViewReader, pair_samples
+from datagen.shards.index import ViewReader, pair_samples
+from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS
 
 CHUNK = 64  # rows converted and read at a time: one batch of ranged reads remotely
 
@@ -28,27 +29,34 @@ class ChangedManifest(DatasetChanged):
 
 
 class PairRows:
-    """Rows of pairs.parquet by position, read a row group at a time (the last `cache` kept)."""
+    """Rows of pairs.parquet by position, read a row group of a part at a time (the last `cache` kept)."""
 
     def __init__(self, src: IndexSource, columns: Sequence[str], cache: int = 2):
         self.src, self.columns, self.cache = src, list(columns), cache
-        self.pf, self.groups = None, OrderedDict()
+        self.files, self.groups = {}, OrderedDict()
 
-    def _open(self):
-        pf = open_pairs(self.src.pairs, ranged=True)
-        meta = pf.metadata
-        starts = tuple(sum(meta.row_group(j).num_rows for j in range(i)) for i in range(meta.num_row_groups))
-        if meta.num_rows != self.src.rows or starts != self.src.row_groups:
-            raise ChangedManifest(f"{self.src.pairs}: changed since the loader was built ({meta.num_rows} rows, "
-                               f"{self.src.rows} then)")
+    def _open(self, i: int):
+        """Part i, opened once; refused when its rows or row groups are not those the plan was made from."""
+        pf = self.files.get(i)
+        if pf is None:
+            url, rows = self.src.parts[i]
+            pf = self.files[i] = open_pairs(url, ranged=True)
+            meta = pf.metadata
+            row, starts = sum(r for _, r in self.src.parts[:i]), []
+            for g in range(meta.num_row_groups):
+                starts.append(row)
+                row += meta.row_group(g).num_rows
+            want = [r0 for r0, (p, _) in zip(self.src.row_groups, self.src.groups) if p == i]
+            if meta.num_rows != rows or starts != want:
+                raise ChangedManifest(f"{self.src.pairs}: changed since the loader was built ({url}: "
+                                      f"{meta.num_rows} rows, {rows} then)")
         return pf
 
     def _group(self, g: int):
         t = self.groups.get(g)
         if t is None:
-            if self.pf is None:
-                self.pf = self._open()
-            t = self.groups[g] = self.pf.read_row_group(g, columns=self.columns, use_threads=False)
+            part, k = self.src.groups[g]
+            t = self.groups[g] = self._open(part).read_row_group(k, columns=self.columns, use_threads=False)
             while len(self.groups) > self.cache:
                 self.groups.popitem(last=False)
         else:
@@ -87,8 +95,6 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
     """(where, key, {ext: bytes}) for samples start..stop-1 of each (virtual shard url, start, stop)
     piece, as read_samples gives them from tars; `where` names the row and the view shards. A file
     that cannot be read while dataset.json says the folder was re-paired is DatasetChanged."""
-    from datagen.pairs.table import TABLE_COLUMNS
-
     rows = PairRows(src, dict.fromkeys((*TABLE_COLUMNS, *INDEX_COLUMNS)))
     reader = ViewReader(src.folder, src.view_sizes)
     try:
@@ -108,7 +114,7 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
                     lost.setdefault(src.pairs, [0, f"{type(e).__name__}: {e}"])[0] += b - a
                 else:
                     _check_rows(src, cols, rel, a, row0 + a)
-                    samples = pair_samples(cols, reader, TABLE_COLUMNS)
+                    samples = pair_samples(cols, reader)
                 if any(s is not None and s.lost for s in samples):
                     check_run(run)  # a view shard gone because the folder is being re-rendered: stop
                 for i, s in enumerate(samples):
@@ -146,8 +152,6 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
 
 def _first_sample(rows: PairRows, reader: ViewReader, src: IndexSource, urls: Sequence[str]):
     """Nothing readable in a worker's range: borrow the first good sample of any shard."""
-    from datagen.pairs.table import TABLE_COLUMNS
-
     for url in urls:
         rel, row0, count = src.shards[url]
         try:
@@ -156,7 +160,7 @@ def _first_sample(rows: PairRows, reader: ViewReader, src: IndexSource, urls: Se
             raise
         except (*READ_ERRORS, pa.ArrowException):
             continue
-        for i, s in enumerate(pair_samples(cols, reader, TABLE_COLUMNS)):
+        for i, s in enumerate(pair_samples(cols, reader)):
             if not (s.lost or s.bad):
                 return f"{src.pairs} row {row0 + i} ({s.where})", s.key, s.parts
     raise DatagenError("no readable sample in any shard")

@@ -22,10 +22,10 @@ from typing import Mapping, Sequence
 
 from datagen import DatagenError, storage
 from datagen.shards import manifest
-from datagen.shards.index import INDEX_COLUMNS
-from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_DIR, PAIRS_PARQUET, SPLITS
+from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_PARQUET, SPLITS
 from datagen.shards.manifest import check_table_version
-from datagen.shards.tar import TarError, shard_name, tar_samples
+from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS, part_paths, read_pairs, shard_plan
+from datagen.shards.tar import TarError, tar_samples
 
 # What a shard that cannot be read raises (storage turns remote errors into OSError/DatagenError).
 READ_ERRORS = (OSError, TarError, DatagenError)
@@ -89,10 +89,12 @@ class Corrupt:
 class IndexSource:
     """An index-store folder, as a worker reads it (plain data: picklable)."""
     folder: str
-    pairs: str  # pairs.parquet
+    pairs: str  # pairs.parquet (the folder of parts; named in messages)
     split: str
-    rows: int  # pairs.parquet's row count, and its row groups' first rows: a changed file is refused
-    row_groups: tuple[int, ...]
+    rows: int  # pairs.parquet's row count
+    row_groups: tuple[int, ...]  # the first row of every row group of every part, in row order
+    groups: tuple[tuple[int, int], ...]  # each row group's (part, row group in the part)
+    parts: tuple[tuple[str, int], ...]  # each part's (url, rows): a changed part is refused
     shards: dict = field(default_factory=dict)  # virtual shard url -> (relpath, first row, count)
     view_sizes: dict = field(default_factory=dict)  # view shard relpath -> size (checked at construction)
 
@@ -103,20 +105,23 @@ def missing_members(parts) -> str:
 
 
 def open_pairs(path: str, ranged: bool = False):
-    """pq.ParquetFile of pairs.parquet: a local file, an fsspec file for a URL (row groups read by
+    """pq.ParquetFile of a part of pairs.parquet, format-checked: a local file, an fsspec file for a URL (row groups read by
     range), or for http(s) the whole file in memory unless `ranged` (which needs fsspec's http)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
         if not storage.is_url(path):
-            return pq.ParquetFile(str(storage.local_path(path)))
-        if storage.is_http(path) and not ranged:
+            pf = pq.ParquetFile(str(storage.local_path(path)))
+        elif storage.is_http(path) and not ranged:
             with storage.open_stream(path) as f:
-                return pq.ParquetFile(io.BytesIO(f.read()))
-        return pq.ParquetFile(storage.open_read(path))
+                pf = pq.ParquetFile(io.BytesIO(f.read()))
+        else:
+            pf = pq.ParquetFile(storage.open_read(path))
     except (OSError, pa.ArrowException) as e:
         raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
+    check_table_version(path, pf.schema_arrow.empty_table(), kind="pairs")
+    return pf
 
 
 def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | None, PairRun]:
@@ -124,18 +129,14 @@ def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | N
     must be there (checked with one listing per shard folder, where the storage can list). For an
     index-store folder, the virtual shards and the IndexSource (see index_shards). A folder whose
     dataset.json records an unfinished pair stage is refused."""
-    import pyarrow as pa
-
     path = storage.join(folder, PAIRS_PARQUET)
-    pf = open_pairs(path)
-    check_table_version(path, pf.schema_arrow.empty_table(), kind="pairs")
     doc, run = folder_run(folder)
-    if "view1_offset" in pf.schema_arrow.names:
-        return (*index_shards(folder, split, pf, doc), run)
-    try:
-        table = pf.read(columns=["split", "shard", "index"], use_threads=False)
-    except (OSError, pa.ArrowException, KeyError) as e:
-        raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
+    paths = part_paths(folder, doc)
+    first = open_pairs(paths[0])
+    if "view1_offset" in first.schema_arrow.names:
+        parts = [(paths[0], first), *((p, open_pairs(p)) for p in paths[1:])]
+        return (*index_shards(folder, split, parts, doc), run)
+    table = read_pairs(folder, columns=["split", "shard", "index"], doc=doc)
     splits, shards, index = (table.column(c).to_pylist() for c in ("split", "shard", "index"))
     counts: dict[str, list[int]] = {}
     for s, sh, i in zip(splits, shards, index):
@@ -162,15 +163,13 @@ def _split_counts(section: dict, where: str) -> tuple[dict[str, int], int]:
         raise DatagenError(f"{where}: pair section lacks counts or params.shard_size ({e})") from e
 
 
-def index_shards(folder: str, split: str, pf, doc: dict) -> tuple[list[Shard], IndexSource]:
-    """An index-store folder's virtual shards, planned as the pair stage plans them (rows train then
-    test, each in position order; shard k of a split holds positions k*shard_size...) from
-    dataset.json's counts, so nothing reads all of pairs.parquet: its row count and the rows of its
-    first and last row groups are checked here, every row a worker reads is checked there. Every
-    view shard dataset.json records (`pair.view_shards`, else `render.shards`) must be there with
-    its recorded size."""
-    from datagen.pairs.table import TABLE_COLUMNS  # the sample JSON's columns
-
+def index_shards(folder: str, split: str, parts: list, doc: dict) -> tuple[list[Shard], IndexSource]:
+    """An index-store folder's virtual shards, planned as the pair stage plans them
+    (datagen.shards.pairs.shard_plan) from dataset.json's counts, so nothing reads all of
+    pairs.parquet: its row count (its parts' footers) and the rows of its first and last row groups
+    are checked here, every row a worker reads is checked there. Every view shard dataset.json
+    records (`pair.view_shards`, else `render.shards`) must be there with its recorded size.
+    `parts`: [(url, ParquetFile)] of pairs.parquet's parts."""
     path, where = storage.join(folder, PAIRS_PARQUET), storage.join(folder, DATASET_JSON)
     section = doc.get("pair")
     if not isinstance(section, dict):
@@ -179,29 +178,29 @@ def index_shards(folder: str, split: str, pf, doc: dict) -> tuple[list[Shard], I
         store = (section.get("params") or {}).get("store", "shards")
         raise DatagenError(f"{where}: the pair section records the {store!r} store, but {path} has the index "
                            "store's columns; rerun `datagen pair`")
-    missing = [c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c not in pf.schema_arrow.names]
-    if missing:
-        raise DatagenError(f"{path}: missing column(s) {', '.join(missing)}")
+    for url, pf in parts:
+        missing = [c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c not in pf.schema_arrow.names]
+        if missing:
+            raise DatagenError(f"{url}: missing column(s) {', '.join(missing)}")
     n, shard_size = _split_counts(section, where)
-    meta = pf.metadata
-    if meta.num_rows != sum(n.values()):
-        raise DatagenError(f"{path}: {meta.num_rows} rows, but {where} counts {sum(n.values())} pairs; "
+    rows = sum(pf.metadata.num_rows for _, pf in parts)
+    if rows != sum(n.values()):
+        raise DatagenError(f"{path}: {rows} rows, but {where} counts {sum(n.values())} pairs; "
                            "rerun `datagen pair`")
-    plan, row = [], 0  # (split, relpath, first row, count)
-    for s in SPLITS:
-        for k in range(-(-n[s] // shard_size)):
-            plan.append((s, f"{PAIRS_DIR}/{shard_name(s, k)}", row + k * shard_size,
-                         min(shard_size, n[s] - k * shard_size)))
-        row += n[s]
+    plan = [(p.split, p.rel, p.row0, p.count) for p in shard_plan(n, shard_size)]
     if section.get("planned_shards") is not None and int(section["planned_shards"]) != len(plan):
         raise DatagenError(f"{where}: planned_shards {section['planned_shards']}, but counts and shard_size "
                            f"make {len(plan)}")
-    starts = [0]
-    for i in range(meta.num_row_groups):
-        starts.append(starts[-1] + meta.row_group(i).num_rows)
-    for g in sorted({0, meta.num_row_groups - 1} if meta.num_row_groups else ()):
-        check_plan_rows(path, pf.read_row_group(g, columns=["split", "shard", "index"], use_threads=False),
-                        starts[g], plan)
+    starts, groups, row = [], [], 0  # every row group's first row, and (part, group in it)
+    for i, (_, pf) in enumerate(parts):
+        for g in range(pf.metadata.num_row_groups):
+            starts.append(row)
+            groups.append((i, g))
+            row += pf.metadata.row_group(g).num_rows
+    for k in sorted({0, len(groups) - 1} if groups else ()):
+        i, g = groups[k]
+        check_plan_rows(path, parts[i][1].read_row_group(g, columns=["split", "shard", "index"], use_threads=False),
+                        starts[k], plan)
     mine = [(rel, r0, c) for s, rel, r0, c in plan if s == split]
     if not mine:
         raise DatagenError(f"{path}: no pairs in split {split!r} (counts: {', '.join(f'{s} {n[s]}' for s in SPLITS)})")
@@ -211,7 +210,8 @@ def index_shards(folder: str, split: str, pf, doc: dict) -> tuple[list[Shard], I
         records, name = (doc.get("render") or {}).get("shards"), "render.shards"
     sizes = check_view_shards(folder, records, f"{where} ({name})")
     shards = [Shard(storage.join(folder, rel), c, r0) for rel, r0, c in mine]
-    src = IndexSource(os.fspath(folder), path, split, meta.num_rows, tuple(starts[:-1]),
+    src = IndexSource(os.fspath(folder), path, split, rows, tuple(starts), tuple(groups),
+                      tuple((url, pf.metadata.num_rows) for url, pf in parts),
                       {sh.url: (rel, sh.row0, sh.count) for sh, (rel, _, _) in zip(shards, mine)}, sizes)
     return shards, src
 

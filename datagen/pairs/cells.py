@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datagen.pairs import keys as K
+from datagen.runtime.seeding import string_keys
 
 CELL_FACTOR = 4.0   # cell width / max_translation
 HALO_FACTOR = 2.0   # halo / max_translation (<= CELL_FACTOR: only the 8 neighbouring cells can be in reach)
@@ -43,7 +43,7 @@ def cell_xy(east: np.ndarray, north: np.ndarray, width: float) -> tuple[np.ndarr
 def cell_keys(cols: dict, width: float | None) -> np.ndarray:
     """Cell key (uint64) of each view: its panorama's cell, or its panorama's hash group."""
     if width is None:
-        return K.string_keys(cols["pano_id"]) >> np.uint64(64 - GROUP_BITS)
+        return string_keys(cols["pano_id"]) >> np.uint64(64 - GROUP_BITS)
     return zorder(*cell_xy(cols["east_m"], cols["north_m"], width))
 
 

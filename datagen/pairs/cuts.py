@@ -13,21 +13,35 @@ of strata: the driver splits each cell's quota over the strata by one seeded mul
 hypergeometric draw on their counts (`plan_cuts`), and each stratum keeps its share with the
 smallest selection keys (`apply_cuts`). Strata never change with the number of buckets, units or
 workers, so one bucket in memory gives the very pairs, in the same order, that many buckets do.
+
+The driver's side of it: the units' statistics merged (`merge_stats`), the pairs the mix aims at
+(`mix_targets`), the cuts planned from every unit's counts (`plan_run`) and the notes on what was
+kept against what was asked (`selection_notes`); a shuffle's side: the kept rows of its bucket
+in their final order (`kept_in_order`).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from datagen import DatagenError
-from datagen.runtime import seeding
 from datagen import geometry as geo
-from datagen.pairs.keys import combine, key_order, purpose
+from datagen.pairs.options import PairParams
+from datagen.runtime import seeding
+from datagen.runtime.seeding import combine, purpose
+from datagen.shards.pairs import CROSS, SAME
 
-KINDS = ("same", "cross")
 KIND_TEXT = ("same-panorama", "cross-panorama")
 SPLIT_TEXT = ("train", "test")
 STRATA_BITS = 12  # 4,096 strata; buckets never outnumber them
 CELLS = 12  # (split, kind, class)
+
+
+def key_order(key: np.ndarray) -> np.ndarray:
+    """np.argsort(key, kind="stable"), by the ~2x faster unstable sort where no two keys are equal."""
+    key = np.asarray(key, np.uint64)
+    order = np.argsort(key)
+    ks = key[order]
+    return np.argsort(key, kind="stable") if len(ks) and bool((ks[1:] == ks[:-1]).any()) else order
 
 
 def bucket_of(key: np.ndarray, bits: int) -> np.ndarray:
@@ -39,6 +53,11 @@ def bucket_of(key: np.ndarray, bits: int) -> np.ndarray:
 
 def cell_of(split, kind, cls) -> np.ndarray:
     return (np.asarray(split, np.int64) * 2 + np.asarray(kind, np.int64)) * 3 + np.asarray(cls, np.int64)
+
+
+def cell_counts(split, kind, cls) -> np.ndarray:
+    """Pairs per (split, kind, class)."""
+    return np.bincount(cell_of(split, kind, cls), minlength=CELLS).reshape(2, 2, 3)
 
 
 def stratum_counts(key, split, kind, cls) -> np.ndarray:
@@ -140,3 +159,71 @@ def apply_cuts(key, split, kind, cls, keep: np.ndarray, first_stratum: int, seed
     rank = np.arange(len(g)) - np.repeat(start, np.diff(np.r_[start, len(g)]))
     kept = by_group[rank < np.asarray(keep, np.int64).reshape(-1)[g]]
     return kept[key_order(key[kept])]
+
+
+def kept_in_order(key, split, kind, cls, keep: np.ndarray, first_stratum: int, seed: int) -> np.ndarray:
+    """apply_cuts, then train before test (each still in order of key): a bucket's rows as written."""
+    idx = apply_cuts(key, split, kind, cls, keep, first_stratum, seed)
+    return idx[np.argsort(np.asarray(split)[idx], kind="stable")]
+
+
+# --- the driver: the units' statistics, the plan, the notes ---
+
+def mix_targets(stats: dict, params: PairParams) -> np.ndarray:
+    """The pairs the mix aims at per (split, kind): the same-panorama pairs asked for, and the cross
+    candidates over the candidate factor (divided once, after the units' counts are summed, so the
+    partition into units never changes it)."""
+    want = np.asarray(stats.get("want", np.zeros((2, 2))), np.int64).copy()
+    want[:, CROSS] //= params.factor
+    return want
+
+
+def merge_stats(a: dict, b: dict) -> dict:
+    """Two units' statistics as one (counts add, the shortest panorama's pair count is the minimum)."""
+    out = dict(a)
+    for k, v in b.items():
+        if k not in out or out[k] is None:
+            out[k] = v
+        elif v is None:
+            continue
+        elif k == "same_lo":
+            out[k] = min(out[k], v)
+        elif k == "same_hi":
+            out[k] = max(out[k], v)
+        elif k == "want":
+            out[k] = (np.asarray(out[k]) + np.asarray(v)).tolist()
+        else:
+            out[k] = out[k] + v
+    return out
+
+
+def plan_run(counts: np.ndarray, stats: dict, params: PairParams, rule, notes: list[str]) -> np.ndarray:
+    """Pairs kept per (stratum, split, kind, class), from every unit's candidate counts and merged
+    statistics; the notes on what the cuts could not give are added to `notes`."""
+    keep = plan_cuts(counts, mix_targets(stats, params), params.weight_map, params.test_pairs, params.mix, notes,
+                     params.seed)
+    notes += selection_notes(stats, keep, params, rule)
+    return keep
+
+
+def selection_notes(stats: dict, keep: np.ndarray, params: PairParams, rule) -> list[str]:
+    notes = []
+    kept = keep.sum(axis=(0, 3))  # split, kind
+    if params.pairs_per_pano is not None and stats.get("same_short"):
+        lo, hi = stats["same_lo"], stats["same_hi"]
+        notes.append(f"--pairs-per-pano {params.pairs_per_pano}: {stats['same_short']} of {stats['panos']} "
+                     f"panorama(s) have fewer distinct view pairs (k views: k(k-1)/2 = {lo}"
+                     f"{f'..{hi}' if hi > lo else ''}): {stats['same_possible']} same-panorama pairs possible "
+                     f"of {stats['same_asked']} asked, {int(kept[:, SAME].sum())} drawn")
+    if params.max_translation is not None:
+        if params.cross_pairs_per_pano is not None and stats.get("short_edges"):
+            notes.append(f"--cross-pairs-per-pano {params.cross_pairs_per_pano}: {stats['short_edges']} of "
+                         f"{stats['edges']} neighbouring panorama pair(s) have fewer distinct view pairs than "
+                         f"their share: about {stats['cross_possible']:.0f} cross pairs possible of "
+                         f"{stats['cross_asked']:.0f} asked, {int(kept[:, CROSS].sum())} drawn")
+        if not stats.get("edges"):
+            notes.append(f"no two panoramas lie within {params.max_translation:g} m of each other: no cross pairs")
+    n_test = int(keep[:, 1].sum())
+    if rule[0] != "none" and n_test < params.test_pairs:
+        notes.append(f"held-out scenes give only {n_test} test pairs (asked for {params.test_pairs})")
+    return notes

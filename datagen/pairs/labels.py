@@ -1,56 +1,45 @@
-"""The labels of chosen pairs: pure functions on column arrays, conventions from datagen.geometry.
+"""Label rows: what a pair's labels are, computed for windows of a unit's candidates.
 
-A views table is a mapping of column name -> numpy array (one row per view), with the
-views.parquet columns; a pair is two row indices (view1[k], view2[k]) into it. Every angle,
-rotation, bin and overlap class comes from `datagen.geometry`, so selection (which needs the
-overlap class of candidates) and the written labels can never disagree.
+A unit's views are an Arrow table (the id and place columns stay Arrow) plus its numeric columns
+as numpy arrays (NUMERIC_VIEW_COLUMNS); a pair is two rows (view1[k], view2[k]) of it. Every
+angle, rotation, bin and overlap class comes from `datagen.geometry`, and a candidate's overlap
+class (which the mix cuts by) is taken from the very rotation its labels carry, so the two can
+never disagree. Types and column names are pairs.parquet's (datagen.shards.pairs).
+
+A unit labels its candidates a window at a time (LABEL_ROWS, `Labeller`), so label rows (~390
+bytes a pair) never all exist at once: what it holds for every candidate is the compact form
+(candidates.Candidates, ~23 bytes). What is per view (rotations, positions, the id columns) is
+made once per unit.
 """
 from __future__ import annotations
 
-import math
 from typing import Mapping
 
 import numpy as np
+import pyarrow as pa
 
+from datagen import DatagenError
 from datagen import geometry as geo
+from datagen.pairs.candidates import Candidates, ViewIds
+from datagen.shards.layout import SPLITS
+from datagen.shards.pairs import CRC_COLUMNS, INDEX_COLUMNS, LABEL_SCHEMA, list_column, overlap_names
 
-# The label columns of pairs.parquet and of every sample's JSON (then `shard` and `index`).
-LABEL_COLUMNS = (
-    "pair_id", "view1", "view2", "pano1", "pano2", "scene1", "scene2", "split",
-    "yaw1_deg", "yaw2_deg", "world_yaw1_deg", "world_yaw2_deg", "pitch1_deg", "pitch2_deg",
-    "rel_yaw_deg", "rel_yaw_bin", "pitch1_bin", "pitch2_bin", "rotation", "angle_deg", "overlap",
-    "translation", "translation_m",
-)
 CHUNK = 1 << 18  # pairs per block: keeps the (m, 3, 3) temporaries in cache
+LABEL_ROWS = 16384  # candidates labelled at once
+# the numeric view columns labels and selection read (the string ones stay Arrow)
+NUMERIC_VIEW_COLUMNS = ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
+# What the cuts need of a candidate: its order key, split, kind and overlap class (never written out).
+COMPACT = ("_key", "_split", "_kind", "_cls")
+# Labeller.batch's columns, in order: the labels (no pair_id yet), the views' crc32 and where their
+# JPEGs lie (pairs.parquet columns), the compact ones.
+CANDIDATE_COLUMNS = (*LABEL_SCHEMA.names[1:], *CRC_COLUMNS, *INDEX_COLUMNS, *COMPACT)
 
 
-# --- the views table ---
+# --- per view ---
 
-def encode(strings) -> tuple[np.ndarray, np.ndarray]:
-    """(sorted unique values, code of each element): np.unique(return_inverse) via one argsort."""
-    x = np.asarray(strings)
-    order = np.argsort(x, kind="stable")
-    xs = x[order]
-    new = np.r_[True, xs[1:] != xs[:-1]] if len(xs) else np.zeros(0, bool)
-    codes = np.empty(len(x), np.int64)
-    codes[order] = np.cumsum(new) - 1
-    return xs[new], codes
-
-
-def scene_ids(views: Mapping[str, np.ndarray]) -> np.ndarray:
-    """scene_id, or the pano_id where the catalog gave none."""
-    pano = np.asarray(views["pano_id"]).astype(str)
-    if "scene_id" not in views:
-        return pano
-    raw = np.asarray(views["scene_id"])
-    if raw.dtype.kind == "U":
-        missing = raw == ""
-    else:
-        missing = np.array([s is None or (isinstance(s, float) and math.isnan(s)) or str(s) == "" for s in raw],
-                           dtype=bool)
-    out = raw.astype(str)
-    out[missing] = pano[missing]
-    return out
+def numeric_columns(table: pa.Table) -> dict[str, np.ndarray]:
+    """The views' NUMERIC_VIEW_COLUMNS as numpy arrays."""
+    return {n: table.column(n).to_numpy() for n in NUMERIC_VIEW_COLUMNS}
 
 
 def view_rotations(views: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -73,51 +62,34 @@ def view_positions(views: Mapping[str, np.ndarray]) -> np.ndarray:
     """(n, 3) east, north, up of every view; zeros where the table has no positions."""
     if all(c in views for c in ("east_m", "north_m", "up_m")):
         return np.stack([np.asarray(views[c], np.float64) for c in ("east_m", "north_m", "up_m")], axis=1)
-    return np.zeros((len(views["pano_id"]), 3))
+    return np.zeros((len(views["world_yaw_deg"]), 3))
 
 
-# --- labels ---
+# --- per pair ---
 
-def pair_angles(rotations: np.ndarray, view1: np.ndarray, view2: np.ndarray) -> np.ndarray:
-    """Geodesic angle (degrees) of each pair's relative rotation, exactly as pair_labels computes it."""
-    out = np.empty(len(view1))
-    for s0 in range(0, len(view1), CHUNK):
-        i1, i2 = view1[s0:s0 + CHUNK], view2[s0:s0 + CHUNK]
-        out[s0:s0 + CHUNK] = geo.geodesic_deg(geo.relative_rotation(rotations[i1], rotations[i2]))
-    return out
-
-
-def overlap_codes(angle_deg: np.ndarray) -> np.ndarray:
-    """Index into geometry.OVERLAP_CLASSES of each angle's overlap class (int64): the thresholds of
-    geometry.overlap_class, without its strings (NaN is 'none' there too)."""
+def angle_classes(angle_deg: np.ndarray) -> np.ndarray:
+    """The overlap class of each angle as its code (index into geometry.OVERLAP_CLASSES, int64): the
+    thresholds of geometry.overlap_class, without its strings (NaN is 'none' there too)."""
     a = np.asarray(angle_deg, np.float64).reshape(-1)
     large, small, none = (geo.OVERLAP_CLASSES.index(c) for c in ("large", "small", "none"))
     return np.where(a < geo.LARGE_MAX_DEG, large, np.where(a <= geo.SMALL_MAX_DEG, small, none)).astype(np.int64)
 
 
-STRING_COLUMNS = ("view1", "view2", "pano1", "pano2", "scene1", "scene2", "overlap")
-
-
-def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
-                   rotations: np.ndarray | None = None, pano_code: np.ndarray | None = None,
-                   enu: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray, rotations: np.ndarray,
+                   pano_code: np.ndarray, enu: np.ndarray) -> dict[str, np.ndarray]:
     """The numeric label columns (no ids, no overlap class name) for pairs of rows (view1[k], view2[k]).
 
-    rotations (view_rotations), pano_code (equal for the views of one pano_id) and enu (n, 3)
-    may be given once for many calls on the same views.
+    rotations (view_rotations), pano_code (equal for the views of one pano_id) and enu (n, 3,
+    view_positions) are made once for many calls on the same views.
     """
     def col(name, rows):
         return np.asarray(views[name], dtype=np.float64).take(rows)
 
-    Rv = view_rotations(views) if rotations is None else rotations  # per view, then indexed per pair
+    Rv = rotations  # per view, then indexed per pair
     wy1, wy2 = col("world_yaw_deg", view1), col("world_yaw_deg", view2)
     p1, p2 = col("pitch_deg", view1), col("pitch_deg", view2)
     rel_yaw = geo.wrap_deg(wy2 - wy1)
-    if pano_code is None:
-        _, pano_code = encode(np.asarray(views["pano_id"]).astype(str))
     same = pano_code.take(view1) == pano_code.take(view2)
-    if enu is None:
-        enu = view_positions(views)
     m = len(view1)
     rot = np.empty((m, 3, 3))
     t = np.empty((m, 3))
@@ -142,14 +114,56 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     }
 
 
-def pair_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray,
-                rotations: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Label columns (without pair_id/split/shard/index) for pairs of rows (view1[k], view2[k])."""
-    out = numeric_labels(views, view1, view2, rotations)
-    pano_id = np.asarray(views["pano_id"]).astype(str)
-    scenes = scene_ids(views)
-    view_id = np.asarray(views["view_id"]).astype(str)
-    out.update({"view1": view_id[view1], "view2": view_id[view2], "pano1": pano_id[view1],
-                "pano2": pano_id[view2], "scene1": scenes[view1], "scene2": scenes[view2],
-                "overlap": np.asarray(geo.overlap_class(out["angle_deg"])).reshape(-1).astype(str)})
-    return out
+class Labeller:
+    """Label rows for windows of one unit's candidates, from its views (Arrow table + numpy columns)."""
+
+    def __init__(self, table: pa.Table, views: dict, ids: ViewIds):
+        self.views, self.ids = views, ids
+        self.rot = view_rotations(views)
+        self.enu = view_positions(views)
+        self.col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
+        self.off, self.size = (table.column(n).to_numpy().astype(np.int64) for n in ("offset", "size"))
+        crc = table.column("crc32")
+        if crc.null_count:
+            raise DatagenError(f"views.parquet: {crc.null_count} view(s) have no crc32; rerun datagen render")
+        self.crc = crc.to_numpy().astype(np.int64)
+
+    def batch(self, c: Candidates, lo: int, hi: int) -> pa.RecordBatch:
+        """Rows lo..hi of the candidates (CANDIDATE_COLUMNS); their overlap class also goes into c.cls."""
+        v1, v2 = c.view1[lo:hi], c.view2[lo:hi]
+        num = numeric_labels(self.views, v1, v2, self.rot, self.ids.pano_code, self.enu)
+        cls = angle_classes(num["angle_deg"]).astype(np.int8)
+        c.cls[lo:hi] = cls
+        split, kind = c.split[lo:hi], c.kind[lo:hi]
+        r1, r2 = pa.array(v1), pa.array(v2)
+        scene = self.ids.scene
+        strings = {"view1": (self.col["view_id"], r1), "view2": (self.col["view_id"], r2),
+                   "pano1": (self.col["pano_id"], r1), "pano2": (self.col["pano_id"], r2),
+                   "scene1": (self.ids.scenes, pa.array(scene.take(v1))),
+                   "scene2": (self.ids.scenes, pa.array(scene.take(v2)))}
+        out = {}
+        for field in LABEL_SCHEMA:
+            name = field.name
+            if name == "pair_id":
+                continue
+            if name in strings:
+                src, rows = strings[name]
+                out[name] = src.take(rows)
+            elif name == "split":
+                out[name] = pa.array(SPLITS, pa.string()).take(pa.array(split.astype(np.int64)))
+            elif name == "overlap":
+                out[name] = overlap_names(cls)
+            elif name in ("rotation", "translation"):
+                out[name] = list_column(num[name])
+            else:
+                dtype = np.int64 if pa.types.is_integer(field.type) else np.float64
+                out[name] = pa.array(num[name].astype(dtype, copy=False))
+        for name, rows in zip(CRC_COLUMNS, (v1, v2)):
+            out[name] = pa.array(self.crc.take(rows))
+        for j, rows in (("1", v1), ("2", v2)):
+            out[f"view{j}_shard"] = self.col["shard"].take(pa.array(rows))
+            out[f"view{j}_offset"] = pa.array(self.off.take(rows))
+            out[f"view{j}_size"] = pa.array(self.size.take(rows))
+        out["_key"] = pa.array(c.key[lo:hi], pa.uint64())
+        out["_split"], out["_kind"], out["_cls"] = (pa.array(x.astype(np.int8)) for x in (split, kind, cls))
+        return pa.RecordBatch.from_pydict(out)

@@ -16,11 +16,11 @@ import numpy as np
 from datagen import DatagenError
 from datagen.runtime import seeding
 from datagen import geometry as geo
-from datagen.pairs.select import stream
 from datagen.shards import manifest
-from datagen.shards.index import CRC_COLUMNS, ViewReader
-from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, PANORAMAS_KIND, PANORAMAS_PARQUET
+from datagen.shards.index import ViewReader
+from datagen.shards.layout import PAIRS_PARQUET, PANORAMAS_KIND, PANORAMAS_PARQUET
 from datagen.shards.manifest import read_views
+from datagen.shards.pairs import CRC_COLUMNS, read_pairs
 from datagen.sources.panorama import content_sha256, read_file
 from datagen.storage import atomic_write, local_folder
 
@@ -95,7 +95,7 @@ def _label(img: np.ndarray, text: str, y: int = 16) -> None:
 def choose_pairs(pairs: dict, n: int, seed: int) -> list[int]:
     """n pairs, cross-panorama ones first in line when there are any, deterministic from seed."""
     k = len(pairs["pair_id"])
-    perm = stream(seed, "preview").permutation(k)
+    perm = seeding.generator(seed, seeding.tag_key("preview")).permutation(k)
     cross = [i for i in perm if pairs["pano1"][i] != pairs["pano2"][i]]
     same = [i for i in perm if pairs["pano1"][i] == pairs["pano2"][i]]
     out = []
@@ -116,7 +116,7 @@ def preview_pairs(data_dir, out, *, n: int = 4, seed: int = 0, pair_ids: list[st
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
     doc = manifest.check_finished(data_dir, "pair", what="preview")
-    pairs = manifest.read_table(path, kind=PAIRS_KIND, required=list(CRC_COLUMNS)).to_pydict()
+    pairs = read_pairs(data_dir, required=CRC_COLUMNS, doc=doc).to_pydict()
     if not pairs["pair_id"]:
         raise DatagenError(f"{path}: holds no pairs")
     if pair_ids:

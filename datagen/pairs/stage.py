@@ -1,45 +1,45 @@
 """`datagen pair`: choose pairs, label them, write pair shards copied from the view shards by offset.
 
 Outputs under DIR: `pairs/{train,test}-NNNNNN.tar` (samples `<pair_id>.img1.jpg`, `.img2.jpg`,
-`.json`), `pairs.parquet` (labels + shard + index), and a `pair` section in dataset.json
-(parameters, counts, notes, per-shard sha256/size/count). Image bytes are never decoded.
-With store="index" no tar is written: pairs.parquet also carries where each view's JPEG lies.
+`.json`), `pairs.parquet/part-NNNNN.parquet` (labels + shard + index; datagen.shards.pairs), and a
+`pair` section in dataset.json (parameters, counts, notes, per-shard and per-part sha256/size).
+Image bytes are never decoded. With store="index" no tar is written: pairs.parquet also carries
+where each view's JPEG lies.
 
-The stage runs out of core as waves of units on the executor (datagen.pairs.units): scan and
-partition views.parquet by row group, draw each spatial unit's pairs into key-range buckets,
-shuffle each bucket, write each shard; the driver holds counts, never pairs or views.
+The stage runs out of core as waves of units on the executor (datagen.pairs.units, .outputs):
+scan and partition views.parquet by row group, draw each spatial unit's pairs into key-range
+buckets, shuffle each bucket, write each shard and each part of pairs.parquet; the driver holds
+counts, never pairs or views.
 
 Pairing reads only a finished render, and every view shard a pair shard copies from is checked
-against the size and sha256 the render recorded, once per run, before anything is written.
+against the size and sha256 the render recorded, once per run, before anything is written
+(`check_view_shards`; the index store, which reads no image byte, checks sizes).
 """
 from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
-from datagen import DatagenError, __version__
-from datagen.runtime import executor as ex
-from datagen import storage
-from datagen.runtime import locks, seeding
-from datagen.pairs import inputs as I
-from datagen.pairs import units as U
+from datagen import DatagenError, __version__, storage
+from datagen.pairs import work
 from datagen.pairs.cells import CELL_FACTOR, HALO_FACTOR, pack
-from datagen.geometry import OVERLAP_CLASSES
-from datagen.pairs.cuts import KINDS, STRATA_BITS, plan_cuts
-from datagen.pairs import work as W
-from datagen.pairs.work import unit_environment
-from datagen.pairs.select import (merge_stats, mix_targets, pair_params, parse_test_scenes, selection_notes,
-                                  test_rule)
+from datagen.pairs.cuts import STRATA_BITS, merge_stats, plan_run
+from datagen.pairs.options import STORE_DEFAULT, check_output_options, pair_params, parse_test_scenes
+from datagen.pairs.outputs import RunSpans, read_rows, write_part_unit, write_shard_unit
+from datagen.pairs.split import test_rule
+from datagen.pairs.units import draw, partition, scan, shuffle, views_file
+from datagen.runtime import executor as ex
+from datagen.runtime import locks, seeding
 from datagen.runtime.progress import Bar
 from datagen.shards import manifest
-from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEWS_PARQUET
-from datagen.shards.tar import sha256_file, shard_name
+from datagen.shards.layout import PAIRS_DIR, PAIRS_PARQUET, SPLITS, VIEW_COLUMNS, VIEWS_KIND, VIEWS_PARQUET
+from datagen.shards.pairs import PART_NAME, counts_doc, folder_sha256, part_plan, shard_plan, single_file
+from datagen.shards.tar import sha256_file
 from datagen.storage import listdir, remove, remove_temporaries
 
 
@@ -77,83 +77,85 @@ class PairSummary:
 
 UNIT_VIEWS = 40_000       # views per pairing unit (core), ~0.5M candidate pairs at the defaults
 BUCKET_PAIRS = 500_000    # candidate pairs per shuffle bucket
-STORES = ("shards", "index")
-STORE_DEFAULT = {"store": "shards"}  # params record the store only when it is not the default
-INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
 
 
 def _map(fn, units, n_workers, executor, ray_address, label, progress, waves):
     t0 = time.perf_counter()
-    with unit_environment(), Bar(label, len(units), enabled=progress and bool(units), transient=True) as bar:
+    with work.unit_environment(), Bar(label, len(units), enabled=progress and bool(units), transient=True) as bar:
         out = list(ex.map_units(fn, units, n_workers, on_done=lambda r: bar.advance(), executor=executor,
                                 ray_address=ray_address))
     waves[label.split()[-1]] = (len(units), time.perf_counter() - t0)
     return out
 
 
-def _shard_plan(n_split: dict, runs_n: list, data_dir, shard_size: int):
-    """Each pair shard: (relpath, split, first position, [(run path, lo, hi)])."""
-    plan = []
-    for s, split in enumerate(SPLITS):
-        spans, pos = [], 0  # (run path, row offset of this split in the run, first pos, n)
-        for b, n in enumerate(runs_n):
-            off = 0 if s == 0 else n["train"]
-            spans.append((U.work_path(data_dir, "runs", b), off, pos, n[split]))
-            pos += n[split]
-        for i in range(-(-n_split[split] // shard_size)):
-            lo, hi = i * shard_size, min((i + 1) * shard_size, n_split[split])
-            slices = [(p, off + max(lo, p0) - p0, off + min(hi, p0 + m) - p0)
-                      for p, off, p0, m in spans if m and p0 < hi and p0 + m > lo]
-            plan.append((f"{PAIRS_DIR}/{shard_name(split, i)}", split, lo, slices))
-    return plan
+# --- what the stage checks of its inputs ---
+
+def plan_views(views_path):
+    """views.parquet's row groups (sizes, first rows), after checking its stamp and columns."""
+    pf = views_file(views_path)
+    manifest.check_table_version(views_path, pf.schema_arrow.empty_table(), kind=VIEWS_KIND)
+    missing = [c for c in VIEW_COLUMNS if c not in pf.schema_arrow.names]
+    if missing:
+        raise DatagenError(f"{views_path}: missing column(s) {', '.join(missing)}")
+    sizes = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
+    return sizes, np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
 
 
-PARQUET_ROWS = 65536  # rows per row group of pairs.parquet: fixed, so its bytes never depend on the buckets
+def check_scan(scans, views_path) -> None:
+    """--max-translation: every panorama has a position (the scan counted those without)."""
+    bad = sum(s["bad_views"] for s in scans)
+    if bad and bad == sum(s["views"] for s in scans):
+        raise DatagenError(f"{views_path}: no panorama has a position (east_m/north_m/up_m are NaN); "
+                           "--max-translation needs positions in the catalog")
+    if bad:
+        first = next(s["bad_first"] for s in scans if s["bad_first"] is not None)
+        raise DatagenError(f"{views_path}: panorama {first!r} has no position (NaN), "
+                           f"{sum(s['bad_panos'] for s in scans)} panorama(s) in all; "
+                           "--max-translation needs a position for every panorama")
 
 
-def _write_pairs_parquet(path, runs_n, data_dir, shard_size: int, store: str, run: str) -> dict:
-    """Stream the runs into one pairs.parquet (train then test), one row group at a time."""
-    from datagen import FORMAT_VERSION
-    meta = {manifest.VERSION_KEY: str(FORMAT_VERSION).encode(), manifest.KIND_KEY: PAIRS_KIND.encode()}
-    n_split = {s: sum(n[s] for n in runs_n) for s in SPLITS}
-    counts, writer = np.zeros((2, 2, 3), np.int64), None
-    with storage.atomic_write(path) as f:
-        for _, split, lo, slices in _shard_plan(n_split, runs_n, data_dir, PARQUET_ROWS):
-            rows = U.read_rows(slices)
-            t = U.final_columns(rows, split, lo, shard_size, PAIRS_DIR, run)
-            if store == "index":
-                for j in "12":
-                    t = t.append_column(f"view{j}_shard", rows.column(f"_src{j}"))
-                    t = t.append_column(f"view{j}_offset", rows.column(f"_off{j}"))
-                    t = t.append_column(f"view{j}_size", rows.column(f"_size{j}"))
-            code = [rows.column(k).to_numpy().astype(np.int64) for k in ("_split", "_kind", "_cls")]
-            counts += np.bincount((code[0] * 2 + code[1]) * 3 + code[2], minlength=12).reshape(2, 2, 3)
-            if writer is None:
-                writer = pq.ParquetWriter(f, t.schema.with_metadata(meta), compression="zstd")
-            writer.write_table(t.replace_schema_metadata(meta), row_group_size=PARQUET_ROWS)
-        if writer is None:  # no pair at all: an empty table of the same columns
-            empty = U.final_columns(_empty_labels(), "train", 0, shard_size, PAIRS_DIR, run)
-            writer = pq.ParquetWriter(f, empty.schema.with_metadata(meta), compression="zstd")
-            writer.write_table(empty.replace_schema_metadata(meta))
-        writer.close()
-    return {split: {kind: dict(zip(OVERLAP_CLASSES, counts[s, k].tolist())) for k, kind in enumerate(KINDS)}
-            for s, split in enumerate(SPLITS)}
+def check_view_shards(data_dir, shards: list[str], render: dict, workers: int = 1, digest: bool = True) -> None:
+    """Each view shard still has the size and sha256 `datagen render` recorded, or a DatagenError.
+    Without `digest` (the index store, which reads no image byte) the size only.
+
+    Done once per run in the driver: every pair shard copies from nearly every view shard (the
+    pairs are globally shuffled), so hashing in the workers would hash each view shard once per
+    pair shard. Hashing runs on threads (hashlib and file reads release the GIL).
+    """
+    recorded = {s.get("path"): s for s in render.get("shards", []) if isinstance(s, dict)}
+    for rel in shards:
+        storage.check_relpath(rel, "view shard", storage.join(data_dir, "views.parquet"))
+        path = storage.join(data_dir, rel)
+        rec = recorded.get(rel)
+        if rec is None or rec.get("size") is None or not rec.get("sha256"):
+            raise DatagenError(f"{path}: no size/sha256 recorded for it in dataset.json's render section; "
+                               "rerun datagen render")
+        if not storage.exists(path):
+            raise DatagenError(f"{path}: missing since render; rerun datagen render")
+        got = storage.size(path)
+        if got != rec["size"]:
+            raise DatagenError(f"{path}: changed since render: {got} bytes, dataset.json records "
+                               f"{rec['size']}; rerun datagen render")
+    if not digest:
+        return
+    with ThreadPoolExecutor(max(1, min(workers, len(shards)))) as pool:
+        digests = list(pool.map(lambda rel: sha256_file(storage.join(data_dir, rel)), shards))
+    for rel, digest in zip(shards, digests):  # the first bad one in shard order: the same line every run
+        if digest != recorded[rel]["sha256"]:
+            raise DatagenError(f"{storage.join(data_dir, rel)}: changed since render: sha256 differs; "
+                               "rerun datagen render")
 
 
-def _empty_labels() -> pa.Table:
-    from datagen.pairs.labels import LABEL_COLUMNS
-    from datagen.shards.index import CRC_COLUMNS
-    cols = {}
-    for n in (*LABEL_COLUMNS, *CRC_COLUMNS):
-        if n in ("rotation", "translation"):
-            cols[n] = pa.array([], pa.list_(pa.float64()))
-        elif n.endswith(("_bin", "_crc32")):
-            cols[n] = pa.array([], pa.int64())
-        elif n.endswith(("_deg", "_m")):
-            cols[n] = pa.array([], pa.float64())
-        else:
-            cols[n] = pa.array([], pa.string())
-    return pa.table(cols)
+def check_pairs_folder(path) -> None:
+    """DIR/pairs.parquet may be missing, a file (the single-file layout, replaced) or a folder of parts
+    (never a link); a folder holding anything else is refused: readers of the folder would read it."""
+    storage.refuse_link(path)
+    if single_file(path):
+        return
+    foreign = [n for n in listdir(path) if not PART_NAME.fullmatch(n)]
+    if foreign:
+        raise DatagenError(f"{path}: holds {foreign[0]!r}, not a part of pairs.parquet (part-NNNNN.parquet); "
+                           "move it away, then rerun")
 
 
 @locks.locks_output("data_dir", command="pair", option="DIR")
@@ -167,10 +169,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     ex.check_executor(executor, ray_address)
     data_dir = storage.path(data_dir)  # a Path, or a UrlPath for s3://... (blank paths: the output lock refuses them)
     views_path = data_dir / VIEWS_PARQUET
-    if int(shard_size) < 1:
-        raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")
-    if store not in STORES:
-        raise DatagenError(f"--store {store!r}: expected one of {', '.join(STORES)}")
+    check_output_options(shard_size, store)
     pp = pair_params(max_translation=max_translation, min_translation=min_translation,
                      pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
                      overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)  # bad options: before reading
@@ -178,7 +177,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     if not views_path.exists():
         raise DatagenError(f"{views_path}: does not exist (run `datagen render` first)")
     doc = manifest.read_dataset(data_dir)
-    sizes, row0 = I.plan_views(views_path)
+    sizes, row0 = plan_views(views_path)
     unfinished = manifest.unfinished_stage(doc, "render")
     if unfinished:
         raise DatagenError(f"{manifest.dataset_path(data_dir)}: {unfinished}")
@@ -189,12 +188,12 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     halo = 0.0 if max_translation is None else HALO_FACTOR * float(max_translation)
 
     # 1. scan: cells, scenes, checks
-    scans = _map(U.scan, [(str(views_path), i, width) for i in range(len(sizes))], label="pair scan", **run)
+    scans = _map(scan, [(str(views_path), i, width) for i in range(len(sizes))], label="pair scan", **run)
     if max_translation is not None:
-        I.check_scan(scans, views_path)
+        check_scan(scans, views_path)
     notes: list[str] = []
-    scene_keys = np.unique(np.concatenate([s["scenes"] for s in scans] or [np.zeros(0, np.uint64)]))
-    rule = test_rule(scene_keys, test_scenes, pp, notes)
+    rule = test_rule(np.unique(np.concatenate([s["scenes"] for s in scans] or [np.zeros(0, np.uint64)])),
+                     test_scenes, pp, notes)
     cell_ids, inv = np.unique(np.concatenate([s["cells"] for s in scans] or [np.zeros(0, np.uint64)]),
                               return_inverse=True)
     cell_n = np.bincount(inv, weights=np.concatenate([s["counts"] for s in scans] or [np.zeros(0)]),
@@ -229,27 +228,29 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
 
     # the work folder belongs to one plan: another plan's is removed, a killed run's temporaries too
     storage.refuse_link(data_dir / PAIRS_DIR)
-    work = storage.path(W.open_work_folder(data_dir))
-    locks.also_clean(work)  # it may lie outside DIR (pairs.work linked to a scratch disk)
+    check_pairs_folder(data_dir / PAIRS_PARQUET)
+    folder = storage.path(work.open_work_folder(data_dir))
+    locks.also_clean(folder)  # it may lie outside DIR (pairs.work linked to a scratch disk)
     plan_doc = {"params": params, "units": len(bounds), "bits": bits, "groups": len(sizes),
                 "unit_views": int(unit_views), "bucket_pairs": int(bucket_pairs), "datagen_version": __version__}
-    plan_path = work / W.PLAN
-    if work.exists() and (not plan_path.exists() or manifest.read_json(plan_path) != json.loads(manifest.json_bytes(plan_doc))):
-        storage.remove_tree(work)
+    plan_path = folder / work.PLAN
+    if folder.exists() and (not plan_path.exists()
+                            or manifest.read_json(plan_path) != json.loads(manifest.json_bytes(plan_doc))):
+        storage.remove_tree(folder)
     if not plan_path.exists():
         manifest.write_json(plan_path, plan_doc)
-    stamp = W.plan_stamp(work)  # every work file carries it: one of another plan is redone, never taken
-    for sub in W.FILE_KINDS:
-        remove_temporaries(work / sub)
+    stamp = work.plan_stamp(folder)  # every work file carries it: one of another plan is redone, never taken
+    for sub in work.FILE_KINDS:
+        remove_temporaries(folder / sub)
 
     # 2. partition views by unit, 3. draw each unit's candidates into buckets
-    todo = [(str(views_path), i, int(row0[i]), bounds, width, halo, U.work_path(data_dir, "cells", i))
-            for i in range(len(sizes)) if not W.complete(U.work_path(data_dir, "cells", i), stamp)]
-    _map(U.partition, todo, label="pair partition", **run)
-    out = [U.work_path(data_dir, "buckets", u) for u in range(len(bounds))]
+    todo = [(str(views_path), i, int(row0[i]), bounds, width, halo, work.work_path(data_dir, "cells", i))
+            for i in range(len(sizes)) if not work.complete(work.work_path(data_dir, "cells", i), stamp)]
+    _map(partition, todo, label="pair partition", **run)
+    out = [work.work_path(data_dir, "buckets", u) for u in range(len(bounds))]
     todo = [(str(data_dir), u, len(sizes), pp, rule, bits, out[u]) for u in range(len(bounds))
-            if not W.complete(out[u], stamp)]
-    peaks = {"draw": max(((r["vm_hwm"], r["candidates"], r["pid"]) for r in _map(U.draw, todo, label="pair units",
+            if not work.complete(out[u], stamp)]
+    peaks = {"draw": max(((r["vm_hwm"], r["candidates"], r["pid"]) for r in _map(draw, todo, label="pair units",
                                                                                   **run)), default=(0, 0, 0))}
     counts = np.zeros((1 << STRATA_BITS, 2, 2, 3), np.int64)
     stats: dict = {}
@@ -257,27 +258,26 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     unit_seconds = {"select": 0.0, "labels": 0.0}
     n_candidates = 0
     for path in out:
-        r = U.unit_result(path)
+        r = work.unit_result(path)
         n_candidates += r["candidates"]
         for k in unit_seconds:
             unit_seconds[k] += r["seconds"][k]
         counts += np.asarray(r["counts"], np.int64)
         stats = merge_stats(stats, r["stats"])
         test_list.update(r["test_scenes"])
-    keep = plan_cuts(counts, mix_targets(stats, pp), pp.weight_map,
-                     pp.test_pairs, pp.mix, notes, seed)
-    notes += selection_notes(stats, keep, pp, rule)
-    keep = keep.reshape(1 << bits, -1, 2, 2, 3)  # bucket, its strata, split, kind, class
+    keep = plan_run(counts, stats, pp, rule, notes).reshape(1 << bits, -1, 2, 2, 3)  # bucket, its strata, split, kind, class
 
     # 4. shuffle each bucket
-    runs = [U.work_path(data_dir, "runs", b) for b in range(1 << bits)]
+    runs = [work.work_path(data_dir, "runs", b) for b in range(1 << bits)]
     todo = [(str(data_dir), b, bits, len(bounds), keep[b].tolist(), seed, runs[b]) for b in range(1 << bits)
-            if not W.complete(runs[b], stamp)]
-    peaks["shuffle"] = max(((r["vm_hwm"], r["rows"], r["pid"]) for r in _map(U.shuffle, todo, label="pair shuffle",
+            if not work.complete(runs[b], stamp)]
+    peaks["shuffle"] = max(((r["vm_hwm"], r["rows"], r["pid"]) for r in _map(shuffle, todo, label="pair shuffle",
                                                                              **run)), default=(0, 0, 0))
     runs_n = [{"train": int(keep[b, :, 0].sum()), "test": int(keep[b, :, 1].sum())} for b in range(1 << bits)]
     n_split = {s: sum(n[s] for n in runs_n) for s in SPLITS}
-    plan = _shard_plan(n_split, runs_n, str(data_dir), int(shard_size))
+    spans = RunSpans(str(data_dir), runs_n)
+    plan = [(p.rel, p.split, p.pos0, spans.slices(p.split, p.pos0, p.pos0 + p.count))
+            for p in shard_plan(n_split, int(shard_size))]
     shard_rel = [p[0] for p in plan]
 
     # 5. pair shards: a shard of this plan that is unchanged since written is kept
@@ -294,17 +294,17 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
                 done[rel] = {"path": rel, "count": sum(h - l for _, l, h in slices), "size": path.stat().st_size,
                              "sha256": sha256_file(path)}
                 continue
-        todo.append((str(data_dir), rel, split, lo, int(shard_size), PAIRS_DIR, token, slices))
+        todo.append((str(data_dir), rel, split, lo, int(shard_size), token, slices))
     # before anything changes: the view shards these pair shards copy from are as rendered
     used: set = set()
     if store == "index" or (todo and len(todo) == len(plan)):  # every view shard any pair points at
         for path in runs:
-            used.update(U.unit_result(path)["view_shards"])
+            used.update(work.unit_result(path)["view_shards"])
     for unit in (todo if len(todo) < len(plan) else []):  # a resume: only what the rest copies from
-        rows = U.read_rows(unit[-1])
+        rows = read_rows(unit[-1])
         for j in "12":
-            used.update(pc.unique(rows.column(f"_src{j}")).to_pylist())
-    I.check_view_shards(data_dir, sorted(used), doc["render"], n_workers, digest=store == "shards")
+            used.update(pc.unique(rows.column(f"view{j}_shard")).to_pylist())
+    check_view_shards(data_dir, sorted(used), doc["render"], n_workers, digest=store == "shards")
     for rel in existing:  # stale shards (another plan or store, or names this plan no longer has)
         if not same_plan or rel not in shard_rel or store != "shards":
             remove(data_dir / rel)
@@ -312,16 +312,27 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         remove_temporaries(folder)
     # mark the plan before writing, so an interrupted run's complete shards count on rerun
     manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "run": token, "shards": []})
-    for r in _map(U.write_shard_unit, todo, label="pair shards", **run):
+    for r in _map(write_shard_unit, todo, label="pair shards", **run):
         done[r["path"]] = r
 
-    t1 = time.perf_counter()
-    counts_out = _write_pairs_parquet(data_dir / PAIRS_PARQUET, runs_n, str(data_dir), int(shard_size), store, token)
-    waves["parquet"] = (1, time.perf_counter() - t1)
+    # 6. the parts of pairs.parquet (a single-file one of an earlier datagen is replaced)
+    pairs_path = data_dir / PAIRS_PARQUET
+    if single_file(pairs_path):
+        remove(pairs_path)
+    remove_temporaries(pairs_path)
+    parts = part_plan(n_split)
+    written = _map(write_part_unit, [(str(data_dir), p.rel, spans.groups(p), int(shard_size), token, store)
+                                     for p in parts], label="pair parquet", **run)
+    for name in listdir(pairs_path):  # parts of an earlier run with more rows
+        if f"{PAIRS_PARQUET}/{name}" not in {p.rel for p in parts}:
+            remove(pairs_path / name)
+    counts_out = counts_doc(np.sum([r["counts"] for r in written], axis=0))
+    records = [{k: r[k] for k in ("path", "rows", "size", "sha256")} for r in written]
     shards = [dict(done[rel], split=rel.split("/")[-1].split("-")[0]) for rel in shard_rel if rel in done]
     section = {"status": "complete", "params": params, "run": token, "counts": counts_out,
-               "test_scenes": sorted(test_list),
-               "notes": notes, "pairs_parquet_sha256": sha256_file(data_dir / PAIRS_PARQUET), "shards": shards}
+               "test_scenes": sorted(test_list), "notes": notes,
+               "pairs_parquet": {"rows": sum(r["rows"] for r in records), "sha256": folder_sha256(records),
+                                 "parts": records}, "shards": shards}
     if pp.weight_map is not None:  # the shares every split and kind holds: verify checks the counts
         section["mix_weights"] = pp.weight_map
     if store == "index":  # what the loader checks the view shards against before reading them by offset
@@ -329,7 +340,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         render_rec = {r["path"]: r for r in doc["render"].get("shards", [])}
         section["view_shards"] = [{k: render_rec[rel][k] for k in ("path", "size", "sha256")} for rel in sorted(used)]
     manifest.update_dataset(data_dir, "pair", section)
-    W.remove_work_folder(data_dir)
+    work.remove_work_folder(data_dir)
     total = sum(n_split.values())
     return PairSummary(str(data_dir), counts_out, total, len(todo), len(shards) - len(todo),
                        sorted(test_list), notes, time.perf_counter() - t0, unit_seconds, n_candidates, waves, peaks)

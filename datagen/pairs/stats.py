@@ -15,10 +15,10 @@ import numpy as np
 
 from datagen import DatagenError
 from datagen import geometry as geo
-from datagen.pairs.table import count_pairs
 from datagen.shards import manifest
-from datagen.shards.layout import PAIRS_KIND, PAIRS_PARQUET, SPLITS
+from datagen.shards.layout import PAIRS_PARQUET, SPLITS
 from datagen.shards.order import order_report
+from datagen.shards.pairs import CROSS, KINDS, SAME, counts_doc, read_pairs
 from datagen.storage import atomic_write, local_folder
 
 SPLIT_COLOURS = {"train": (200, 120, 40), "test": (40, 140, 240)}  # BGR
@@ -49,16 +49,28 @@ class Stats:
         return "\n".join(lines)
 
 
+def count_pairs(cols) -> dict:
+    """split -> same/cross -> overlap class -> number of pairs, from split, pano1, pano2, overlap columns."""
+    same = np.asarray(cols["pano1"]) == np.asarray(cols["pano2"])
+    split, overlap = np.asarray(cols["split"]), np.asarray(cols["overlap"])
+    counts = np.zeros((len(SPLITS), len(KINDS), len(geo.OVERLAP_CLASSES)), np.int64)
+    for s, name in enumerate(SPLITS):
+        for k, in_kind in ((SAME, same), (CROSS, ~same)):
+            for c, cls in enumerate(geo.OVERLAP_CLASSES):
+                counts[s, k, c] = np.sum((split == name) & in_kind & (overlap == cls))
+    return counts_doc(counts)
+
+
 def read_pair_table(data_dir) -> dict:
     """The pairs.parquet columns the counts and histograms need, as numpy arrays (of a finished pair
     stage: one whose dataset.json says `writing` may have shards of two runs)."""
     path = Path(data_dir) / PAIRS_PARQUET
     if not path.exists():
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
-    manifest.check_finished(data_dir, "pair", what="stats")
+    doc = manifest.check_finished(data_dir, "pair", what="stats")
     cols = ["split", "pano1", "pano2", "scene1", "overlap", "rel_yaw_deg", "pitch1_deg", "pitch2_deg", "angle_deg",
             "translation_m", "shard"]
-    t = manifest.read_table(path, kind=PAIRS_KIND, required=cols, columns=cols)
+    t = read_pairs(data_dir, columns=cols, doc=doc)
     return {c: t.column(c).to_numpy(zero_copy_only=False) for c in cols}
 
 

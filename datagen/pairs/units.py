@@ -1,4 +1,5 @@
-"""The pair stage's work units; each a pure function of its arguments and input files.
+"""The pair stage's work units (each a pure function of its arguments and input files), and the
+same units run in process on one table.
 
     scan       one row group of views.parquet -> cell counts, scene keys, view shards (no file)
     partition  one row group -> WORK/cells/part-R.arrow, one record batch per pairing unit
@@ -6,16 +7,20 @@
     draw       one pairing unit -> WORK/buckets/unit-U.arrow: candidate pairs with their labels by
                order key, in batches that each hold one fine key range (a bucket has 2**FINE_BITS)
     shuffle    one bucket -> WORK/runs/bucket-B.arrow: its kept pairs, train then test, by order key
-    shard      one pair shard -> pairs/{split}-NNNNNN.tar, read from the runs, JPEGs copied by offset
 
+then datagen.pairs.outputs writes the pair shards and the parts of pairs.parquet from the runs.
 WORK files: datagen.pairs.work. No unit holds label rows for all its pairs: a draw holds its
 candidates in compact form and labels them a window at a time, a shuffle decides from the
 compact columns and reads label rows one fine key range at a time.
+
+`pair_views` pairs a views table in memory as one draw unit and one bucket: the same draws,
+labels and cuts, so the same pairs in the same order as the stage over any number of units.
 """
 from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
@@ -24,20 +29,21 @@ import pyarrow.parquet as pq
 
 from datagen import DatagenError, storage
 from datagen.pairs import cells
-from datagen.pairs.cuts import STRATA_BITS, apply_cuts, bucket_of
-from datagen.pairs.ids import from_arrow
-from datagen.pairs.keys import key_order, string_keys
-from datagen.pairs.labels import scene_ids
-from datagen.pairs.rows import LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, take_str
-from datagen.pairs.select import cell_counts, unit_candidates
-from datagen.pairs.table import TABLE_COLUMNS, write_pair_shard
-from datagen.pairs.work import (COMPACT, RUN_BATCH, WORK_DIR, Readers, Runs, one_chunk, open_batches,  # noqa: F401
-                                peak_rss, unit_result, work_path, write_batches)
-from datagen.shards.index import RUN_COLUMN
+from datagen.pairs.candidates import Candidates, unit_candidates, view_ids
+from datagen.pairs.cuts import (STRATA_BITS, bucket_of, cell_counts, key_order, kept_in_order, plan_run,
+                                stratum_counts)
+from datagen.pairs.labels import COMPACT, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, numeric_columns
+from datagen.pairs.options import check_output_options, pair_params
+from datagen.pairs.split import scene_keys, test_rule
+from datagen.pairs.work import RUN_BATCH, Readers, Runs, one_chunk, open_batches, peak_rss, unit_result, \
+    work_path, write_batches
 from datagen.shards.layout import VIEW_COLUMNS
 from datagen.shards.manifest import check_view_columns
+from datagen.shards.pairs import INDEX_COLUMNS, counts_doc, empty_batch, table_columns
 
 PART_COLUMNS = (*VIEW_COLUMNS, "scene_id")
+SCAN_COLUMNS = ("view_id", "pano_id", "scene_id", "heading_deg", "yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg",
+                "east_m", "north_m", "up_m")
 DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "crc32", "_core")
 FINE_BITS = 3  # a shuffle holds one of its bucket's 2**FINE_BITS key ranges of label rows at a time
 HOLD_ROWS = 4096  # a shuffle holds up to max(this, a fine range's rows) test rows, else reads them again
@@ -52,22 +58,8 @@ def batch_of(table: pa.Table) -> pa.RecordBatch:
 def split_batches(batch: pa.RecordBatch, cuts: np.ndarray) -> list[pa.RecordBatch]:
     """Consecutive slices; an empty one is made afresh (an empty slice is written with the whole
     buffers of its parent: 200 of them made a 30 MB part 400 MB)."""
-    empty = pa.RecordBatch.from_arrays([pa.array([], f.type) for f in batch.schema], schema=batch.schema)
+    empty = empty_batch(batch.schema)
     return [batch.slice(int(a), int(b - a)) if b > a else empty for a, b in zip(cuts[:-1], cuts[1:])]
-
-
-def numpy_columns(table: pa.Table) -> dict[str, np.ndarray]:
-    out = {}
-    for name in table.column_names:
-        col = table.column(name)
-        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            out[name] = pc.fill_null(col, "").to_numpy(zero_copy_only=False).astype(str)
-        elif pa.types.is_list(col.type):
-            flat = pc.list_flatten(col).to_numpy()
-            out[name] = flat.reshape(len(col), -1) if len(col) else np.zeros((0, 9 if name == "rotation" else 3))
-        else:
-            out[name] = col.to_numpy(zero_copy_only=False)
-    return out
 
 
 def views_file(path) -> pq.ParquetFile:
@@ -82,20 +74,31 @@ def read_group(path, group: int, wanted) -> pa.Table:
     return pf.read_row_group(group, columns=[c for c in wanted if c in pf.schema_arrow.names])
 
 
+def view_shards(batch) -> set:
+    """The view shards the rows of a batch (index columns) point into."""
+    return {s for j in "12" for s in pc.unique(batch.column(f"view{j}_shard")).to_pylist()}
+
+
+def check_views(path, table: pa.Table) -> dict:
+    """The scan's checks of a views table (headings, finite angles); its columns as numpy arrays."""
+    cols = {n: (pc.fill_null(c, "") if pa.types.is_string(c.type) else c).to_numpy(zero_copy_only=False)
+            for n, c in zip(table.column_names, table.columns)}
+    check_view_columns(path, cols)
+    return cols
+
+
 # --- units ---
 
 def scan(unit: tuple) -> dict:
     """(views path, row group, cell width): what the driver needs to plan, from a few columns."""
     path, group, width = unit
-    cols = numpy_columns(read_group(path, group, ("view_id", "pano_id", "scene_id", "heading_deg", "yaw_deg",
-                                                   "pitch_deg", "roll_deg", "world_yaw_deg", "east_m",
-                                                   "north_m", "up_m")))
-    check_view_columns(path, cols)
+    table = read_group(path, group, SCAN_COLUMNS)
+    cols = check_views(path, table)
     keys = cells.cell_keys(cols, width)
     uniq, counts = np.unique(keys, return_counts=True)
     pos = np.stack([np.asarray(cols[c], float) for c in ("east_m", "north_m", "up_m")], axis=1)
     bad = ~np.isfinite(pos).all(axis=1)
-    return {"cells": uniq, "counts": counts, "scenes": np.unique(string_keys(np.unique(scene_ids(cols)))),
+    return {"cells": uniq, "counts": counts, "scenes": scene_keys(table),
             "views": len(keys), "panos": int(len(np.unique(cols["pano_id"]))), "bad_views": int(bad.sum()),
             "bad_first": str(cols["pano_id"][np.flatnonzero(bad)[0]]) if bad.any() else None,
             "bad_panos": int(len(np.unique(cols["pano_id"][bad])))}
@@ -125,6 +128,14 @@ def _unit_views(data_dir, u: int, n_parts: int) -> pa.Table:
     return one_chunk(parts)
 
 
+def sorted_candidates(table: pa.Table, core: np.ndarray, params, rule) -> tuple[Candidates, dict, object]:
+    """A unit's candidates sorted by order key, its numeric view columns and its ids (draw's selection)."""
+    views = numeric_columns(table)
+    ids = view_ids(table)
+    c = unit_candidates(views, ids, core, params, rule)
+    return c.take(key_order(c.key)), views, ids
+
+
 def draw(unit: tuple) -> dict:
     """(data dir, unit, partition files, PairParams, test rule, bucket bits, out path): its candidates.
 
@@ -135,12 +146,8 @@ def draw(unit: tuple) -> dict:
     c0 = time.process_time()  # CPU time: what a core costs, on a busy machine too
     table = _unit_views(data_dir, u, n_parts)
     n_views = table.num_rows
-    views = {n: table.column(n).to_numpy() for n in NUMERIC_VIEW_COLUMNS}
     t0 = time.process_time()
-    ids = from_arrow(table)
-    c = unit_candidates(views, table.column("_core").to_numpy(), params, rule, ids, classify=False)
-    c = c.take(key_order(c.key))
-    c.cls = np.zeros(len(c.key), np.int8)
+    c, views, ids = sorted_candidates(table, table.column("_core").to_numpy(), params, rule)
     t1 = time.process_time()
     labeller = Labeller(table, views, ids)
     del table  # what labels need of it, the labeller holds
@@ -161,8 +168,8 @@ def draw(unit: tuple) -> dict:
 
     def result():  # for the driver; "seconds" for benchmarks only, never in an output
         seconds["write"] = time.process_time() - c0 - sum(seconds.values())
-        return {"counts": cell_counts(c).tolist(), "stats": c.stats, "test_scenes": c.test_scenes,
-                "views": n_views, "candidates": n, "seconds": seconds}
+        return {"counts": stratum_counts(c.key, c.split, c.kind, c.cls).tolist(), "stats": c.stats,
+                "test_scenes": c.test_scenes, "views": n_views, "candidates": n, "seconds": seconds}
 
     layout = np.searchsorted(cuts, starts).astype("<i8")  # first batch of each fine key range, then the end
     write_batches(out, schema.with_metadata({b"layout": layout.tobytes()}), batches(), result)
@@ -209,19 +216,17 @@ def shuffle(unit: tuple) -> dict:
         if schema is None:
             schema = open_batches(path).schema.remove_metadata()
     cols = {k: np.concatenate(v) if v else np.zeros(0, np.uint64 if k == "_key" else np.int8) for k, v in cols.items()}
-    idx = apply_cuts(cols["_key"], cols["_split"], cols["_kind"], cols["_cls"], np.asarray(keep),
-                     b << (STRATA_BITS - bits), seed)
+    idx = kept_in_order(cols["_key"], cols["_split"], cols["_kind"], cols["_cls"], np.asarray(keep),
+                        b << (STRATA_BITS - bits), seed)  # train then test, each by key
     rows = len(cols["_key"])
     split = cols["_split"][idx]
     del cols
-    order = np.argsort(split, kind="stable")  # train then test, each by key
-    idx, split = idx[order], split[order]
     # where each kept row lies: its fine range, and its row in that range's table (_fine_rows)
     seg = np.searchsorted(np.cumsum(seg_n.ravel()), idx, side="right")
     f_of = (seg % fine).astype(np.int16)
     pos = (idx - (np.cumsum(seg_n.ravel()) - seg_n.ravel())[seg] + (np.cumsum(seg_n, axis=0) - seg_n).ravel()[seg])
     pos = pos.astype(np.int32)
-    del idx, seg, order
+    del idx, seg
     n_test = int(np.sum(split == 1))
     n_train = len(split) - n_test
     hold = n_test <= max(HOLD_ROWS, rows >> FINE_BITS)  # test rows few: kept from the one pass
@@ -250,12 +255,10 @@ def shuffle(unit: tuple) -> dict:
         runs = Runs()
         for piece in pieces():
             for batch in runs.add(piece):
-                shards.update(pc.unique(batch.column("_src1")).to_pylist())
-                shards.update(pc.unique(batch.column("_src2")).to_pylist())
+                shards.update(view_shards(batch))
                 yield batch
         for batch in runs.flush():
-            shards.update(pc.unique(batch.column("_src1")).to_pylist())
-            shards.update(pc.unique(batch.column("_src2")).to_pylist())
+            shards.update(view_shards(batch))
             yield batch
 
     def result():
@@ -265,41 +268,47 @@ def shuffle(unit: tuple) -> dict:
     return dict(result(), vm_hwm=peak_rss(), pid=os.getpid())
 
 
-def read_rows(slices) -> pa.Table:
-    """Rows [lo, hi) of run files, concatenated: [(path, lo, hi), ...]."""
+# --- in memory: one unit, one bucket ---
+
+@dataclass
+class PairTable:
+    table: pa.Table  # pairs.parquet's rows and columns as the index store writes them (TABLE + INDEX_COLUMNS)
+    counts: dict = field(default_factory=dict)   # split -> kind -> overlap class -> n
+    test_scenes: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+
+def pair_views(views: pa.Table, *, max_translation=None, min_translation=None, pairs_per_pano=None,
+               cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
+               shard_size=1000, seed=0, run: str = "") -> PairTable:
+    """The pairs of a views table (views.parquet's columns), in this process: the stage run as one
+    draw unit that holds every view and one shuffle bucket, so the rows are those pair_dataset
+    writes (store="index", the pair run's token `run`), in its order. Memory grows with the pairs
+    (~400 bytes each): for tests and benchmarks; `datagen pair` runs out of core."""
+    params = pair_params(max_translation=max_translation, min_translation=min_translation,
+                         pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
+                         overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)
+    check_output_options(shard_size, "index")
+    missing = [c for c in VIEW_COLUMNS if c not in views.column_names]
+    if missing:
+        raise DatagenError(f"views: missing column(s) {', '.join(missing)}")
+    check_views("views", views.select([c for c in SCAN_COLUMNS if c in views.column_names]))
+    notes: list[str] = []
+    rule = test_rule(scene_keys(views), test_scenes, params, notes)
+    c, cols, ids = sorted_candidates(views, np.ones(views.num_rows, bool), params, rule)
+    labeller = Labeller(views, cols, ids)
+    schema = labeller.batch(c, 0, 0).schema
+    rows = pa.Table.from_batches([labeller.batch(c, w, min(len(c.key), w + LABEL_ROWS))
+                                  for w in range(0, len(c.key), LABEL_ROWS)], schema=schema)
+    keep = plan_run(stratum_counts(c.key, c.split, c.kind, c.cls), c.stats, params, rule, notes)
+    idx = kept_in_order(c.key, c.split, c.kind, c.cls, keep, 0, params.seed)
+    rows = rows.take(pa.array(idx))
+    n_train = int(np.sum(c.split[idx] == 0))
     parts = []
-    for path, lo, hi in slices:
-        r = open_batches(path)
-        for i in range(lo // RUN_BATCH, -(-hi // RUN_BATCH)):
-            b = r.get_batch(i)
-            a0 = max(lo - i * RUN_BATCH, 0)
-            parts.append(b.slice(a0, min(hi - i * RUN_BATCH, b.num_rows) - a0))
-    return pa.Table.from_batches(parts) if parts else None
-
-
-def final_columns(table: pa.Table, split: str, pos0: int, shard_size: int, pairs_dir: str, run: str) -> pa.Table:
-    """The pairs.parquet columns of rows of one split starting at position pos0 (`run`: the token
-    of this pair run, in every row)."""
-    from datagen.shards.tar import shard_name
-    k = np.arange(pos0, pos0 + table.num_rows)
-    pid = pa.array([f"{split}-{i:08d}" for i in k.tolist()], pa.string())
-    names = np.array([f"{pairs_dir}/{shard_name(split, i)}" for i in range(k[0] // shard_size,
-                                                                            k[-1] // shard_size + 1)]) \
-        if len(k) else np.zeros(0, str)
-    shard = take_str(names, k // shard_size - (k[0] // shard_size if len(k) else 0))
-    cols = {"pair_id": pid, "shard": shard, "index": pa.array(k % shard_size, pa.int64()),
-            RUN_COLUMN: pa.array([run] * len(k), pa.string())}
-    return pa.table({n: cols[n] if n in cols else table.column(n) for n in TABLE_COLUMNS})
-
-
-def write_shard_unit(unit: tuple) -> dict:
-    """(data dir, shard relpath, split, first position, shard size, pairs dir, run token, run slices):
-    one pair shard."""
-    data_dir, rel, split, pos0, shard_size, pairs_dir, run, slices = unit
-    table = read_rows(slices)
-    cols = numpy_columns(final_columns(table, split, pos0, shard_size, pairs_dir, run))
-    for j in "12":
-        cols[f"_src{j}"] = table.column(f"_src{j}").to_numpy(zero_copy_only=False).astype(str)
-        cols[f"_off{j}"] = table.column(f"_off{j}").to_numpy()
-        cols[f"_size{j}"] = table.column(f"_size{j}").to_numpy()
-    return write_pair_shard((data_dir, rel, cols))
+    for split, t in (("train", rows.slice(0, n_train)), ("test", rows.slice(n_train))):
+        out = table_columns(t, split, 0, int(shard_size), run)
+        for name in INDEX_COLUMNS:
+            out = out.append_column(name, t.column(name))
+        parts.append(out)
+    counts = cell_counts(c.split[idx], c.kind[idx], c.cls[idx])
+    return PairTable(pa.concat_tables(parts).combine_chunks(), counts_doc(counts), c.test_scenes, notes)

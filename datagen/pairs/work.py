@@ -22,7 +22,8 @@ import os
 import pyarrow as pa
 
 from datagen import DatagenError, storage
-from datagen.pairs.rows import CANDIDATE_COLUMNS
+from datagen.pairs.labels import CANDIDATE_COLUMNS, COMPACT
+from datagen.shards.pairs import empty_batch
 
 # The pair stage's worker processes take the system allocator: with pyarrow's default (mimalloc)
 # a draw unit held ~45 MiB more, and more after each unit it ran. Two glibc arenas: each thread's
@@ -48,7 +49,6 @@ FILE_KINDS = {"cells": "part", "buckets": "unit", "runs": "bucket"}  # work file
 PLAN = "plan.json"
 STAMP_KEY = b"datagen_work"  # a work file's schema metadata: {"kind": ..., "plan": sha256 of plan.json}
 RUN_BATCH = 4096  # rows a batch of the runs (shuffle's output)
-COMPACT = ("_key", "_split", "_kind", "_cls")  # what the cuts need of a candidate
 
 
 def work_folder(data_dir) -> str:
@@ -109,10 +109,6 @@ def complete(path, plan: str) -> bool:
     except (DatagenError, KeyError, TypeError, ValueError):
         return False
     return stamp == {"kind": os.path.basename(os.path.dirname(os.fspath(path))), "plan": plan}
-
-
-def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
-    return pa.RecordBatch.from_arrays([pa.array([], f.type) for f in schema], schema=schema)
 
 
 def write_batches(path, schema: pa.Schema, batches, result=None) -> None:

@@ -8,7 +8,7 @@ Images are the view JPEGs, copied byte for byte to `OUT/<pano_id>/<view_id>.jpg`
 offset and checked (shards.index.ViewReader: inside its shard, a whole JPEG, its crc32).
 
 OUT/datagen-export.json records which dataset the export is of (its pair run's token, or without
-a dataset.json the sha256 of its pairs.parquet, and the sha256 of its views.parquet). It is
+a dataset.json the sha256 of its pairs.parquet folder, and the sha256 of its views.parquet). It is
 written before the first image, so a resumed export knows its own files: a --dest holding anything
 else, or part of an export of another dataset, is refused without --overwrite, and an image
 already there is kept only when its crc32 is the view's.
@@ -24,9 +24,10 @@ import numpy as np
 from datagen import DatagenError, storage
 from datagen.runtime import locks
 from datagen.shards import manifest
-from datagen.shards.index import CRC_COLUMNS, ViewReader
+from datagen.shards.index import ViewReader
 from datagen.shards.layout import PAIRS_PARQUET, VIEWS_PARQUET
 from datagen.shards.manifest import read_views
+from datagen.shards.pairs import CRC_COLUMNS, parts_sha256, read_pairs
 from datagen.shards.tar import sha256_file
 from datagen.storage import atomic_write, makedirs
 
@@ -73,7 +74,7 @@ def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
     if not pairs_path.exists():
         raise DatagenError(f"{pairs_path}: does not exist (run `datagen pair` first)")
     doc = manifest.check_finished(data_dir, "pair", what="export")
-    pairs = manifest.read_table(pairs_path, kind="pairs", required=[
+    pairs = read_pairs(data_dir, doc=doc, required=[
         "view1", "view2", "pano1", "pano2", "split", "world_yaw1_deg", "world_yaw2_deg",
         "pitch1_deg", "pitch2_deg", "shard", "index", *CRC_COLUMNS]).to_pydict()
     views = read_views(data_dir)
@@ -84,7 +85,7 @@ def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
     if not overwrite and any(t.exists() for t in targets):
         raise DatagenError(f"{dest}: already holds an export; pass --overwrite to replace it")
     run = (doc.get("pair") or {}).get("run")  # the pairs' identity, whichever store holds them
-    record = {"format": "extremerotation", **({"pair_run": run} if run else {"pairs_sha256": sha256_file(pairs_path)}),
+    record = {"format": "extremerotation", **({"pair_run": run} if run else {"pairs_sha256": parts_sha256(data_dir)}),
               "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
     _check_dest(dest, record, overwrite)
     row_of = {v: i for i, v in enumerate(views["view_id"])}

@@ -2,9 +2,9 @@
 shards) -> the sample a pair shard holds, (key, {"img1.jpg", "img2.jpg", "json"}), byte for byte.
 
 The pair index store (`datagen pair --store index`) writes no pair tar: pairs.parquet carries
-INDEX_COLUMNS, and a reader builds each sample from it. The JSON comes from sample_jsons, the one
-writer of a pair sample's JSON (the pair-shard writer uses it too), so both stores give the same
-bytes. The JPEGs are read by offset (storage.RangeReader: os.pread through a few open files
+INDEX_COLUMNS (datagen.shards.pairs), and a reader builds each sample from it. The JSON comes from
+sample_jsons, the one writer of a pair sample's JSON (the pair-shard writer uses it too), so both
+stores give the same bytes. The JPEGs are read by offset (storage.RangeReader: os.pread through a few open files
 locally, batched ranged requests remotely) and checked: a path inside the folder, inside the view
 shard's recorded size, starting FF D8 FF and ending FF D9, and its zlib.crc32 the one the row
 records (`view{1,2}_crc32`, copied from views.parquet when the pairs were drawn). A failed check is
@@ -19,14 +19,8 @@ import zlib
 from typing import Mapping, NamedTuple, Sequence
 
 from datagen import DatagenError, storage
+from datagen.shards.pairs import TABLE_COLUMNS
 
-INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
-# A pair's two views' checksums: in pairs.parquet and in every sample's JSON (both stores), so a
-# sample's images can be checked wherever they were read from.
-CRC_COLUMNS = ("view1_crc32", "view2_crc32")
-# The pair run's token (dataset.json `pair.run`) in every row and sample: a reader that meets another
-# one knows the folder was re-paired under it (datagen.loader stops).
-RUN_COLUMN = "pair_run"
 IMAGE_MEMBERS = ("img1.jpg", "img2.jpg")
 
 
@@ -37,9 +31,9 @@ def _values(v) -> list:
     return v.tolist() if hasattr(v, "tolist") else v.to_pylist()
 
 
-def sample_jsons(cols: Mapping[str, Sequence], names: Sequence[str], *, strict: bool = True) -> list:
-    """Each row's JSON: the columns `names`, in that order, compact, UTF-8 (numpy or pyarrow columns;
-    values converted to Python once per column). Not `strict` (rows read back from a file): a row
+def sample_jsons(cols: Mapping[str, Sequence], names: Sequence[str] = TABLE_COLUMNS, *, strict: bool = True) -> list:
+    """Each row's JSON: the columns `names` (pairs.parquet's), in that order, compact, UTF-8 (numpy
+    or pyarrow columns; values converted to Python once per column). Not `strict` (rows read back from a file): a row
     that cannot be JSON (a NaN or null label) is its problem as a str instead of bytes."""
     lists = [_values(cols[name]) for name in names]  # floats, ints, str; rotation/translation as lists
     dumps = json.JSONEncoder(ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode
@@ -159,7 +153,8 @@ class ViewReader:
         return out
 
 
-def pair_samples(cols: Mapping[str, Sequence], reader: ViewReader, names: Sequence[str]) -> list[IndexSample]:
+def pair_samples(cols: Mapping[str, Sequence], reader: ViewReader,
+                 names: Sequence[str] = TABLE_COLUMNS) -> list[IndexSample]:
     """The samples of rows of pairs.parquet (`cols`: the columns `names` of the JSON, pair_id,
     INDEX_COLUMNS and CRC_COLUMNS; numpy, pyarrow or lists), in row order. A row whose values cannot
     be read (a null offset or shard, a NaN label: a hand-edited file) is a bad sample."""

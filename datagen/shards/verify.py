@@ -21,11 +21,12 @@ import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError
 from datagen import storage
-from datagen.shards.index import CRC_COLUMNS, crc_problem
+from datagen.shards.index import crc_problem
 from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_PARQUET, VIEWS_PARQUET
 from datagen.shards import manifest
 from datagen.shards.manifest import check_table_version
 from datagen.shards.order import ALPHA as ORDER_ALPHA, order_report
+from datagen.shards.pairs import CRC_COLUMNS, verify_parts
 from datagen.shards.tar import TarError, tar_members
 
 SOI, EOI = b"\xff\xd8", b"\xff\xd9"
@@ -308,16 +309,12 @@ def _verify_pairs(report: Report, root: str, doc: dict, deep: bool, views: dict)
         if records:
             report.bad(PAIRS_PARQUET, "missing (dataset.json records pair shards)")
         return
-    raw = storage.read_bytes(path)
-    want = (doc.get("pair") or {}).get("pairs_parquet_sha256")
-    if want and hashlib.sha256(raw).hexdigest() != want:
-        report.bad(PAIRS_PARQUET, "corrupt: sha256 differs from the one recorded in dataset.json")
-    try:
-        table = pq.read_table(io.BytesIO(raw), use_threads=False)
-    except pa.ArrowException as e:
-        report.bad(PAIRS_PARQUET, f"unreadable Parquet: {e}")
+    table, problems, warnings = verify_parts(root, doc)
+    for where, what in problems:
+        report.bad(where, what)
+    report.warnings += warnings
+    if table is None:
         return
-    check_table_version(path, table, kind="pairs")
     t = table.to_pydict()
     if views:
         unknown = sorted({v for c in ("view1", "view2") for v in t[c]} - set(views["view_id"]))

@@ -17,14 +17,14 @@ import os
 import cv2
 import numpy as np
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from datagen import DatagenError, storage
 from datagen import geometry as geo
 from datagen.training.evaluate import GROUPS, metrics_table, pair_errors
-from datagen.shards.index import CRC_COLUMNS, crc_problem
+from datagen.shards.index import crc_problem
 from datagen.shards.layout import PAIR_MEMBERS, PAIRS_PARQUET
 from datagen.shards.manifest import check_finished, read_table
+from datagen.shards.pairs import CRC_COLUMNS, INDEX_COLUMNS, TABLE_COLUMNS, pairs_schema, read_pairs
 from datagen.shards.tar import read_shard
 
 RATIO = 0.75
@@ -139,18 +139,18 @@ def _sample_meta(where: str, parts: dict) -> dict:
     return meta
 
 
-def read_pairs(data, split: str = "test"):
+def read_samples(data, split: str = "test"):
     """(json, img1 bytes, img2 bytes) of DATA's `split` pair shards, in manifest order, each image
     checked (its crc32); a finished pair stage only."""
     data = os.fspath(data)
     path = storage.join(data, PAIRS_PARQUET)
     if not storage.exists(path):
         raise DatagenError(f"{path}: no pairs manifest (run `datagen pair` first)")
-    check_finished(data, "pair", what="the baseline")
-    if "view1_offset" in pq.read_schema(storage.open_read(path) if storage.is_url(path) else path).names:
-        yield from _index_pairs(data, path, split)
+    doc = check_finished(data, "pair", what="the baseline")
+    if "view1_offset" in pairs_schema(data, doc).names:
+        yield from _index_pairs(data, path, split, doc)
         return
-    t = read_table(path, kind="pairs", columns=["split", "shard"], required=["split", "shard"]).to_pydict()
+    t = read_pairs(data, columns=["split", "shard"], doc=doc).to_pydict()
     shards = sorted({s for s, sp in zip(t["shard"], t["split"]) if sp == split})
     if not shards:
         raise DatagenError(f"{path}: no {split} pairs")
@@ -162,20 +162,17 @@ def read_pairs(data, split: str = "test"):
             yield _sample_meta(f"{sp}: sample {key}", p), p["img1.jpg"], p["img2.jpg"]
 
 
-def _index_pairs(data: str, path: str, split: str, chunk: int = 256):
+def _index_pairs(data: str, path: str, split: str, doc: dict, chunk: int = 256):
     """The same, for an index-store folder: each sample built from its row, JPEGs read by offset."""
-    from datagen.pairs.table import TABLE_COLUMNS
-    from datagen.shards.index import INDEX_COLUMNS, ViewReader, pair_samples
-    from datagen.shards.manifest import read_dataset
-    t = read_table(path, kind="pairs", columns=[*TABLE_COLUMNS, *INDEX_COLUMNS])
+    from datagen.shards.index import ViewReader, pair_samples
+    t = read_pairs(data, columns=[*TABLE_COLUMNS, *INDEX_COLUMNS], doc=doc)
     t = t.filter(pc.equal(t.column("split"), split)).sort_by([("shard", "ascending"), ("index", "ascending")])
     if not t.num_rows:
         raise DatagenError(f"{path}: no {split} pairs")
-    doc = read_dataset(data)
     records = (doc.get("pair") or {}).get("view_shards") or (doc.get("render") or {}).get("shards", [])
     with ViewReader(data, {r["path"]: int(r["size"]) for r in records}) as reader:
         for a in range(0, t.num_rows, chunk):
-            for s in pair_samples(t.slice(a, chunk).to_pydict(), reader, TABLE_COLUMNS):
+            for s in pair_samples(t.slice(a, chunk).to_pydict(), reader):
                 if s.bad or s.lost:
                     raise DatagenError(f"{path}: pair {s.key} ({s.where}): {s.bad or s.lost[1]}")
                 yield json.loads(s.parts["json"]), s.parts["img1.jpg"], s.parts["img2.jpg"]
@@ -206,7 +203,7 @@ def sift_baseline(data, *, split: str = "test", limit: int | None = None, ratio:
     pred, true, ov, pa, ta, ids = [], [], [], [], [], []
     counts = {g: {"success": 0, "failure": 0} for g in GROUPS}
     n = 0
-    for meta, b1, b2 in read_pairs(data, split):
+    for meta, b1, b2 in read_samples(data, split):
         if limit is not None and n >= limit:
             break
         n += 1

@@ -22,8 +22,7 @@ from datagen.model import HEADS
 from datagen.model.checkpoint import CHECKPOINT, build_model, load_checkpoint, model_from_checkpoint
 from datagen.pairs.stage import pair_dataset
 from datagen.runtime.seeding import check_seed
-from datagen.shards.layout import PAIRS_PARQUET
-from datagen.shards.manifest import read_table
+from datagen.shards.pairs import read_pairs
 from datagen.sources.catalog import load_catalog
 from datagen.sources.synth import synth_dataset
 from datagen.training.train import DEFAULTS, train
@@ -71,8 +70,7 @@ def split_tables(model: nn.Module, data, *, image_size: int, workers: int, basel
     panorama's pairs) and "synth" (the synthetic scenes' pairs); with the constant predictor's."""
     loader = eval_loader(data, split="test", batch_size=25, image_size=image_size, workers=workers)
     p = predict(model, loader, "cpu")
-    t = read_table(Path(data) / PAIRS_PARQUET, kind="pairs", columns=["pair_id", "scene1"],
-                   required=["pair_id", "scene1"]).to_pydict()
+    t = read_pairs(data, columns=["pair_id", "scene1"]).to_pydict()
     scene = dict(zip(t["pair_id"], t["scene1"]))
     group = np.array([SYNTH if scene[i].startswith("synth_") else REAL for i in p["pair_id"]])
     angles = true_angles_for(data, p["pair_id"], p["bins"])

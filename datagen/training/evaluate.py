@@ -33,25 +33,13 @@ from datagen.model import HEADS
 from datagen.model.checkpoint import CHECKPOINT, load_checkpoint, model_from_checkpoint
 from datagen.model.device import pick_device
 from datagen.shards.layout import PAIRS_PARQUET
-from datagen.shards.manifest import read_table
+from datagen.shards.pairs import overlap_codes, read_pairs
 
 GROUPS = ("large", "small", "none", "all")
 WITHIN_DEG = 10.0
 METRICS = ("rotation", "rotation_top2", "rel_yaw", "pitch1", "pitch2")
 EVAL_JSON = "eval.json"
 TRUE_ANGLE_COLUMNS = ("rel_yaw_deg", "pitch1_deg", "pitch2_deg")
-
-
-def overlap_codes(overlap) -> np.ndarray:
-    """Overlap as 0 (large), 1 (small), 2 (none) from codes or class names."""
-    a = np.asarray(overlap)
-    if a.dtype.kind in "USO":
-        names = {n: i for i, n in enumerate(geo.OVERLAP_CLASSES)}
-        try:
-            return np.array([names[str(x)] for x in a.ravel()], np.int64).reshape(a.shape)
-        except KeyError as e:
-            raise DatagenError(f"unknown overlap class {e.args[0]!r}; expected one of {geo.OVERLAP_CLASSES}")
-    return a.astype(np.int64)
 
 
 def summarize(errors: np.ndarray) -> dict:
@@ -176,8 +164,7 @@ def true_angles_for(data, pair_ids: list[str], bins: np.ndarray) -> np.ndarray:
     """Exact label angles from DATA/pairs.parquet when present, else the labels' bin centres."""
     path = storage.join(data, PAIRS_PARQUET) if data is not None else None
     if path and storage.exists(path):
-        t = read_table(path, kind="pairs", columns=["pair_id", *TRUE_ANGLE_COLUMNS],
-                       required=["pair_id", *TRUE_ANGLE_COLUMNS]).to_pydict()
+        t = read_pairs(data, columns=["pair_id", *TRUE_ANGLE_COLUMNS]).to_pydict()
         index = {p: i for i, p in enumerate(t["pair_id"])}
         if all(p in index for p in pair_ids):
             rows = [index[p] for p in pair_ids]

@@ -25,13 +25,14 @@ import pyarrow as pa
 
 from datagen import FORMAT_VERSION, DatagenError, __version__
 from datagen.shards import manifest
-from datagen.shards.layout import (DATASET_JSON, PAIRS_DIR, PAIRS_PARQUET, PANORAMA_SCHEMA, PANORAMAS_PARQUET, PARTS_DIR,
+from datagen.shards.layout import (DATASET_JSON, PAIRS_DIR, PANORAMA_SCHEMA, PANORAMAS_PARQUET, PARTS_DIR,
                                    VIEW_SCHEMA, VIEWS_DIR, VIEWS_PARQUET)
 from datagen.sources.catalog import Catalog, Panorama, load_catalog
 from datagen.sources.panorama import content_sha256, read_file
 from datagen.views.inputs import check_headers, check_out_outside_panoramas, check_params, map_io
 from datagen.views.samples import render_panorama, views_table
 from datagen.runtime.executor import check_executor, check_workers, default_workers, map_units
+from datagen.shards.pairs import remove_pairs_table
 from datagen.shards.tar import sha256_file, shard_name, write_shard
 from datagen import storage
 from datagen.runtime import locks
@@ -232,7 +233,7 @@ def _clear(out: Path) -> None:
     for name in listdir(out / PAIRS_DIR):
         if name.endswith(".tar") or ".tmp-" in name:
             remove(out / PAIRS_DIR / name)
-    remove(out / PAIRS_PARQUET)
+    remove_pairs_table(out)
 
 
 @locks.locks_output("out", command="render", option="--out")

@@ -1,0 +1,131 @@
+"""The pairing options: parsed and checked once, before anything is read, into PairParams.
+
+PairParams holds what fixes which pairs are drawn (translation limits, pairs per panorama, the
+overlap mix as weights, --test-pairs, the seed); --test-scenes is parsed here too, and turned into
+the held-out scenes by datagen.pairs.split once the scenes are known. Bad values are one-line
+DatagenErrors naming the option.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.runtime import seeding
+
+CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural
+STORES = ("shards", "index")
+STORE_DEFAULT = {"store": "shards"}  # params record the store only when it is not the default
+
+
+def parse_overlap_mix(mix: str | Mapping[str, float] | None) -> dict[str, float] | None:
+    """None for 'natural'; otherwise weights {large, small, none} summing to 1."""
+    if mix is None or (isinstance(mix, str) and mix.strip() in ("", "natural")):
+        return None
+    if isinstance(mix, str) and mix.strip() == "balanced":
+        return {c: 1.0 / 3.0 for c in geo.OVERLAP_CLASSES}
+    if isinstance(mix, str):
+        weights: dict[str, float] = {}
+        for part in mix.split(","):
+            name, eq, value = part.partition("=")
+            name = name.strip()
+            if not eq or name not in geo.OVERLAP_CLASSES:
+                raise DatagenError(f"--overlap-mix {mix!r}: expected natural, balanced or "
+                                   f"large=W,small=W,none=W (got {part.strip()!r})")
+            if name in weights:
+                raise DatagenError(f"--overlap-mix {mix!r}: {name} given twice")
+            try:
+                weights[name] = float(value)
+            except ValueError:
+                raise DatagenError(f"--overlap-mix {mix!r}: {name}={value.strip()!r} is not a number") from None
+    else:
+        weights = {str(k): float(v) for k, v in dict(mix).items()}
+        bad = set(weights) - set(geo.OVERLAP_CLASSES)
+        if bad:
+            raise DatagenError(f"overlap mix: unknown classes {sorted(bad)}")
+    if any(not math.isfinite(w) or w < 0 for w in weights.values()):
+        raise DatagenError(f"--overlap-mix {mix!r}: weights must be finite and >= 0")
+    total = sum(weights.values())
+    if total <= 0:
+        raise DatagenError(f"--overlap-mix {mix!r}: at least one weight must be > 0")
+    return {c: weights.get(c, 0.0) / total for c in geo.OVERLAP_CLASSES}
+
+
+def parse_test_scenes(test_scenes) -> float | list[str] | None:
+    """A fraction in (0, 1), a list of scene ids, or None (the default fraction)."""
+    if test_scenes is None or (isinstance(test_scenes, str) and not test_scenes.strip()):
+        return None
+    if isinstance(test_scenes, (list, tuple, set)):
+        return sorted(str(s) for s in test_scenes)
+    if isinstance(test_scenes, (int, float)) and not isinstance(test_scenes, bool):
+        f = float(test_scenes)
+    else:
+        text = str(test_scenes).strip()
+        try:
+            f = float(text)
+        except ValueError:
+            return sorted({s.strip() for s in text.split(",") if s.strip()})
+    if not 0.0 < f < 1.0:
+        raise DatagenError(f"--test-scenes {test_scenes!r}: a fraction must lie in (0, 1); "
+                           "or give a comma-separated list of scene ids")
+    return f
+
+
+def mix_text(overlap_mix) -> str:
+    """The overlap mix as the user gave it, for messages."""
+    if isinstance(overlap_mix, str):
+        return overlap_mix
+    return ",".join(f"{k}={v:g}" for k, v in dict(overlap_mix).items())
+
+
+@dataclass(frozen=True)
+class PairParams:
+    """The options that fix which pairs are drawn (checked by `pair_params`)."""
+    max_translation: float | None = None
+    min_translation: float | None = None
+    pairs_per_pano: int | None = None
+    cross_pairs_per_pano: int | None = None
+    weights: tuple | None = None   # overlap-mix weights in OVERLAP_CLASSES order, None for natural
+    mix: str = "natural"
+    test_pairs: int = 1000
+    seed: int = 0
+
+    @property
+    def factor(self) -> int:
+        return 1 if self.weights is None else CANDIDATE_FACTOR
+
+    @property
+    def weight_map(self) -> dict | None:
+        return None if self.weights is None else dict(zip(geo.OVERLAP_CLASSES, self.weights))
+
+
+def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=None, cross_pairs_per_pano=None,
+                overlap_mix="natural", test_pairs=1000, seed=0) -> PairParams:
+    weights = parse_overlap_mix(overlap_mix)
+    if max_translation is not None and not (math.isfinite(max_translation) and max_translation > 0):
+        raise DatagenError(f"--max-translation must be > 0 (got {max_translation})")
+    if min_translation is not None:
+        if max_translation is None:
+            raise DatagenError("--min-translation needs --max-translation")
+        if not (0 <= min_translation <= max_translation):
+            raise DatagenError(f"--min-translation {min_translation} must lie in [0, max-translation]")
+    for name, v in (("--pairs-per-pano", pairs_per_pano), ("--cross-pairs-per-pano", cross_pairs_per_pano),
+                    ("--test-pairs", test_pairs)):
+        if v is not None and int(v) < 0:
+            raise DatagenError(f"{name} must be >= 0 (got {v})")
+    return PairParams(None if max_translation is None else float(max_translation),
+                      None if min_translation is None else float(min_translation),
+                      None if pairs_per_pano is None else int(pairs_per_pano),
+                      None if cross_pairs_per_pano is None else int(cross_pairs_per_pano),
+                      None if weights is None else tuple(weights[c] for c in geo.OVERLAP_CLASSES),
+                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed))
+
+
+def check_output_options(shard_size, store) -> None:
+    """The options that fix where the pairs go, not which: --shard-size and --store."""
+    if int(shard_size) < 1:
+        raise DatagenError(f"--shard-size must be >= 1 (got {shard_size})")
+    if store not in STORES:
+        raise DatagenError(f"--store {store!r}: expected one of {', '.join(STORES)}")
