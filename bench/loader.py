@@ -48,8 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datagen.loader import PairLoader  # noqa: E402
 from datagen.loader.decode import decode_image, parse_labels  # noqa: E402
 from datagen.loader.slots import blob_params, normalise, planes  # noqa: E402
-from datagen.pairs.table import TABLE_COLUMNS  # noqa: E402
-from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem  # noqa: E402
+from datagen.shards.index import crc_problem  # noqa: E402
+from datagen.shards.pairs import CRC_COLUMNS, RUN_COLUMN, TABLE_COLUMNS  # noqa: E402
 from datagen.shards.manifest import write_table  # noqa: E402
 from datagen.shards.tar import write_shard  # noqa: E402
 

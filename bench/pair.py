@@ -2,8 +2,9 @@
 
 (1) Pairing 100,000 synthetic panorama positions along random-walk streets (3-5 m spacing),
     10 views each, --max-translation 10, default pair counts, positions only (no images):
-    select_pairs on an in-memory table (goal: under 10 s), then pair_labels (reported too).
-(2) Pair-shard writing (datagen.pairs.table.write_pair_shard: read view JPEGs by offset, build the
+    datagen.pairs.pair_views on an in-memory table (the stage's draw, labels, cuts and shuffle run
+    as one unit in this process; every label computed). Goal: under 10 s.
+(2) Pair-shard writing (datagen.pairs.outputs.write_pair_shard: read view JPEGs by offset, build the
     tar, write atomically with fsync) vs a plain copy of the same JPEG bytes (read the same byte
     ranges, write them to one file per shard, fsync). Same bytes, same files. Goal: within 2x.
 
@@ -30,55 +31,61 @@ cv2.setNumThreads(1)
 if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
-from datagen.pairs.labels import pair_labels  # noqa: E402
+import pyarrow as pa  # noqa: E402
+import pyarrow.compute as pc  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+
+from datagen.pairs import pair_views  # noqa: E402
+from datagen.pairs.outputs import write_pair_shard  # noqa: E402
+from datagen.shards.layout import VIEW_COLUMNS, VIEW_SCHEMA  # noqa: E402
 from streets import streets  # noqa: E402  (bench/streets.py)
-from datagen.pairs.select import select_pairs  # noqa: E402
-from datagen.shards.manifest import read_views  # noqa: E402
-from datagen.pairs.table import build_pairs, shard_columns, write_pair_shard  # noqa: E402
 
 GOAL_SECONDS, GOAL_RATIO = 10.0, 2.0
 
 
-def views_table(pos, scene, views_per_pano, rng) -> dict:
+def views_table(pos, scene, views_per_pano, rng) -> pa.Table:
+    """views.parquet's columns the pair stage reads (VIEW_COLUMNS, and scene_id) for P panoramas x V views."""
     P, V = len(pos), views_per_pano
     n = P * V
     heading = rng.uniform(-180, 180, P)
     yaw = rng.uniform(-180, 180, n)
-    pano = np.array([f"p{i}" for i in range(P)])
-    return {"view_id": np.array([f"p{i}-{k}" for i in range(P) for k in range(V)]),
-            "pano_id": np.repeat(pano, V), "scene_id": np.repeat(np.array([f"s{s}" for s in scene]), V),
+    cols = {"view_id": [f"p{i}-{k}" for i in range(P) for k in range(V)],
+            "pano_id": np.repeat([f"p{i}" for i in range(P)], V).tolist(),
+            "scene_id": np.repeat([f"s{s}" for s in scene], V).tolist(),
             "yaw_deg": yaw, "pitch_deg": rng.uniform(-45, 45, n), "roll_deg": np.zeros(n),
             "heading_deg": np.repeat(heading, V), "world_yaw_deg": (np.repeat(heading, V) + yaw + 180) % 360 - 180,
-            "east_m": np.repeat(pos[:, 0], V), "north_m": np.repeat(pos[:, 1], V), "up_m": np.repeat(pos[:, 2], V)}
+            "east_m": np.repeat(pos[:, 0], V), "north_m": np.repeat(pos[:, 1], V), "up_m": np.repeat(pos[:, 2], V),
+            "shard": ["views/views-000000.tar"] * n, "offset": np.arange(n, dtype=np.int64) * 512,
+            "size": np.full(n, 500, np.int64), "crc32": np.zeros(n, np.int64)}
+    want = set(VIEW_COLUMNS) | {"scene_id"}
+    return pa.table({f.name: pa.array(cols[f.name], f.type) for f in VIEW_SCHEMA if f.name in want})
 
 
 def bench_select(n_panos: int, views_per_pano: int, repeats: int) -> bool:
     rng = np.random.default_rng(0)
     pos, scene = streets(n_panos, rng)
     views = views_table(pos, scene, views_per_pano, rng)
-    best_sel = best_all = np.inf
+    best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        sel = select_pairs(views, max_translation=10.0, seed=0)
-        t1 = time.perf_counter()
-        lab = pair_labels(views, sel.view1, sel.view2)
-        t2 = time.perf_counter()
-        best_sel, best_all = min(best_sel, t1 - t0), min(best_all, t2 - t0)
-    same = lab["pano1"] == lab["pano2"]
-    print(f"(1) {n_panos} panoramas x {views_per_pano} views, --max-translation 10: {len(sel)} pairs "
-          f"({same.sum()} same-panorama, {(~same).sum()} cross, max translation {lab['translation_m'].max():.2f} m)")
-    print(f"    pairing (select_pairs: neighbours, draws, splits) {best_sel:.2f} s (best of {repeats}); "
-          f"goal < {GOAL_SECONDS:.0f} s: {'PASS' if best_sel < GOAL_SECONDS else 'MISS'}")
-    print(f"    labels (pair_labels, all {len(sel)} pairs) {best_all - best_sel:.2f} s; "
-          f"pairing + labels {best_all:.2f} s ({len(sel) / best_all / 1e6:.2f} M pairs/s)")
-    return best_sel < GOAL_SECONDS
+        t = pair_views(views, max_translation=10.0, seed=0).table
+        best = min(best, time.perf_counter() - t0)
+    same = pc.equal(t.column("pano1"), t.column("pano2")).to_numpy(zero_copy_only=False)
+    print(f"(1) {n_panos} panoramas x {views_per_pano} views, --max-translation 10: {t.num_rows} pairs "
+          f"({same.sum()} same-panorama, {(~same).sum()} cross, max translation "
+          f"{pc.max(t.column('translation_m')).as_py():.2f} m)")
+    print(f"    pairing with all labels (pair_views: neighbours, draws, labels, cuts, order) {best:.2f} s "
+          f"(best of {repeats}, {t.num_rows / best / 1e6:.2f} M pairs/s); goal < {GOAL_SECONDS:.0f} s: "
+          f"{'PASS' if best < GOAL_SECONDS else 'MISS'}")
+    return best < GOAL_SECONDS
 
 
 def make_view_dir(root: Path, n_panos: int, views_per_pano: int) -> Path:
     """A DIR with real JPEG crops (from the sample panoramas) in view shards, via the test fixture."""
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_pair import PANOS, make_views_dir
+    import conftest  # noqa: F401  (first: it defines the sample folder pair_support reads)
+    from pair_support import PANOS, make_views_dir
     imgs = sorted(PANOS.glob("*.jpg"))
     rows = [{"pano_id": f"p{i:04d}", "path": str(imgs[i % len(imgs)]), "heading_deg": 0.0}
             for i in range(n_panos)]
@@ -88,12 +95,13 @@ def make_view_dir(root: Path, n_panos: int, views_per_pano: int) -> Path:
 def plain_copy(units, out: Path) -> int:
     """The same JPEG bytes, read with seek/read and written to one file per shard (fsync'd)."""
     total = 0
-    for data_dir, rel, cols in units:
+    for data_dir, rel, t in units:
         handles = {}
         with open(out / (rel.replace("/", "_") + ".bin"), "wb") as f:
-            for k in range(len(cols["pair_id"])):
+            ref = {j: [t.column(f"view{j}_{c}").to_pylist() for c in ("shard", "offset", "size")] for j in "12"}
+            for k in range(t.num_rows):
                 for j in "12":
-                    s, off, size = str(cols[f"_src{j}"][k]), int(cols[f"_off{j}"][k]), int(cols[f"_size{j}"][k])
+                    s, off, size = ref[j][0][k], ref[j][1][k], ref[j][2][k]
                     src = handles.get(s) or handles.setdefault(s, open(os.path.join(data_dir, s), "rb"))
                     src.seek(off)
                     f.write(src.read(size))
@@ -109,13 +117,12 @@ def bench_write(repeats: int) -> bool:
     tmp = Path(tempfile.mkdtemp(prefix="bench-pair-"))
     try:
         d = make_view_dir(tmp / "d", 30, 40)
-        views = read_views(d)
-        sel = select_pairs(views, pairs_per_pano=100, test_pairs=0, seed=0)
-        rows = build_pairs(views, sel, shard_size=500, seed=0)
-        units = []
-        for rel in sorted(set(rows["shard"].tolist())):
-            units.append((str(d), rel, shard_columns(rows, views, np.flatnonzero(rows["shard"] == rel))))
-        img_bytes = sum(int(u[2]["_size1"].sum() + u[2]["_size2"].sum()) for u in units)
+        rows = pair_views(pq.read_table(d / "views.parquet"), pairs_per_pano=100, test_pairs=0, shard_size=500,
+                          seed=0).table
+        units = [(str(d), rel, rows.filter(pc.equal(rows.column("shard"), rel)))
+                 for rel in sorted(set(rows.column("shard").to_pylist()))]
+        img_bytes = sum(pc.sum(t.column("view1_size")).as_py() + pc.sum(t.column("view2_size")).as_py()
+                        for _, _, t in units)
         t_ours = t_copy = np.inf
         for _ in range(repeats):
             out = tmp / "copy"
@@ -125,13 +132,13 @@ def bench_write(repeats: int) -> bool:
             t_copy = min(t_copy, time.perf_counter() - t0)
             shutil.rmtree(out)
             t0 = time.perf_counter()
-            for u in units:
-                write_pair_shard(u)
+            for data_dir, rel, t in units:
+                write_pair_shard(data_dir, rel, t)
             t_ours = min(t_ours, time.perf_counter() - t0)
             shutil.rmtree(d / "pairs")
         mb = img_bytes / 1e6
         ratio = t_ours / t_copy
-        print(f"(2) {len(rows['pair_id'])} pairs, {len(units)} shards, {mb:.0f} MB of JPEG bytes "
+        print(f"(2) {rows.num_rows} pairs, {len(units)} shards, {mb:.0f} MB of JPEG bytes "
               f"(best of {repeats}):")
         print(f"    pair shards {mb / t_ours:.0f} MB/s, plain copy {mb / t_copy:.0f} MB/s, ratio {ratio:.2f}x; "
               f"goal within {GOAL_RATIO:.0f}x: {'PASS' if ratio <= GOAL_RATIO else 'MISS'}")

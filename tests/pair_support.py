@@ -200,3 +200,21 @@ def load_pairs(d: Path) -> list[dict]:
 def parquet_bytes(d: Path) -> dict[str, bytes]:
     """Every file of DIR/pairs.parquet/ by name: the bytes to compare between two runs."""
     return {p.name: p.read_bytes() for p in sorted((d / "pairs.parquet").iterdir())}
+
+
+def rewrite_pairs(d: Path, table: pa.Table) -> None:
+    """Write `table` over DIR/pairs.parquet's parts (the same rows per part, the same schema and stamp)
+    and record the parts' new sizes and sha256s in dataset.json, as a tool that edits it would. The
+    folder's sha256 is that of `sha256sum`'s lines for the parts (manifests/pairs.md)."""
+    doc = json.loads((d / "dataset.json").read_text())
+    rec, row = doc["pair"]["pairs_parquet"], 0
+    for part in rec["parts"]:
+        path = d / part["path"]
+        schema = pq.read_schema(path)
+        pq.write_table(table.slice(row, part["rows"]).cast(schema), path)
+        row += part["rows"]
+        data = path.read_bytes()
+        part.update(size=len(data), sha256=hashlib.sha256(data).hexdigest())
+    lines = "".join(f"{p['sha256']}  {Path(p['path']).name}\n" for p in rec["parts"])
+    rec["sha256"] = hashlib.sha256(lines.encode()).hexdigest()
+    (d / "dataset.json").write_text(json.dumps(doc))

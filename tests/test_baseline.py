@@ -76,10 +76,11 @@ def test_sift_baseline_over_a_data_folder(tmp_path):
         samples.append((f"p{k}", {**imgs, "json": json.dumps(meta).encode()}))
         rows.append({"pair_id": f"p{k}", "split": "test", "shard": "pairs/test-000000.tar"})
     write_shard(tmp_path / "pairs" / "test-000000.tar", samples)
-    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "pairs.parquet")  # no format version
+    (tmp_path / "pairs.parquet").mkdir()  # a folder of parts (manifests/pairs.md)
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "pairs.parquet" / "part-00000.parquet")  # no format version
     with pytest.raises(DatagenError, match="not a datagen manifest"):
         sift_baseline(tmp_path)
-    write_table(tmp_path / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    write_table(tmp_path / "pairs.parquet" / "part-00000.parquet", pa.Table.from_pylist(rows), kind="pairs")
     per_pair = {}
     t = sift_baseline(tmp_path, json_path=tmp_path / "sift.json", per_pair=per_pair)
     assert t["pairs"] == 3

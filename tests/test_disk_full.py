@@ -23,7 +23,7 @@ from datagen.pairs.stage import pair_dataset
 from datagen.storage import LOCK_NAME
 from datagen.views.render import render_dataset
 
-from test_pair import make_views_dir, street
+from pair_support import make_views_dir, street
 
 DATAGEN = [sys.executable, "-m", "datagen"]
 FULL_AT_THE_LOCK = """

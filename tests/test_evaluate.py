@@ -126,13 +126,15 @@ def test_true_angles_come_from_a_version_checked_pairs_table(tmp_path):
     table = pa.table({"pair_id": ["a", "b"], "rel_yaw_deg": [12.25, -170.5], "pitch1_deg": [3.5, -7.0],
                       "pitch2_deg": [0.125, 20.0]})
     bins = np.array([[0, 1, 2], [3, 4, 5]])
-    pq.write_table(table, tmp_path / "pairs.parquet")  # no format version: refused, not trusted
+    part = tmp_path / "pairs.parquet" / "part-00000.parquet"  # a folder of parts (manifests/pairs.md)
+    part.parent.mkdir()
+    pq.write_table(table, part)  # no format version: refused, not trusted
     with pytest.raises(DatagenError, match="not a datagen manifest"):
         true_angles_for(tmp_path, ["b", "a"], bins)
-    write_table(tmp_path / "pairs.parquet", table, kind="views")
+    write_table(part, table, kind="views")
     with pytest.raises(DatagenError, match="expected pairs"):
         true_angles_for(tmp_path, ["b", "a"], bins)
-    write_table(tmp_path / "pairs.parquet", table, kind="pairs")
+    write_table(part, table, kind="pairs")
     np.testing.assert_array_equal(true_angles_for(tmp_path, ["b", "a"], bins),
                                   [[-170.5, -7.0, 20.0], [12.25, 3.5, 0.125]])
     # a pair the table lacks: the label bins' centres (bin k covers [-180 + k, -179 + k))

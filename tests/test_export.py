@@ -15,7 +15,7 @@ from datagen import geometry as geo
 from datagen.cli import app
 from datagen.pairs.stage import pair_dataset
 
-from test_pair import make_views_dir, street
+from pair_support import make_views_dir, rewrite_pairs, street
 
 
 @pytest.fixture(scope="module")
@@ -162,14 +162,14 @@ def test_export_refuses_ids_that_are_not_file_names(paired, tmp_path, bad):
     d = _copy(paired, tmp_path / "d")
     victim = pq.read_table(d / "pairs.parquet").column("view1")[0].as_py()
     for name, cols in (("views.parquet", ("view_id",)), ("pairs.parquet", ("view1", "view2"))):
-        t = manifest.read_table(d / name)
+        t = pq.read_table(d / name)
         for c in cols:
             t = t.set_column(t.schema.get_field_index(c), c,
                              pa.array([bad if v == victim else v for v in t.column(c).to_pylist()], pa.string()))
-        manifest.write_table(d / name, t, kind=name.split(".")[0])
-    doc = json.loads((d / "dataset.json").read_text())  # the files were edited after pairing
-    doc["pair"]["pairs_parquet_sha256"] = None
-    (d / "dataset.json").write_text(json.dumps(doc))
+        if name == "views.parquet":
+            manifest.write_table(d / name, t, kind="views")
+        else:  # the parts rewritten and their new sha256s recorded, as a tool that edits them would
+            rewrite_pairs(d, t)
     dest = tmp_path / "out" / "er"
     res = _export(d, "--dest", dest)
     assert res.exit_code == 2 and f"view id {bad + '.jpg'!r} cannot be a file name" in res.output, res.output
@@ -196,13 +196,10 @@ def test_export_refuses_pairs_of_other_views(paired, tmp_path):
     its labels describe other pictures; refused with one line."""
     import pyarrow as pa
 
-    from datagen.shards import manifest
-
     d = _copy(paired, tmp_path / "d")
-    t = manifest.read_table(d / "pairs.parquet")
+    t = pq.read_table(d / "pairs.parquet")
     crc = t.column("view2_crc32").to_pylist()
     crc[3] = (crc[3] + 1) % 2**32
-    manifest.write_table(d / "pairs.parquet", t.set_column(t.schema.get_field_index("view2_crc32"), "view2_crc32",
-                                                           pa.array(crc, pa.int64())), kind="pairs")
+    rewrite_pairs(d, t.set_column(t.schema.get_field_index("view2_crc32"), "view2_crc32", pa.array(crc, pa.int64())))
     res = _export(d, "--dest", tmp_path / "er")
     assert res.exit_code == 2 and "is not the one views.parquet holds (panorama or crc32 differs)" in res.output

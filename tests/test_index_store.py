@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen.shards.verify import verify_dataset
+from pair_support import rewrite_pairs
 
 INDEX_COLUMNS = ("view1_shard", "view1_offset", "view1_size", "view2_shard", "view2_offset", "view2_size")
 PAIR = ["pair", "--max-translation", "10", "--test-pairs", "20", "--shard-size", "50", "--workers", "2",
@@ -80,7 +81,7 @@ def test_verify_stats_preview_export(stores, tmp_path):
     shards, index = stores
     rep = verify_dataset(index)
     assert rep.ok, str(rep)
-    assert rep.samples == pq.read_metadata(index / "pairs.parquet").num_rows + pq.read_metadata(
+    assert rep.samples == pq.read_table(index / "pairs.parquet").num_rows + pq.read_metadata(
         index / "views.parquet").num_rows
     assert cli("stats", index).stdout.splitlines()[:6] == cli("stats", shards).stdout.splitlines()[:6]
     cli("preview", index, "--out", tmp_path / "p.png", "--n", 2)
@@ -94,14 +95,11 @@ def test_verify_stats_preview_export(stores, tmp_path):
 
 
 def _rewrite_pairs(d: Path, change) -> None:
-    """Rewrite pairs.parquet with `change` applied and record its new sha256 (as a tool would)."""
+    """Rewrite pairs.parquet with `change` applied and record its parts' new sha256s (as a tool would)."""
     t = pq.read_table(d / "pairs.parquet")
     cols = t.to_pydict()
     change(cols)
-    pq.write_table(pa.table(cols, schema=t.schema), d / "pairs.parquet")
-    doc = json.loads((d / "dataset.json").read_text())
-    doc["pair"]["pairs_parquet_sha256"] = hashlib.sha256((d / "pairs.parquet").read_bytes()).hexdigest()
-    (d / "dataset.json").write_text(json.dumps(doc))
+    rewrite_pairs(d, pa.table(cols, schema=t.schema))
 
 
 def test_verify_names_a_wrong_offset(index_copy):
@@ -174,9 +172,9 @@ def test_train_and_eval_read_the_index_store(stores, tmp_path):
 
 
 def test_sift_baseline_reads_the_index_store(stores):
-    from datagen.training.baseline import read_pairs, sift_baseline
+    from datagen.training.baseline import read_samples, sift_baseline
     shards, index = stores
-    a, b = list(read_pairs(shards)), list(read_pairs(index))
+    a, b = list(read_samples(shards)), list(read_samples(index))
     assert len(a) == 20 and a == b
     pa_, pb = {}, {}
     assert sift_baseline(shards, per_pair=pa_) == sift_baseline(index, per_pair=pb)

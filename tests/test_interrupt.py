@@ -179,7 +179,7 @@ def test_sigterm_or_sighup_during_pair_is_like_ctrl_c(tmp_path, sig, group):
     """pair with pairs.work on a scratch folder, stopped while its partition workers write there:
     exit 128 + the signal, one line, the workers stopped, no temporaries (in the scratch folder
     either), the lock released; a rerun gives the uninterrupted bytes."""
-    from test_pair import make_views_dir, street
+    from pair_support import make_views_dir, street
     base = make_views_dir(tmp_path / "base", street(), views_per_pano=12)
     _views_in_row_groups(base, 40)
     ref, d = tmp_path / "ref", tmp_path / "d"

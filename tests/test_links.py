@@ -16,12 +16,11 @@ from typer.testing import CliRunner
 
 from datagen import DatagenError
 from datagen.cli import app
-from datagen.pairs import units as U
 from datagen.pairs.stage import pair_dataset
-from datagen.pairs.work import work_folder
+from datagen.pairs.work import WORK_DIR, work_folder
 from datagen.storage import LOCK_NAME
 
-from test_pair import make_views_dir, street
+from pair_support import make_views_dir, street
 
 PAIR = ["--pairs-per-pano", "8", "--test-pairs", "10", "--shard-size", "30", "--workers", "2"]
 KW = dict(pairs_per_pano=8, test_pairs=10, shard_size=30, workers=1, progress=False)
@@ -87,15 +86,15 @@ def test_pairs_work_on_a_scratch_disk(views, reference, tmp_path, monkeypatch):
     d = _copy(views, tmp_path / "d")
     scratch = tmp_path / "scratch"
     theirs = someone_elses(scratch)
-    (d / U.WORK_DIR).symlink_to(scratch)
+    (d / WORK_DIR).symlink_to(scratch)
     _interrupted_in_the_shard_wave(d, monkeypatch)
     own = scratch / Path(work_folder(d)).name
     assert sorted(p.name for p in (own / "runs").iterdir()) == ["bucket-000000.arrow"]
     assert {k: v for k, v in files(scratch).items() if not k.startswith(own.name)} == theirs
     res = cli("pair", d, *PAIR)
     assert res.exit_code == 0, res.output
-    assert files(scratch) == theirs and (d / U.WORK_DIR).is_symlink()
-    assert {k: v for k, v in files(d).items() if k != U.WORK_DIR} == reference
+    assert files(scratch) == theirs and (d / WORK_DIR).is_symlink()
+    assert {k: v for k, v in files(d).items() if k != WORK_DIR} == reference
 
 
 def test_two_datasets_share_one_scratch_folder(views, reference, tmp_path, monkeypatch):
@@ -105,7 +104,7 @@ def test_two_datasets_share_one_scratch_folder(views, reference, tmp_path, monke
     theirs = someone_elses(scratch)
     a, b = _copy(views, tmp_path / "a"), _copy(views, tmp_path / "b")
     for d in (a, b):
-        (d / U.WORK_DIR).symlink_to(scratch)
+        (d / WORK_DIR).symlink_to(scratch)
     _interrupted_in_the_shard_wave(a, monkeypatch)
     a_work = files(Path(work_folder(a)))
     assert a_work and work_folder(a) != work_folder(b)
@@ -115,7 +114,7 @@ def test_two_datasets_share_one_scratch_folder(views, reference, tmp_path, monke
     res = cli("pair", a, *PAIR)
     assert res.exit_code == 0, res.output
     assert files(scratch) == theirs
-    assert {k: v for k, v in files(a).items() if k != U.WORK_DIR} == reference
+    assert {k: v for k, v in files(a).items() if k != WORK_DIR} == reference
 
 
 def test_removing_a_work_folder_never_follows_a_link(views, tmp_path, monkeypatch):
@@ -127,7 +126,7 @@ def test_removing_a_work_folder_never_follows_a_link(views, tmp_path, monkeypatc
     theirs = someone_elses(elsewhere)
     (Path(work_folder(d)) / "cells" / "more").symlink_to(elsewhere)
     pair_dataset(d, **dict(KW, seed=5), overwrite=True)  # another plan: the old work folder goes
-    assert not (d / U.WORK_DIR).exists()
+    assert not (d / WORK_DIR).exists()
     assert files(elsewhere) == theirs
 
 
@@ -149,8 +148,8 @@ def test_links_a_command_would_write_through_are_refused(views, tmp_path):
     (d / LOCK_NAME).symlink_to(elsewhere / "notes.txt")
     cases.append((d / LOCK_NAME, cli("pair", d, *PAIR)))
     d = _copy(views, tmp_path / "work-to-file")
-    (d / U.WORK_DIR).symlink_to(elsewhere / "notes.txt")
-    cases.append((d / U.WORK_DIR, cli("pair", d, *PAIR)))
+    (d / WORK_DIR).symlink_to(elsewhere / "notes.txt")
+    cases.append((d / WORK_DIR, cli("pair", d, *PAIR)))
     out = tmp_path / "render-out"
     out.mkdir()
     (out / "views").symlink_to(elsewhere)

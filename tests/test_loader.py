@@ -59,7 +59,8 @@ def make_data(root, sizes=SIZES, red_first=False):
             rows.append({"pair_id": f"p{i:04d}", "split": "train", "shard": f"pairs/train-{k:06d}.tar", "index": j})
             i += 1
         write_shard(root / "pairs" / f"train-{k:06d}.tar", samples)
-    write_table(root / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    (root / "pairs.parquet").mkdir(parents=True, exist_ok=True)  # a folder of parts (manifests/pairs.md)
+    write_table(root / "pairs.parquet" / "part-00000.parquet", pa.Table.from_pylist(rows), kind="pairs")
     return root
 
 
@@ -125,7 +126,7 @@ def test_fsspec_and_http_sources(data, monkeypatch):
     import fsspec
 
     fs = fsspec.filesystem("memory")
-    for p in [data / "pairs.parquet", *sorted((data / "pairs").glob("*.tar"))]:
+    for p in [*sorted((data / "pairs.parquet").glob("part-*.parquet")), *sorted((data / "pairs").glob("*.tar"))]:
         fs.pipe(f"/ds/{p.relative_to(data)}", p.read_bytes())
     kw = dict(batch_size=4, image_size=32, num_workers=0, ragged="pad", world_size=1, shuffle=False)
     assert set(flat(ids(PairLoader("memory://ds", **kw)))) == ALL

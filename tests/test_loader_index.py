@@ -24,8 +24,8 @@ import torch
 from datagen import DatagenError, storage
 from datagen.loader import PairLoader
 from datagen.pairs.stage import pair_dataset
-from datagen.pairs.table import TABLE_COLUMNS
-from datagen.shards.index import INDEX_COLUMNS, ViewReader, jpeg_problem, pair_samples
+from datagen.shards.index import ViewReader, jpeg_problem, pair_samples
+from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS
 from datagen.shards.tar import read_shard
 from datagen.views.render import render_dataset
 
@@ -66,11 +66,23 @@ def _rows(d: Path) -> list[dict]:
     return pq.read_table(d / "pairs.parquet").to_pylist()
 
 
+def _parts(d: Path) -> list[Path]:
+    return sorted((d / "pairs.parquet").glob("part-*.parquet"))
+
+
 def _rewrite(d: Path, rows: list[dict]) -> None:
-    """pairs.parquet with these rows in one row group, same schema and metadata (the version stamp)."""
+    """pairs.parquet's parts with these rows (each part's recorded count, the last one the rest), one
+    row group a part, same schema and metadata (the version stamp); dataset.json not updated."""
     import pyarrow as pa
-    schema = pq.read_schema(d / "pairs.parquet")
-    pq.write_table(pa.Table.from_pylist(rows, schema=schema), d / "pairs.parquet")
+    parts = _parts(d)
+    doc = json.loads((d / "dataset.json").read_text())
+    counts = [p["rows"] for p in doc["pair"]["pairs_parquet"]["parts"]]
+    row = 0
+    for k, path in enumerate(parts):
+        n = len(rows) - row if k == len(parts) - 1 else counts[k]
+        schema = pq.read_schema(path)
+        pq.write_table(pa.Table.from_pylist(rows[row:row + n], schema=schema), path)
+        row += n
 
 
 def _batches(loader) -> list[dict]:
@@ -387,12 +399,16 @@ def test_stops_with_one_line_when_repaired_under_it(stores, tmp_path):
     for r in rows:  # what a re-pair writes into the same layout: other labels, its own token
         r["pair_run"], r["rel_yaw_bin"] = "0123456789abcdef", (r["rel_yaw_bin"] + 90) % 360
     import pyarrow as pa
-    meta = pq.ParquetFile(d / "pairs.parquet").metadata
-    groups = [meta.row_group(g).num_rows for g in range(meta.num_row_groups)]
-    schema = pq.read_schema(d / "pairs.parquet")
-    with pq.ParquetWriter(d / "pairs.parquet", schema) as w:  # the same row groups: only the rows say it
-        for g, n in enumerate(groups):
-            w.write_table(pa.Table.from_pylist(rows[sum(groups[:g]):sum(groups[:g]) + n], schema=schema))
+    row = 0
+    for path in _parts(d):  # the same parts and row groups: only the rows say it
+        meta = pq.ParquetFile(path).metadata
+        schema = pq.read_schema(path)
+        with pq.ParquetWriter(path, schema) as w:
+            for g in range(meta.num_row_groups):
+                n = meta.row_group(g).num_rows
+                w.write_table(pa.Table.from_pylist(rows[row:row + n], schema=schema))
+                row += n
+    assert row == len(rows)
     with pytest.raises(DatagenError, match=r"is from pair run '0123456789abcdef', the loader's is '[0-9a-f]{16}': .* "
                                            r"was re-paired while this loader read it") as e:
         list(ld)

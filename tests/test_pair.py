@@ -1,14 +1,11 @@
 """`datagen pair`: selection, labels against independent recomputation, splits, shards, bad input."""
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import math
-import zlib
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -16,98 +13,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from datagen import DatagenError, FORMAT_VERSION
-from datagen.shards import manifest
-from datagen.sources.catalog import load_catalog
-from datagen.pairs.labels import pair_labels
-from datagen.pairs.select import parse_overlap_mix, select_pairs
+from datagen.pairs import pair_views
+from datagen.pairs.options import parse_overlap_mix
 from datagen.pairs.stage import pair_dataset
+from datagen.shards import manifest
+from datagen.shards.layout import VIEW_SCHEMA
 from datagen.shards.manifest import read_views
-from datagen.shards.tar import read_shard, write_shard
-
-from conftest import SAMPLE_PANORAMAS as PANOS
-
-
-# --- fixtures: a small DIR as `datagen render` writes it (views.parquet, view shards, dataset.json) ---
-
-def write_catalog(path: Path, rows: list[dict]) -> Path:
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, cols)
-        w.writeheader()
-        w.writerows(rows)
-    return path
-
-
-def make_views_dir(out: Path, catalog_rows: list[dict], *, views_per_pano=12, seed=0, size=32,
-                   render=False, pitch_max=30.0, yaw_max=180.0, per_shard=25, shuffle_rows=False) -> Path:
-    """Views with random yaw/pitch; JPEGs are real crops when `render`, else small unique images."""
-    out.mkdir(parents=True, exist_ok=True)
-    cat_path = write_catalog(out / "catalog.csv", catalog_rows)
-    cat = load_catalog(cat_path)
-    rng = np.random.default_rng(seed)
-    rows, samples = [], []
-    for p in cat.panoramas:
-        sampler = None
-        if render:
-            from datagen.views.perspective import PanoramaSampler
-            sampler = PanoramaSampler(cv2.imread(p.path), size, size, 90.0)
-        for k in range(views_per_pano):
-            yaw, pitch = rng.uniform(-yaw_max, yaw_max), rng.uniform(-pitch_max, pitch_max)
-            if sampler is not None:
-                img = sampler.render(yaw, pitch, heading_deg=p.heading_deg)
-            else:
-                img = rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)
-            jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-            vid = f"{p.key}-{k:03d}"
-            wy = float((p.heading_deg + yaw + 180) % 360 - 180)
-            R = Rotation.from_euler("YX", [wy, pitch], degrees=True).as_matrix().T
-            rows.append(dict(view_id=vid, pano_id=p.pano_id, scene_id=p.scene_id, yaw_deg=yaw, pitch_deg=pitch,
-                             roll_deg=0.0, fov_deg=90.0, width=size, height=size, heading_deg=p.heading_deg,
-                             pano_pitch_deg=0.0, pano_roll_deg=0.0, world_yaw_deg=wy, east_m=p.east_m,
-                             north_m=p.north_m, up_m=p.up_m, rotation=R.reshape(-1).tolist(), crc32=zlib.crc32(jpg)))
-            samples.append((vid, {"jpg": jpg, "json": json.dumps({"view_id": vid}).encode()}))
-    shards = []
-    for s in range(0, len(samples), per_shard):
-        rel = f"views/views-{s // per_shard:06d}.tar"
-        info = write_shard(out / rel, samples[s:s + per_shard])
-        for r in rows[s:s + per_shard]:
-            m = info.members[r["view_id"]]["jpg"]
-            r.update(shard=rel, offset=m.offset, size=m.size)
-        data = (out / rel).read_bytes()  # recorded as render does: the bytes on disk
-        shards.append({"path": rel, "count": info.count, "size": len(data),
-                       "sha256": hashlib.sha256(data).hexdigest()})
-    if shuffle_rows:
-        rows = [rows[i] for i in rng.permutation(len(rows))]
-    manifest.write_table(out / "views.parquet", pa.Table.from_pylist(rows), kind="views")
-    manifest.update_dataset(out, "render", {"catalog": cat.describe(), "seed": seed, "shards": shards})
-    return out
-
-
-def street(n=12, spacing=4.0, scenes=3, heading=37.0, latlon=False):
-    """Panoramas along a line; every third has another heading; sample images cycle."""
-    imgs = sorted(PANOS.glob("*.jpg"))
-    rows = []
-    for i in range(n):
-        r = {"pano_id": f"p{i:02d}", "path": str(imgs[i % len(imgs)]), "scene_id": f"s{i * scenes // n}",
-             "heading_deg": heading * (i % 3)}
-        e, nn, u = spacing * i * 0.8, spacing * i * 0.6, 0.1 * i
-        if latlon:
-            lat0, lon0 = 47.0, 8.0
-            r.update(lat=lat0 + nn / 6371000.0 * 180 / math.pi,
-                     lon=lon0 + e / (6371000.0 * math.cos(math.radians(lat0))) * 180 / math.pi, alt_m=400 + u)
-        else:
-            r.update(x_m=e, y_m=nn, z_m=u)
-        rows.append(r)
-    return rows
-
-
-@pytest.fixture(scope="module")
-def street_dir(tmp_path_factory):
-    return make_views_dir(tmp_path_factory.mktemp("street"), street(), views_per_pano=12)
-
-
-def load_pairs(d: Path):
-    return pq.read_table(d / "pairs.parquet").to_pylist()
+from datagen.shards.tar import read_shard
+from pair_support import load_pairs, make_views_dir, parquet_bytes, street, views_table
 
 
 # --- label recomputation, independent of datagen.geometry ---
@@ -205,53 +118,54 @@ def test_cross_pano_labels_thresholds_and_split(tmp_path, latlon):
     assert sum(r["split"] == "test" for r in recs) == 20
 
 
-def test_select_is_row_order_independent_and_default_counts():
+def _views(P: int, V: int, rng, east=None) -> pa.Table:
+    """A views table (views.parquet's columns) of P panoramas x V views; positions along a line."""
+    n = P * V
+    cols = {"view_id": [f"p{p}-{v}" for p in range(P) for v in range(V)],
+            "pano_id": np.repeat([f"p{p}" for p in range(P)], V).tolist(),
+            "world_yaw_deg": rng.uniform(-180, 180, n), "pitch_deg": rng.uniform(-30, 30, n),
+            "roll_deg": np.zeros(n), "yaw_deg": np.zeros(n), "heading_deg": np.zeros(n),
+            "east_m": np.repeat(np.zeros(P) if east is None else east, V), "north_m": np.zeros(n),
+            "up_m": np.zeros(n), "shard": ["views/views-000000.tar"] * n, "offset": np.arange(n) * 512,
+            "size": np.full(n, 500), "crc32": np.zeros(n, np.int64)}
+    return pa.table({f.name: pa.array(cols[f.name], f.type) for f in VIEW_SCHEMA if f.name in cols})
+
+
+def test_pairs_are_row_order_independent_and_default_counts():
     rng = np.random.default_rng(1)
     P, V = 30, 12
-    views = {"view_id": np.array([f"p{p}-{v}" for p in range(P) for v in range(V)]),
-             "pano_id": np.repeat([f"p{p}" for p in range(P)], V),
-             "world_yaw_deg": rng.uniform(-180, 180, P * V), "pitch_deg": rng.uniform(-30, 30, P * V),
-             "roll_deg": np.zeros(P * V), "yaw_deg": np.zeros(P * V),
-             "east_m": np.repeat(np.arange(P) * 3.0, V), "north_m": np.zeros(P * V), "up_m": np.zeros(P * V)}
-    a = select_pairs(views, max_translation=7, test_pairs=50, seed=3)
+    views = _views(P, V, rng, east=np.arange(P) * 3.0)
+    a = pair_views(views, max_translation=7, test_pairs=50, seed=3).table
     perm = rng.permutation(P * V)
-    shuffled = {k: v[perm] for k, v in views.items()}
-    b = select_pairs(shuffled, max_translation=7, test_pairs=50, seed=3)
-    ids = views["view_id"]
-    pa_ = sorted(zip(ids[a.view1], ids[a.view2], a.split))
-    pb = sorted(zip(shuffled["view_id"][b.view1], shuffled["view_id"][b.view2], b.split))
-    assert pa_ == pb
-    c = select_pairs(views, max_translation=7, test_pairs=50, seed=4)
-    assert sorted(zip(ids[c.view1], ids[c.view2])) != [p[:2] for p in pa_]
-    same = views["pano_id"][a.view1] == views["pano_id"][a.view2]
-    train = a.split == 0
+    b = pair_views(views.take(perm), max_translation=7, test_pairs=50, seed=3).table
+    assert a.equals(b)  # the same pairs in the same order, whatever order the rows come in
+    c = pair_views(views, max_translation=7, test_pairs=50, seed=4).table
+    assert sorted(zip(*(c.column(k).to_pylist() for k in ("view1", "view2")))) != \
+        sorted(zip(*(a.column(k).to_pylist() for k in ("view1", "view2"))))
+    t = a.to_pydict()
+    same = np.array(t["pano1"]) == np.array(t["pano2"])
+    train = np.array(t["split"]) == "train"
     # default: 5 x views per panorama of each kind, for the training panoramas
-    n_train_panos = len(np.unique(views["pano_id"][a.view1[train]]))
+    n_train_panos = len(set(np.array(t["pano1"])[train]))
     assert (same & train).sum() == 5 * V * n_train_panos
     assert (~same & train).sum() >= 0.9 * 5 * V * n_train_panos
-    assert (a.split == 1).sum() == 50
+    assert (~train).sum() == 50
 
 
 @pytest.mark.parametrize("mix", ["balanced", "large=1,small=1,none=0", "large=2,small=1,none=1"])
 def test_overlap_mix_shares(mix):
     rng = np.random.default_rng(2)
-    P, V = 20, 40
-    views = {"view_id": np.array([f"p{p}-{v}" for p in range(P) for v in range(V)]),
-             "pano_id": np.repeat([f"p{p}" for p in range(P)], V),
-             "world_yaw_deg": rng.uniform(-180, 180, P * V), "pitch_deg": rng.uniform(-30, 30, P * V),
-             "roll_deg": np.zeros(P * V), "yaw_deg": np.zeros(P * V)}
-    sel = select_pairs(views, overlap_mix=mix, pairs_per_pano=60, test_pairs=0)
-    lab = pair_labels(views, sel.view1, sel.view2)
-    counts = np.array([(lab["overlap"] == c).sum() for c in ("large", "small", "none")])
+    views = _views(20, 40, rng)
+    overlap = np.array(pair_views(views, overlap_mix=mix, pairs_per_pano=60, test_pairs=0).table.column("overlap"))
+    counts = np.array([(overlap == c).sum() for c in ("large", "small", "none")])
     w = np.array(list(parse_overlap_mix(mix).values()))
     assert counts.sum() > 300
     np.testing.assert_allclose(counts / counts.sum(), w, atol=0.01)
     if mix == "balanced":
         assert counts.max() - counts.min() <= 1
-    nat = select_pairs(views, pairs_per_pano=60, test_pairs=0)
-    nat_lab = pair_labels(views, nat.view1, nat.view2)
+    nat = np.array(pair_views(views, pairs_per_pano=60, test_pairs=0).table.column("overlap"))
     # the natural share of large is ~0.2 here (all pairs: 0.198), the mixes ask 1/3 or more
-    assert (nat_lab["overlap"] == "large").mean() < 0.27  # so the mix really changed the shares
+    assert (nat == "large").mean() < 0.27  # so the mix really changed the shares
 
 
 def test_overlap_mix_parse_errors():
@@ -272,7 +186,7 @@ def test_determinism_workers_and_bytes(tmp_path, street_dir):
                      shard_size=40, workers=workers, progress=False, seed=5)
         outs.append(d)
     a, b = outs
-    assert (a / "pairs.parquet").read_bytes() == (b / "pairs.parquet").read_bytes()
+    assert parquet_bytes(a) == parquet_bytes(b)
     names = sorted(p.name for p in (a / "pairs").iterdir())
     assert names == sorted(p.name for p in (b / "pairs").iterdir()) and len(names) > 2
     for n in names:
@@ -313,7 +227,7 @@ def test_determinism_workers_and_bytes(tmp_path, street_dir):
     shutil.copytree(street_dir, c)
     pair_dataset(c, max_translation=10, pairs_per_pano=8, cross_pairs_per_pano=8, test_pairs=30,
                  shard_size=40, workers=1, progress=False, seed=6)
-    assert (c / "pairs.parquet").read_bytes() != (a / "pairs.parquet").read_bytes()
+    assert parquet_bytes(c) != parquet_bytes(a)
 
 
 def test_rerun_skips_and_refuses_different_data(tmp_path, street_dir):
@@ -514,7 +428,7 @@ def test_overlap_mix_class_without_candidates_is_an_error(tmp_path):
     d2 = make_views_dir(tmp_path / "x", street(n=3, scenes=1, heading=0.0), views_per_pano=12, yaw_max=30.0,
                         pitch_max=10.0)
     with pytest.raises(DatagenError, match="no cross-panorama candidate pair is in the 'none' class"):
-        select_pairs(read_views(d2), overlap_mix="large=1,small=1,none=1", pairs_per_pano=0, max_translation=10)
+        pair_views(views_table(d2), overlap_mix="large=1,small=1,none=1", pairs_per_pano=0, max_translation=10)
 
 
 def test_more_pairs_per_pano_than_there_are_is_noted(tmp_path):
@@ -533,11 +447,11 @@ def test_more_pairs_per_pano_than_there_are_is_noted(tmp_path):
     res = pair_cli(d, "--pairs-per-pano", 10, "--workers", 1, "--overwrite")
     assert res.exit_code == 0 and "--pairs-per-pano" not in res.output, res.output
     # cross pairs: the share of each panorama pair is capped at its k*k view pairs
-    sel = select_pairs(read_views(d), pairs_per_pano=0, max_translation=10, cross_pairs_per_pano=10 ** 6,
-                       test_pairs=0)
-    cross = [n for n in sel.notes if n.startswith("--cross-pairs-per-pano")]
-    assert len(cross) == 1 and f"possible of" in cross[0] and f"{len(sel)} drawn" in cross[0]
-    assert 0 < len(sel) <= 3 * k * k  # street(3): 3 panorama pairs within 10 m
+    sel = pair_views(views_table(d), pairs_per_pano=0, max_translation=10, cross_pairs_per_pano=10 ** 6, test_pairs=0)
+    n = sel.table.num_rows
+    cross = [x for x in sel.notes if x.startswith("--cross-pairs-per-pano")]
+    assert len(cross) == 1 and "possible of" in cross[0] and f"{n} drawn" in cross[0]
+    assert 0 < n <= 3 * k * k  # street(3): 3 panorama pairs within 10 m
 
 
 def test_view_whose_bytes_are_not_its_crc32_stops_the_pair_shards(tmp_path, street_dir):

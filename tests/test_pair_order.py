@@ -15,15 +15,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen.pairs import cuts
-from datagen.pairs.keys import key_order
-from datagen.pairs.select import parse_overlap_mix
+from datagen.pairs.cuts import key_order
+from datagen.pairs.options import parse_overlap_mix
 from datagen.pairs.stage import pair_dataset
 from datagen.pairs.stats import dataset_stats
 from datagen.shards.order import ALPHA, block_test, order_report
 from datagen.shards.tar import read_shard
 from datagen.shards.verify import verify_dataset
-from test_pair import street_dir  # noqa: F401  (fixture)
-from test_pair_scale import KW, SMALL, _copy, streets_dir  # noqa: F401  (fixture)
+from pair_support import KW, SMALL, copy_dir
 
 ONE = dict(unit_views=10 ** 9, bucket_pairs=10 ** 9)
 MIXES = ["natural", "balanced", "large=0.8,small=0.1,none=0.1", "large=1,small=1,none=0"]
@@ -60,7 +59,7 @@ def _shares(t: dict, split: str) -> dict:
 @pytest.mark.parametrize("mix", MIXES)
 @pytest.mark.parametrize("units", ["one", "many"])
 def test_order_is_independent_of_the_labels(tmp_path, streets_dir, mix, units):
-    d = _copy(streets_dir, tmp_path / "d")
+    d = copy_dir(streets_dir, tmp_path / "d")
     pair_dataset(d, workers=1, overlap_mix=mix, **(ONE if units == "one" else SMALL), **KW)
     t = pq.read_table(d / "pairs.parquet").to_pydict()
     _check_order(t)
@@ -78,7 +77,7 @@ def test_order_is_independent_of_the_labels(tmp_path, streets_dir, mix, units):
 
 @pytest.mark.parametrize("mix", ["natural", "large=0.8,small=0.1,none=0.1"])
 def test_shard_store_tars_are_random_draws(tmp_path, street_dir, mix):
-    d = _copy(street_dir, tmp_path / "d")
+    d = copy_dir(street_dir, tmp_path / "d")
     pair_dataset(d, workers=1, overlap_mix=mix, max_translation=10, pairs_per_pano=40, cross_pairs_per_pano=40,
                  test_pairs=100, shard_size=25, progress=False, seed=2)
     t = pq.read_table(d / "pairs.parquet").to_pydict()
@@ -120,8 +119,8 @@ def _front_filled(counts, want, weights, test_pairs, mix, notes, seed):
 
 
 def test_stats_and_verify_flag_an_order_that_depends_on_the_labels(tmp_path, streets_dir, monkeypatch):
-    d = _copy(streets_dir, tmp_path / "d")
-    monkeypatch.setattr("datagen.pairs.stage.plan_cuts", _front_filled)
+    d = copy_dir(streets_dir, tmp_path / "d")
+    monkeypatch.setattr("datagen.pairs.cuts.plan_cuts", _front_filled)
     pair_dataset(d, workers=1, overlap_mix="large=0.8,small=0.1,none=0.1", **SMALL, **KW)
     monkeypatch.undo()
     problems = _pair_problems(d)
@@ -131,7 +130,7 @@ def test_stats_and_verify_flag_an_order_that_depends_on_the_labels(tmp_path, str
     o = order_report(pq.read_table(d / "pairs.parquet").to_pydict())["train"]
     assert o.p < ALPHA and o.worst().label in ("overlap", "angle")
     # the same data in a random order passes
-    good = _copy(streets_dir, tmp_path / "good")
+    good = copy_dir(streets_dir, tmp_path / "good")
     pair_dataset(good, workers=1, overlap_mix="large=0.8,small=0.1,none=0.1", **SMALL, **KW)
     assert not _pair_problems(good)
     assert "p = " in str(dataset_stats(good, write_png=False)) and "ORDER DEPENDS" not in str(
@@ -139,7 +138,7 @@ def test_stats_and_verify_flag_an_order_that_depends_on_the_labels(tmp_path, str
 
 
 def test_verify_checks_the_recorded_mix_shares(tmp_path, streets_dir):
-    d = _copy(streets_dir, tmp_path / "d")
+    d = copy_dir(streets_dir, tmp_path / "d")
     pair_dataset(d, workers=1, overlap_mix="balanced", **KW)
     import json
     doc = json.loads((d / "dataset.json").read_text())

@@ -5,132 +5,55 @@ store="index"; the shard store's bytes are checked on the rendered fixture of te
 """
 from __future__ import annotations
 
-import hashlib
 import os
-import resource
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from datagen import DatagenError
-from datagen.pairs import units as U
-from datagen.pairs.work import work_folder
-from datagen.pairs.select import select_pairs
+from datagen.pairs import units, pair_views
 from datagen.pairs.stage import pair_dataset
+from datagen.pairs.work import WORK_DIR, work_folder
 from datagen.shards import manifest
-from datagen.shards.layout import VIEW_SCHEMA
+from pair_support import KW, SMALL, copy_dir, load_pairs, parquet_bytes, street_views, views_table, write_views_dir
 from scale_support import ray_session  # noqa: F401  (fixture)
-from test_pair import load_pairs, street_dir  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def street_views(n_panos: int, views: int, *, n_streets: int = 4, seed: int = 0) -> dict:
-    """Panoramas 3-5 m apart along slowly turning random walks that cross; a scene per street."""
-    rng = np.random.default_rng(seed)
-    per = -(-n_panos // n_streets)
-    side = per * 2.0
-    start = rng.uniform(0, side, (n_streets, 2))
-    head = rng.uniform(0, 2 * np.pi, (n_streets, 1)) + np.cumsum(rng.normal(0, 0.1, (n_streets, per)), 1)
-    step = rng.uniform(3.0, 5.0, (n_streets, per))
-    xy = (start[:, None] + np.cumsum(np.stack([np.cos(head), np.sin(head)], -1) * step[..., None], 1))
-    xy = xy.reshape(-1, 2)[:n_panos]
-    scene = np.repeat(np.arange(n_streets), per)[:n_panos]
-    n = n_panos * views
-    heading = np.repeat(rng.uniform(-180, 180, n_panos), views)
-    yaw = rng.uniform(-180, 180, n)
-    return {"view_id": np.array([f"p{i:05d}-{k:02d}" for i in range(n_panos) for k in range(views)]),
-            "pano_id": np.repeat([f"p{i:05d}" for i in range(n_panos)], views),
-            "scene_id": np.repeat([f"s{s}" for s in scene], views),
-            "yaw_deg": yaw, "pitch_deg": rng.uniform(-40, 40, n), "roll_deg": np.zeros(n),
-            "fov_deg": np.full(n, 90.0), "width": np.full(n, 64, np.int32), "height": np.full(n, 64, np.int32),
-            "shard": np.array([f"views/views-{i // 500:06d}.tar" for i in range(n)]),
-            "offset": np.arange(n, dtype=np.int64) % 500 * 1024, "size": np.full(n, 1000, np.int64),
-            "heading_deg": heading, "pano_pitch_deg": np.zeros(n), "pano_roll_deg": np.zeros(n),
-            "world_yaw_deg": (heading + yaw + 180) % 360 - 180,
-            "east_m": np.repeat(xy[:, 0], views), "north_m": np.repeat(xy[:, 1], views),
-            "up_m": np.repeat(rng.normal(0, 0.2, n_panos), views), "crc32": np.zeros(n, np.int64)}
-
-
-def write_views_dir(d: Path, views: dict, row_group: int | None = None) -> Path:
-    d.mkdir(parents=True, exist_ok=True)
-    n = len(views["view_id"])
-    cols = {f.name: pa.array(views[f.name], f.type) if f.name in views else pa.nulls(n, f.type)
-            for f in VIEW_SCHEMA}
-    table = pa.table(cols, schema=VIEW_SCHEMA)
-    manifest.write_table(d / "views.parquet", table, kind="views")
-    if row_group:  # several row groups: several scan/partition units
-        meta = pq.read_schema(d / "views.parquet").metadata
-        pq.write_table(table.replace_schema_metadata(meta), d / "views.parquet", row_group_size=row_group)
-    # stand-in view shards (sparse, of the size the offsets need) and their records: the index store checks sizes
-    ends: dict = {}
-    for sh, off, size in zip(views["shard"].tolist(), views["offset"].tolist(), views["size"].tolist()):
-        ends[sh] = max(ends.get(sh, 0), off + size)
-    records = []
-    for sh, end in sorted(ends.items()):
-        (d / sh).parent.mkdir(parents=True, exist_ok=True)
-        os.truncate(_touch(d / sh), end)
-        records.append({"path": sh, "size": end, "sha256": hashlib.sha256(b"\0" * end).hexdigest()})
-    manifest.update_dataset(d, "render", {"status": "complete", "shards": records})
-    return d
-
-
-def _touch(p: Path) -> Path:
-    p.touch()
-    return p
-
-
-KW = dict(max_translation=10.0, min_translation=2.0, pairs_per_pano=8, cross_pairs_per_pano=24, test_pairs=150,
-          shard_size=100, store="index", progress=False, seed=3)
-SMALL = dict(unit_views=250, bucket_pairs=1000)  # ~10 pairing units, 16 buckets
-
-
-@pytest.fixture(scope="module")
-def streets_dir(tmp_path_factory):
-    return write_views_dir(tmp_path_factory.mktemp("streets"), street_views(400, 6), row_group=1000)
-
-
-def _copy(src: Path, dst: Path) -> Path:
-    import shutil
-    shutil.copytree(src, dst)
-    return dst
-
-
 def _count_calls(monkeypatch, name):
+    """Count the calls of a unit function (the stage runs units in process with one worker)."""
     calls = []
-    real = getattr(U, name)
-    monkeypatch.setattr(U, name, lambda unit: calls.append(1) or real(unit))
+    real = getattr(units, name)
+    monkeypatch.setattr(f"datagen.pairs.stage.{name}", lambda unit: calls.append(1) or real(unit))
     return calls
 
 
 @pytest.mark.parametrize("mix", ["natural", "large=0.5,small=0.3,none=0.2"])
 def test_units_and_buckets_never_change_the_pairs(tmp_path, streets_dir, monkeypatch, mix):
     kw = dict(KW, overlap_mix=mix)
-    one = _copy(streets_dir, tmp_path / "one")
+    one = copy_dir(streets_dir, tmp_path / "one")
     pair_dataset(one, workers=1, unit_views=10 ** 9, bucket_pairs=10 ** 9, **kw)
-    many = _copy(streets_dir, tmp_path / "many")
+    many = copy_dir(streets_dir, tmp_path / "many")
     draws, shuffles = _count_calls(monkeypatch, "draw"), _count_calls(monkeypatch, "shuffle")
     pair_dataset(many, workers=1, **SMALL, **kw)
     assert len(draws) >= 8 and len(shuffles) >= 8  # really split up
     monkeypatch.undo()
-    two = _copy(streets_dir, tmp_path / "two")
+    two = copy_dir(streets_dir, tmp_path / "two")
     pair_dataset(two, workers=2, **SMALL, **kw)
-    assert (many / "pairs.parquet").read_bytes() == (two / "pairs.parquet").read_bytes()
+    assert parquet_bytes(many) == parquet_bytes(two)
     a, b = pq.read_table(one / "pairs.parquet"), pq.read_table(many / "pairs.parquet")
     assert a.num_rows > 4000 and a.equals(b)
-    assert not (many / U.WORK_DIR).exists()
-    # the same pairs as the in-memory selection, in the same order
-    views = {k: np.asarray(v) for k, v in pq.read_table(one / "views.parquet").to_pydict().items() if k != "rotation"}
-    sel = select_pairs(views, **{k: v for k, v in kw.items() if k not in ("shard_size", "store", "progress")})
-    ids = views["view_id"]
-    assert ids[sel.view1].tolist() == a.column("view1").to_pylist()
-    assert ids[sel.view2].tolist() == a.column("view2").to_pylist()
+    assert not (many / WORK_DIR).exists()
+    # in memory (one unit, one bucket, in this process): the same rows in the same order
+    run = manifest.read_dataset(one)["pair"]["run"]
+    mem = pair_views(views_table(one), run=run, **{k: v for k, v in kw.items() if k not in ("store", "progress")})
+    assert mem.table.equals(a.replace_schema_metadata(None))
+    assert mem.counts == manifest.read_dataset(one)["pair"]["counts"]
     # index store: each view's JPEG location, no tars
     row = a.slice(0, 1).to_pylist()[0]
     v = {r["view_id"]: r for r in pq.read_table(one / "views.parquet").to_pylist()}[row["view1"]]
@@ -145,7 +68,7 @@ def _neighbours(pos, split, lo, hi):
 
 
 def test_statistics_across_cells(tmp_path, streets_dir):
-    d = _copy(streets_dir, tmp_path / "d")
+    d = copy_dir(streets_dir, tmp_path / "d")
     s = pair_dataset(d, workers=1, **SMALL, **KW)
     t = pq.read_table(d / "pairs.parquet").to_pydict()
     views = pq.read_table(d / "views.parquet").to_pydict()
@@ -197,10 +120,10 @@ def test_statistics_across_cells(tmp_path, streets_dir):
 
 def test_resume_skips_complete_units_and_drops_temporaries(tmp_path, streets_dir, monkeypatch):
     kw = dict(KW, overlap_mix="balanced")  # a resumed mix keeps the cuts it planned
-    ref = _copy(streets_dir, tmp_path / "ref")
+    ref = copy_dir(streets_dir, tmp_path / "ref")
     pair_dataset(ref, workers=1, **SMALL, **kw)
-    d = _copy(streets_dir, tmp_path / "d")
-    real = U.shuffle
+    d = copy_dir(streets_dir, tmp_path / "d")
+    real = units.shuffle
     done = []
 
     def killed(unit):
@@ -209,7 +132,7 @@ def test_resume_skips_complete_units_and_drops_temporaries(tmp_path, streets_dir
         done.append(1)
         return real(unit)
 
-    monkeypatch.setattr(U, "shuffle", killed)
+    monkeypatch.setattr("datagen.pairs.stage.shuffle", killed)
     with pytest.raises(KeyboardInterrupt):
         pair_dataset(d, workers=1, **SMALL, **kw)
     monkeypatch.undo()
@@ -220,41 +143,42 @@ def test_resume_skips_complete_units_and_drops_temporaries(tmp_path, streets_dir
     draws, shuffles = _count_calls(monkeypatch, "draw"), _count_calls(monkeypatch, "shuffle")
     pair_dataset(d, workers=1, **SMALL, **kw)
     assert draws == [] and len(shuffles) >= 5  # the complete units were skipped
-    assert (d / "pairs.parquet").read_bytes() == (ref / "pairs.parquet").read_bytes()
-    assert not (d / U.WORK_DIR).exists()
+    assert parquet_bytes(d) == parquet_bytes(ref)
+    assert not (d / WORK_DIR).exists()
     # another plan's work folder is never reused
     monkeypatch.undo()
     (work / "runs").mkdir(parents=True)
     manifest.write_json(work / "plan.json", {"params": "another"})
     (work / "runs" / "bucket-000000.arrow").write_bytes(b"not this plan")
     pair_dataset(d, workers=1, overwrite=True, **SMALL, **dict(kw, seed=4))
-    assert not (d / U.WORK_DIR).exists()
+    assert not (d / WORK_DIR).exists()
 
 
 def test_shard_store_bytes_do_not_depend_on_units(tmp_path, street_dir):
     kw = dict(max_translation=10, pairs_per_pano=8, cross_pairs_per_pano=8, test_pairs=30, shard_size=40,
               progress=False, seed=5)
-    a, b = _copy(street_dir, tmp_path / "a"), _copy(street_dir, tmp_path / "b")
+    a, b = copy_dir(street_dir, tmp_path / "a"), copy_dir(street_dir, tmp_path / "b")
     pair_dataset(a, workers=1, **kw)
     pair_dataset(b, workers=2, unit_views=30, bucket_pairs=100, **kw)
     files = sorted(p.relative_to(a) for p in (a / "pairs").iterdir())
     assert len(files) > 3 and files == sorted(p.relative_to(b) for p in (b / "pairs").iterdir())
-    for f in files + [Path("pairs.parquet")]:
+    for f in files:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    assert parquet_bytes(a) == parquet_bytes(b)
     assert load_pairs(a) == load_pairs(b)
 
 
 def test_ray_gives_the_same_bytes(tmp_path, streets_dir, ray_session):
-    a, b = _copy(streets_dir, tmp_path / "a"), _copy(streets_dir, tmp_path / "b")
+    a, b = copy_dir(streets_dir, tmp_path / "a"), copy_dir(streets_dir, tmp_path / "b")
     kw = dict(KW, overlap_mix="large=0.5,small=0.3,none=0.2")  # the mix's cuts: the most work split up
     pair_dataset(a, workers=1, **SMALL, **kw)
     pair_dataset(b, workers=2, executor="ray", **SMALL, **kw)
-    assert (a / "pairs.parquet").read_bytes() == (b / "pairs.parquet").read_bytes()
+    assert parquet_bytes(a) == parquet_bytes(b)
 
 
 def test_bad_store_is_refused(tmp_path, streets_dir):
     with pytest.raises(DatagenError, match="--store 'tars'"):
-        pair_dataset(_copy(streets_dir, tmp_path / "d"), **dict(KW, store="tars"))
+        pair_dataset(copy_dir(streets_dir, tmp_path / "d"), **dict(KW, store="tars"))
 
 
 MEMORY_SCRIPT = """
@@ -274,8 +198,8 @@ AS_LIMIT = int(0.8 * 2 ** 30)
 def test_pair_stage_runs_under_a_memory_limit(tmp_path):
     """8,000 panoramas x 10 views, ~690K pairs, under RLIMIT_AS 0.8 GiB.
 
-    The in-memory stage this replaced (select_pairs + build_pairs + pairs_table on the whole
-    table) peaked at ~800 MiB RSS on this catalog and dies of MemoryError under this limit
+    The in-memory stage the units replaced (every pair and its labels of the whole table in one
+    process) peaked at ~800 MiB RSS on this catalog and dies of MemoryError under this limit
     (measured); units of 5,000 views peak at ~260 MiB whatever the catalog size.
     """
     d = write_views_dir(tmp_path / "big", street_views(8000, 10, n_streets=40))

@@ -16,7 +16,7 @@ from datagen import geometry as geo
 from datagen.pairs.stage import pair_dataset
 from datagen.shards.tar import read_shard
 
-from test_pair import PANOS, make_views_dir
+from pair_support import PANOS, make_views_dir
 
 SIZE, FOV = 256, 90.0
 

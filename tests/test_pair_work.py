@@ -16,11 +16,9 @@ import pytest
 from typer.testing import CliRunner
 
 from datagen.cli import app
-from datagen.pairs import units as U
 from datagen.pairs.stage import pair_dataset
-from datagen.pairs.work import STAMP_KEY, work_folder
-
-from test_pair import make_views_dir, street
+from datagen.pairs.work import STAMP_KEY, work_folder, work_path
+from pair_support import make_views_dir, street
 
 KW = dict(max_translation=10.0, pairs_per_pano=8, cross_pairs_per_pano=8, test_pairs=30, shard_size=40,
           workers=1, progress=False, seed=7)
@@ -52,7 +50,7 @@ def interrupted(views, where: Path, monkeypatch, **kw) -> Path:
 
     def killed(unit):
         raise KeyboardInterrupt
-    monkeypatch.setattr(U, "write_shard_unit", killed)
+    monkeypatch.setattr("datagen.pairs.stage.write_shard_unit", killed)
     with pytest.raises(KeyboardInterrupt):
         pair_dataset(where, **{**KW, **kw})
     monkeypatch.undo()
@@ -60,7 +58,7 @@ def interrupted(views, where: Path, monkeypatch, **kw) -> Path:
 
 
 def work_file(d: Path, kind: str, i: int = 0) -> Path:
-    return Path(U.work_path(d, kind, i))
+    return Path(work_path(d, kind, i))
 
 
 def resume(d: Path):

@@ -20,13 +20,14 @@ RENDER = dict(views_per_pano=4, size=64, panos_per_shard=1, progress=False)
 PAIR = dict(test_pairs=2, shard_size=4, progress=False)
 
 
-def _files(root: str, rels=("views", "pairs")) -> dict[str, str]:
-    """sha256 of every shard and of the two manifests (dataset.json names the catalog's location)."""
+def _files(root: str, rels=("views", "pairs", "pairs.parquet")) -> dict[str, str]:
+    """sha256 of every shard, of views.parquet and of pairs.parquet's parts (dataset.json names the
+    catalog's location)."""
     out = {}
     for sub in rels:
         for n in storage.listdir(storage.join(root, sub)):
             out[f"{sub}/{n}"] = hashlib.sha256(storage.read_bytes(storage.join(root, sub, n))).hexdigest()
-    for n in ("views.parquet", "pairs.parquet"):
+    for n in ("views.parquet",):
         out[n] = hashlib.sha256(storage.read_bytes(storage.join(root, n))).hexdigest()
     return out
 
@@ -57,7 +58,7 @@ def test_pipeline_on_s3_matches_local(bucket, panos, tmp_path):
     assert _files(out) == _files(str(local))  # same bytes on S3 as on disk
 
     report = verify_dataset(out, deep=True)
-    assert report.ok and report.shards == len(_files(out)) - 2, str(report)
+    assert report.ok and report.shards == len(_files(out, ("views", "pairs"))) - 1, str(report)
 
     # the loader streams the shards from S3 and gives the same batches as from disk
     a = PairLoader(out, split="train", batch_size=2, image_size=32, num_workers=0, shuffle=False, normalize=False)

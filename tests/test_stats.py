@@ -15,7 +15,7 @@ from datagen.pairs.stage import pair_dataset
 from datagen.pairs.preview import footprint, preview_pairs
 from datagen.pairs.stats import dataset_stats
 
-from test_pair import make_views_dir, street
+from pair_support import make_views_dir, street
 
 
 @pytest.fixture(scope="module")

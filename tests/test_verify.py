@@ -179,7 +179,7 @@ def test_render_only_dataset_needs_no_pair_section(built, tmp_path):
     d = tmp_path / "ds"
     shutil.copytree(built, d)
     shutil.rmtree(d / "pairs")
-    (d / "pairs.parquet").unlink()
+    shutil.rmtree(d / "pairs.parquet")
     doc = _doc(d)
     del doc["pair"]
     (d / "dataset.json").write_text(json.dumps(doc))

@@ -15,12 +15,12 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from datagen.geometry import NUM_BINS, OVERLAP_CLASSES
-from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem
+from datagen.geometry import NUM_BINS
+from datagen.shards.index import crc_problem
+from datagen.shards.pairs import CRC_COLUMNS, OVERLAP_CODE, RUN_COLUMN
 from datagen.sources.panorama import jpeg_size
 
 BINS = ("rel_yaw_bin", "pitch1_bin", "pitch2_bin")
-OVERLAP = {name: i for i, name in enumerate(OVERLAP_CLASSES)}  # large 0, small 1, none 2
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
@@ -101,9 +101,9 @@ def parse_labels(data: bytes) -> dict:
         if v is None:
             raise SampleError(f"{k} {meta[k]!r}: expected an integer in 0..{NUM_BINS - 1}")
     overlap = meta["overlap"]
-    out["overlap"] = OVERLAP.get(overlap) if type(overlap) is str else None
+    out["overlap"] = OVERLAP_CODE.get(overlap) if type(overlap) is str else None
     if out["overlap"] is None:
-        raise SampleError(f"overlap {overlap!r}: expected one of {', '.join(OVERLAP)}")
+        raise SampleError(f"overlap {overlap!r}: expected one of {', '.join(OVERLAP_CODE)}")
     out["rotation"] = _rotation(meta["rotation"])
     if out["rotation"] is None:
         rot = meta["rotation"]

@@ -16,10 +16,10 @@ from typing import Iterable, Iterator, Sequence
 import pyarrow as pa
 
 from datagen import DatagenError
-from datagen.loader.sources import READ_ERRORS, DatasetChanged, IndexSource, PairRun, check_run, open_pairs
+from datagen.loader.sources import READ_ERRORS, DatasetChanged, IndexSource, PairRun, check_run
 from datagen.loader.stages import BadSample, Counters
 from datagen.shards.index import ViewReader, pair_samples
-from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS
+from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS, open_part
 
 CHUNK = 64  # rows converted and read at a time: one batch of ranged reads remotely
 
@@ -40,7 +40,7 @@ class PairRows:
         pf = self.files.get(i)
         if pf is None:
             url, rows = self.src.parts[i]
-            pf = self.files[i] = open_pairs(url, ranged=True)
+            pf = self.files[i] = open_part(url, ranged=True)
             meta = pf.metadata
             row, starts = sum(r for _, r in self.src.parts[:i]), []
             for g in range(meta.num_row_groups):

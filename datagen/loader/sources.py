@@ -14,7 +14,6 @@ streamed, anything else (s3://, gs://, memory://) goes through fsspec.
 """
 from __future__ import annotations
 
-import io
 import os
 import posixpath
 from dataclasses import dataclass, field
@@ -23,8 +22,7 @@ from typing import Mapping, Sequence
 from datagen import DatagenError, storage
 from datagen.shards import manifest
 from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_PARQUET, SPLITS
-from datagen.shards.manifest import check_table_version
-from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS, part_paths, read_pairs, shard_plan
+from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS, open_part, part_paths, read_pairs, shard_plan
 from datagen.shards.tar import TarError, tar_samples
 
 # What a shard that cannot be read raises (storage turns remote errors into OSError/DatagenError).
@@ -104,26 +102,6 @@ def missing_members(parts) -> str:
     return ", ".join(p for p in PAIR_MEMBERS if p not in parts)
 
 
-def open_pairs(path: str, ranged: bool = False):
-    """pq.ParquetFile of a part of pairs.parquet, format-checked: a local file, an fsspec file for a URL (row groups read by
-    range), or for http(s) the whole file in memory unless `ranged` (which needs fsspec's http)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    try:
-        if not storage.is_url(path):
-            pf = pq.ParquetFile(str(storage.local_path(path)))
-        elif storage.is_http(path) and not ranged:
-            with storage.open_stream(path) as f:
-                pf = pq.ParquetFile(io.BytesIO(f.read()))
-        else:
-            pf = pq.ParquetFile(storage.open_read(path))
-    except (OSError, pa.ArrowException) as e:
-        raise DatagenError(f"{path}: cannot read pair manifest: {e}") from e
-    check_table_version(path, pf.schema_arrow.empty_table(), kind="pairs")
-    return pf
-
-
 def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | None, PairRun]:
     """The shards of `split` and their sample counts, from DIR/pairs.parquet; every shard it names
     must be there (checked with one listing per shard folder, where the storage can list). For an
@@ -132,9 +110,9 @@ def folder_shards(folder: str, split: str) -> tuple[list[Shard], IndexSource | N
     path = storage.join(folder, PAIRS_PARQUET)
     doc, run = folder_run(folder)
     paths = part_paths(folder, doc)
-    first = open_pairs(paths[0])
+    first = open_part(paths[0])
     if "view1_offset" in first.schema_arrow.names:
-        parts = [(paths[0], first), *((p, open_pairs(p)) for p in paths[1:])]
+        parts = [(paths[0], first), *((p, open_part(p)) for p in paths[1:])]
         return (*index_shards(folder, split, parts, doc), run)
     table = read_pairs(folder, columns=["split", "shard", "index"], doc=doc)
     splits, shards, index = (table.column(c).to_pylist() for c in ("split", "shard", "index"))

@@ -78,6 +78,10 @@ def empty_batch(schema: pa.Schema) -> pa.RecordBatch:
     return pa.RecordBatch.from_arrays([pa.array([], f.type) for f in schema], schema=schema)
 
 
+# An overlap class's code: its index in geometry.OVERLAP_CLASSES (large 0, small 1, none 2).
+OVERLAP_CODE = {name: i for i, name in enumerate(geo.OVERLAP_CLASSES)}
+
+
 def overlap_names(codes: np.ndarray) -> pa.Array:
     """Overlap class names of codes 0, 1, 2 (indices into geometry.OVERLAP_CLASSES)."""
     return pa.array(geo.OVERLAP_CLASSES, _STR).take(pa.array(np.asarray(codes, np.int64)))
@@ -88,9 +92,8 @@ def overlap_codes(overlap) -> np.ndarray:
     a = np.asarray(overlap)
     if a.dtype.kind not in "USO":
         return a.astype(np.int64)
-    code = {n: i for i, n in enumerate(geo.OVERLAP_CLASSES)}
     try:
-        return np.array([code[str(x)] for x in a.ravel()], np.int64).reshape(a.shape)
+        return np.array([OVERLAP_CODE[str(x)] for x in a.ravel()], np.int64).reshape(a.shape)
     except KeyError as e:
         raise DatagenError(f"unknown overlap class {e.args[0]!r}; expected one of {geo.OVERLAP_CLASSES}") from None
 
@@ -242,7 +245,8 @@ def remove_pairs_table(data_dir) -> None:
 
 def part_paths(data_dir, doc: Mapping | None = None) -> list[str]:
     """The parts of DIR/pairs.parquet in row order: those dataset.json records (`doc`, read when None),
-    else those the folder holds (part-NNNNN.parquet). A DatagenError for no pairs.parquet, a
+    else those the folder holds (part-NNNNN.parquet; over http, part-00000, part-00001, ... up to the
+    first that is not there). A DatagenError for no pairs.parquet, a
     single-file one, or a folder without parts."""
     path = storage.join(data_dir, PAIRS_PARQUET)
     doc = manifest.read_dataset(data_dir) if doc is None else doc
@@ -261,20 +265,26 @@ def part_paths(data_dir, doc: Mapping | None = None) -> list[str]:
         raise _old_layout(path, data_dir)
     if not storage.exists(path):
         raise DatagenError(f"{path}: does not exist (run `datagen pair` first)")
-    if storage.is_http(path):
-        raise DatagenError(f"{path}: dataset.json records no parts, and http cannot list a folder")
+    if storage.is_http(path):  # http cannot list a folder: the parts are numbered from 0 without a gap
+        out = []
+        while storage.exists(storage.join(data_dir, part_name(len(out)))):
+            out.append(storage.join(data_dir, part_name(len(out))))
+        if not out:
+            raise DatagenError(f"{path}: holds no part (part-00000.parquet); rerun `datagen pair`")
+        return out
     names = [n for n in storage.listdir(path) if PART_NAME.fullmatch(n)]
     if not names:
         raise DatagenError(f"{path}: holds no part (part-NNNNN.parquet); rerun `datagen pair`")
     return [storage.join(path, n) for n in names]
 
 
-def open_part(path) -> pq.ParquetFile:
-    """A part's ParquetFile, format-checked: local, ranged reads for a URL, whole in memory for http."""
+def open_part(path, ranged: bool = False) -> pq.ParquetFile:
+    """A part's ParquetFile, format-checked: local, ranged reads for a URL, whole in memory for http
+    unless `ranged` (which needs fsspec's http)."""
     try:
         if not storage.is_url(path):
             pf = pq.ParquetFile(str(storage.local_path(path)))
-        elif storage.is_http(path):
+        elif storage.is_http(path) and not ranged:
             with storage.open_stream(path) as f:
                 pf = pq.ParquetFile(io.BytesIO(f.read()))
         else:

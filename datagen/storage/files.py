@@ -167,6 +167,19 @@ def read_ranges(path: str | os.PathLike, ranges: list[tuple[int, int]], gap: int
 
 
 def exists(path: str | os.PathLike) -> bool:
+    if is_http(path):  # a HEAD request by urllib, as open_stream reads: no fsspec needed
+        import urllib.error
+        import urllib.request
+
+        try:
+            with urllib.request.urlopen(urllib.request.Request(os.fspath(path), method="HEAD"), timeout=60.0):
+                return True
+        except urllib.error.HTTPError as e:
+            if e.code in (404, 410):
+                return False
+            raise DatagenError(f"{path}: cannot check: HTTP {e.code} {e.reason}") from e
+        except Exception as e:
+            raise DatagenError(f"{path}: cannot check: {reason(e)}") from e
     if is_url(path):
         fs, p = filesystem(path)
         fs.invalidate_cache(p)  # another process (a worker) may have written it since
