@@ -73,7 +73,7 @@ def _interrupted_in_the_shard_wave(d: Path, monkeypatch) -> None:
     """A pair run stopped after its work files are written (as a kill would leave it)."""
     def killed(unit):
         raise KeyboardInterrupt
-    monkeypatch.setattr(U, "write_shard_unit", killed)
+    monkeypatch.setattr("datagen.pairs.stage.write_shard_unit", killed)
     with pytest.raises(KeyboardInterrupt):
         pair_dataset(d, **KW)
     monkeypatch.undo()

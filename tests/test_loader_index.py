@@ -70,13 +70,14 @@ def _parts(d: Path) -> list[Path]:
     return sorted((d / "pairs.parquet").glob("part-*.parquet"))
 
 
-def _rewrite(d: Path, rows: list[dict]) -> None:
-    """pairs.parquet's parts with these rows (each part's recorded count, the last one the rest), one
-    row group a part, same schema and metadata (the version stamp); dataset.json not updated."""
+def _rewrite(d: Path, rows: list[dict], counts: list[int] | None = None) -> None:
+    """pairs.parquet's parts with these rows (`counts` a part, default each part's recorded count, the
+    last one the rest), one row group a part, same schema and metadata (the version stamp);
+    dataset.json not updated."""
     import pyarrow as pa
     parts = _parts(d)
     doc = json.loads((d / "dataset.json").read_text())
-    counts = [p["rows"] for p in doc["pair"]["pairs_parquet"]["parts"]]
+    counts = counts or [p["rows"] for p in doc["pair"]["pairs_parquet"]["parts"]]
     row = 0
     for k, path in enumerate(parts):
         n = len(rows) - row if k == len(parts) - 1 else counts[k]
@@ -301,10 +302,11 @@ def test_changed_pairs_parquet_refused(stores, tmp_path):
         PairLoader(d, num_workers=0)
     _rewrite(d, rows)
     ld = PairLoader(d, batch_size=4, image_size=32, num_workers=0, world_size=1)
-    _rewrite(d, rows[:-1])
-    with pytest.raises(DatagenError, match="pairs.parquet: changed since the loader was built"):
+    n_train = sum(r["split"] == "train" for r in rows)
+    _rewrite(d, rows[:n_train - 1] + rows[n_train:], [n_train - 1, len(rows) - n_train])  # a train row less
+    with pytest.raises(DatagenError, match="pairs.parquet.*: changed since the loader was built"):
         list(ld)
-    n_train = sum(r["split"] == "train" for r in rows)  # rows moved inside the train split: same count, groups
+    # rows moved inside the train split: same count, groups
     _rewrite(d, rows[:1] + rows[2:n_train] + rows[1:2] + rows[n_train:])
     with pytest.raises(DatagenError, match=r"pairs.parquet: row \d+ is train pairs/train-0000\d\d.tar #\d+, the shard plan says"):
         list(ld)
