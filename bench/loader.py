@@ -137,7 +137,8 @@ def build(root: Path, n_pairs: int, shard_size: int = 300, seed: int = 0):
         if len(samples) == shard_size or i == n_pairs - 1:
             write_shard(root / "pairs" / f"train-{shard:06d}.tar", samples)
             samples, shard = [], shard + 1
-    write_table(root / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    (root / "pairs.parquet").mkdir(parents=True, exist_ok=True)  # a folder of parts, as `datagen pair` writes it
+    write_table(root / "pairs.parquet" / "part-00000.parquet", pa.Table.from_pylist(rows), kind="pairs")
     return pairs
 
 

@@ -91,7 +91,7 @@ def main() -> None:
                 print(f"  pair --store {store:6s}: {pairs} pairs in {r['seconds']:.1f} s; largest process "
                       f"{r['rss'] / 2**20:.0f} MiB; pair shards {pb / 1e6:.1f} MB "
                       f"({pb / max(1, folder_bytes(d / 'views')):.1f}x the view shards), "
-                      f"pairs.parquet {(d / 'pairs.parquet').stat().st_size / 1e6:.1f} MB")
+                      f"pairs.parquet {folder_bytes(d / 'pairs.parquet') / 1e6:.1f} MB")
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     for store, pk in peaks.items():

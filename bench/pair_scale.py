@@ -170,7 +170,7 @@ def main() -> None:
                   f"{r['candidates'] / sl / 1e6:.2f} M pairs/s per core (goal >= 0.5)")
             print("            waves (units, wall s): " + ", ".join(f"{k} {u} {t:.1f}" for k, (u, t) in r["waves"].items()))
             shutil.rmtree(d / "pairs.work", ignore_errors=True)
-            (d / "pairs.parquet").unlink(missing_ok=True)
+            shutil.rmtree(d / "pairs.parquet", ignore_errors=True)  # the folder of parts
             (d / "dataset.json").unlink(missing_ok=True)
             write_render_section(d)
     finally:

@@ -38,7 +38,7 @@ from datagen.runtime import locks, seeding
 from datagen.runtime.progress import Bar
 from datagen.shards import manifest
 from datagen.shards.layout import PAIRS_DIR, PAIRS_PARQUET, SPLITS, VIEW_COLUMNS, VIEWS_KIND, VIEWS_PARQUET
-from datagen.shards.pairs import PART_NAME, counts_doc, folder_sha256, part_plan, shard_plan, single_file
+from datagen.shards.pairs import PART_NAME, PART_ROWS, counts_doc, folder_sha256, part_plan, shard_plan, single_file
 from datagen.shards.tar import sha256_file
 from datagen.storage import listdir, remove, remove_temporaries
 
@@ -321,8 +321,11 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         remove(pairs_path)
     remove_temporaries(pairs_path)
     parts = part_plan(n_split)
+    # a few rows are written sooner in the driver than by a pool that has to start (the bytes are
+    # the same either way)
+    part_run = run if sum(n_split.values()) > PART_ROWS else dict(run, n_workers=1)
     written = _map(write_part_unit, [(str(data_dir), p.rel, spans.groups(p), int(shard_size), token, store)
-                                     for p in parts], label="pair parquet", **run)
+                                     for p in parts], label="pair parquet", **part_run)
     for name in listdir(pairs_path):  # parts of an earlier run with more rows
         if f"{PAIRS_PARQUET}/{name}" not in {p.rel for p in parts}:
             remove(pairs_path / name)
