@@ -193,7 +193,7 @@ def test_sigterm_or_sighup_during_pair_is_like_ctrl_c(tmp_path, sig, group):
     scratch = tmp_path / "scratch"
     scratch.mkdir()
     (d / "pairs.work").symlink_to(scratch)
-    p = _held_run(tmp_path, args(d, "2"), "datagen.pairs.units;partition")
+    p = _held_run(tmp_path, args(d, "2"), "datagen.pairs.stage;partition")  # the name the stage calls
     assert list(scratch.rglob("*.tmp-*")), "no worker was writing in the scratch folder"
     err = _stopped(p, sig, group)
     assert p.returncode == 128 + sig, err
