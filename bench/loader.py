@@ -48,8 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datagen.loader import PairLoader  # noqa: E402
 from datagen.loader.decode import decode_image, parse_labels  # noqa: E402
 from datagen.loader.slots import blob_params, normalise, planes  # noqa: E402
-from datagen.pairs.table import TABLE_COLUMNS  # noqa: E402
-from datagen.shards.index import CRC_COLUMNS, RUN_COLUMN, crc_problem  # noqa: E402
+from datagen.shards.index import crc_problem  # noqa: E402
+from datagen.shards.pairs import CRC_COLUMNS, RUN_COLUMN, TABLE_COLUMNS  # noqa: E402
 from datagen.shards.manifest import write_table  # noqa: E402
 from datagen.shards.tar import write_shard  # noqa: E402
 
@@ -137,7 +137,8 @@ def build(root: Path, n_pairs: int, shard_size: int = 300, seed: int = 0):
         if len(samples) == shard_size or i == n_pairs - 1:
             write_shard(root / "pairs" / f"train-{shard:06d}.tar", samples)
             samples, shard = [], shard + 1
-    write_table(root / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    (root / "pairs.parquet").mkdir(parents=True, exist_ok=True)  # a folder of parts, as `datagen pair` writes it
+    write_table(root / "pairs.parquet" / "part-00000.parquet", pa.Table.from_pylist(rows), kind="pairs")
     return pairs
 
 

@@ -138,3 +138,7 @@ def ray_session():
     ray = ray_init(None, 2)
     yield ray
     ray.shutdown()  # before pytest's summary: the raylet writes to our stderr while it lives
+
+
+# The pair tests' data-folder fixtures (defined in pair_support, which reads SAMPLE_PANORAMAS above).
+from pair_support import street_dir, streets_dir  # noqa: E402, F401
