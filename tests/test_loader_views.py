@@ -68,7 +68,7 @@ def make_folder(root: Path, cameras: bool = True):
         rows.append({"pair_id": pid, "split": "train", "shard": "pairs/train-000000.tar", "index": i})
         truth[pid] = ((jpg1, cam1, g1), (jpg2, cam2, g2))
     write_shard(root / "pairs" / "train-000000.tar", samples)
-    write_table(root / "pairs.parquet", pa.Table.from_pylist(rows), kind="pairs")
+    write_table(root / "pairs.parquet" / "part-00000.parquet", pa.Table.from_pylist(rows), kind="pairs")  # a folder of parts
     return root, truth
 
 

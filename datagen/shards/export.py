@@ -266,7 +266,7 @@ def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
     if not pairs_path.exists():
         raise DatagenError(f"{pairs_path}: does not exist (run `datagen pair` first)")
     doc = manifest.check_finished(data_dir, "pair", what="export")
-    pairs = manifest.read_table(pairs_path, kind="pairs", required=[
+    pairs = read_pairs(data_dir, doc=doc, required=[
         "view1", "view2", "pano1", "pano2", "split", "world_yaw1_deg", "world_yaw2_deg",
         "pitch1_deg", "pitch2_deg", "rotation", "overlap", "shard", "index", *CRC_COLUMNS]).to_pydict()
     views = read_views(data_dir)
@@ -313,7 +313,7 @@ def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
     targets = [dest / f"{s}_pair_rotation.npy" for s in ("train", "test")]
     run = (doc.get("pair") or {}).get("run")
     record = {"format": "extremerotation-wild",
-              **({"pair_run": run} if run else {"pairs_sha256": sha256_file(pairs_path)}),
+              **({"pair_run": run} if run else {"pairs_sha256": parts_sha256(data_dir)}),
               "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
     _start(dest, record, targets, used, views, overwrite)
     kept = _copy_images(data_dir, dest, doc, views, used, overwrite)
