@@ -133,16 +133,21 @@ def labels_of(meta: dict) -> dict:
     return out
 
 
+def check_crcs(parts: Mapping[str, bytes], labels: Mapping) -> None:
+    """Each image of a pair shard's sample against the crc32 its own JSON records for its view."""
+    for member, name in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
+        problem = crc_problem(parts[member], labels[name])
+        if problem:
+            raise SampleError(f"{member}: {problem}")
+
+
 def decode_pair(key: str, parts: Mapping[str, bytes], size: int, dct: bool = True, crc: bool = True) -> dict:
     """A sample's labels and both images (BGR, size x size); SampleError for bad data. With `crc`
     each image must have the crc32 the JSON records for its view (a pair shard's sample: its images
     are checked against its own labels; the index store checks where it reads, shards.index)."""
     labels = parse_labels(parts["json"])
     if crc:
-        for member, name in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
-            problem = crc_problem(parts[member], labels[name])
-            if problem:
-                raise SampleError(f"{member}: {problem}")
+        check_crcs(parts, labels)
     return {
         **labels,
         "img1": decode_image(parts["img1.jpg"], size, dct),
@@ -161,10 +166,7 @@ def decode_pair_views(key: str, parts: Mapping[str, bytes], size: int, views: Vi
     meta = load_json(parts["json"])
     labels = labels_of(meta)
     if crc:
-        for member, name in zip(("img1.jpg", "img2.jpg"), CRC_COLUMNS):
-            problem = crc_problem(parts[member], labels[name])
-            if problem:
-                raise SampleError(f"{member}: {problem}")
+        check_crcs(parts, labels)
     out = {**labels, "pair_id": key}
     for k in (1, 2):
         data = parts[f"img{k}.jpg"]
