@@ -349,6 +349,9 @@ MUTANTS = [
     m("resume-types-unchecked", "train --resume takes a checkpoint's step/epoch/options of the wrong type",
       [("check_resume_state(ckpt_path, state, DEFAULTS)", "pass")],
       ("tests/test_train.py::test_resume_from_a_checkpoint_with_wrong_types_is_one_line",)),
+    m("preset-step-epoch", "the training presets' step_epoch is 11, not the reference config's 10",
+      [("step_epoch=10,           # trainer.opt.step_epoch", "step_epoch=11,           # trainer.opt.step_epoch")],
+      ("tests/test_train.py::test_each_preset_is_its_reference_configuration",)),
     # --- writers (issue 16): links, work files, signals, full disks, object storage ---
     m("link-check-removed", "a folder a command writes into may be a symbolic link (refuse_link checks nothing)",
       [("if not is_url(path) and local_path(path).is_symlink():", "if False:")], LINK_TESTS),

@@ -1,4 +1,7 @@
+import hashlib
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -297,40 +300,55 @@ def test_seed_follows_the_one_seed_rule(tmp_path):
         assert r.exit_code == 2 and "seed" in r.output and len(r.output.strip().splitlines()) == 1, r.output
 
 
-# --- the reference's configurations (RuojinCai/ExtremeRotation_code), read by hand: value, file:line ---
-# The three configs share every line number; they differ only in data paths.
-CONFIGS = ("configs/sun360/sun360_cv_distribution.yaml", "configs/interiornet/interiornet_cv_distribution.yaml",
-           "configs/streetlearn/streetlearn_cv_distribution.yaml")
-REF_BATCH = 20        # :6   data.train.batch_size: 20
-REF_HEIGHT = 128      # :4   data.height: 128
-REF_EPOCHS = 20       # :30  trainer.epochs: 20
-REF_SEED = 100        # :31  trainer.seed: 100
-REF_LR = 5e-4         # :36  trainer.opt.lr: 5e-4
-REF_BETA1 = 0.9       # :37  trainer.opt.beta1: 0.9
-REF_BETA2 = 0.999     # :38  trainer.opt.beta2: 0.999
-REF_WD = 0.0          # :40  trainer.opt.weight_decay: 0.
-REF_STEP_EPOCH = 10   # :42  trainer.opt.step_epoch: 10 (:41 scheduler: 'linear')
-REF_NOT_CONCAT = True  # :49 models.encoder.not_concat: True
-REF_OUT_LAYERS = 32   # :50  models.encoder.num_out_layers: 32
-REF_ZDIM = 512        # :55  models.rotationnet.zdim: 512
-REF_FLOOR = 0.01      # trainers/utils/loss_utils.py:33  lr_l = 1 - min(1, ...) * (1 - 0.01)
+# --- the reference's configurations (RuojinCai/ExtremeRotation_code), its own files: tests/data/reference ---
+REFERENCE_DIR = Path(__file__).parent / "data" / "reference"
+REFERENCE_CONFIGS = {"sun360": "configs/sun360/sun360_cv_distribution.yaml",
+                     "interiornet": "configs/interiornet/interiornet_cv_distribution.yaml",
+                     "streetlearn": "configs/streetlearn/streetlearn_cv_distribution.yaml"}
+# Not in the configs: literals, read in the reference's source at commit 61edf0dc.
+REF_FLOOR = 0.01  # trainers/utils/loss_utils.py:33  lr_l = 1.0 - min(1, ...) * (1 - 0.01)
+REF_ENCODER_PASS = "separate"  # trainers/rotation_trainer.py:105-106  self.encoder(img1); self.encoder(img2)
 
 
-def reference_lambda(ep, step_size=REF_STEP_EPOCH):
+def reference_config(name):
+    """The reference's config of preset `name`, parsed, once its bytes match the sha256 that
+    tests/data/reference/README.md records (so a copy edited by hand fails here, not quietly)."""
+    import yaml
+    rel = REFERENCE_CONFIGS[name]
+    recorded = dict(re.findall(r"^\| (\S+) \| [0-9a-f]{40} \| ([0-9a-f]{64}) \|$",
+                               (REFERENCE_DIR / "README.md").read_text(), re.M))
+    data = (REFERENCE_DIR / rel).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == recorded[rel], f"{rel}: not the bytes README.md records"
+    return yaml.safe_load(data)
+
+
+def reference_values(name):
+    """What the reference's trainer takes from config `name`, under recipes.py's option names."""
+    cfg = reference_config(name)
+    trainer, opt, models = cfg["trainer"], cfg["trainer"]["opt"], cfg["models"]
+    assert opt["type"] == "adam"  # loss_utils.py:9 (the lr, betas and weight decay below are Adam's)
+    zdims = {models[k]["zdim"] for k in ("rotationnet", "rotationnet_y", "rotationnet_z")}
+    assert len(zdims) == 1, zdims
+    lr = float(opt["lr"])  # loss_utils.py:10 float(cfgopt.lr): YAML 1.1 reads "5e-4" as a string
+    return dict(
+        epochs=trainer["epochs"], batch_size=cfg["data"]["train"]["batch_size"], image_size=cfg["data"]["height"],
+        lr=lr, lr_min=REF_FLOOR * lr, beta1=opt["beta1"], beta2=opt["beta2"], weight_decay=opt["weight_decay"],
+        lr_schedule={"linear": "reference"}[opt["scheduler"]], step_epoch=opt["step_epoch"], seed=trainer["seed"],
+        skips=not models["encoder"]["not_concat"], feat_channels=models["encoder"]["num_out_layers"],
+        zdim=zdims.pop(), encoder_pass=REF_ENCODER_PASS)
+
+
+def reference_lambda(ep, step_size):
     """trainers/utils/loss_utils.py:32-34, retyped."""
     return 1.0 - min(1, max(0, ep - 0.5 * step_size) / float(0.45 * step_size)) * (1 - 0.01)
 
 
-@pytest.mark.parametrize("name", ["sun360", "interiornet", "streetlearn"])
+@pytest.mark.parametrize("name", sorted(REFERENCE_CONFIGS))
 def test_each_preset_is_its_reference_configuration(name):
     from datagen.training.recipes import PRESETS
-    p = PRESETS[name]
-    assert (p["batch_size"], p["image_size"], p["epochs"], p["seed"]) == (REF_BATCH, REF_HEIGHT, REF_EPOCHS, REF_SEED)
-    assert (p["lr"], p["beta1"], p["beta2"], p["weight_decay"]) == (REF_LR, REF_BETA1, REF_BETA2, REF_WD)
-    assert (p["lr_schedule"], p["step_epoch"]) == ("reference", REF_STEP_EPOCH)
-    assert p["lr_min"] == pytest.approx(REF_FLOOR * REF_LR, rel=1e-12)
-    assert p["skips"] is (not REF_NOT_CONCAT) and p["feat_channels"] == REF_OUT_LAYERS and p["zdim"] == REF_ZDIM
-    assert p["encoder_pass"] == "separate"  # trainers/rotation_trainer.py:105-106
+    want = reference_values(name)
+    assert PRESETS[name] == want
+    assert {k: type(v) for k, v in PRESETS[name].items()} == {k: type(v) for k, v in want.items()}
 
 
 def test_reference_schedule_steps_like_the_reference_scheduler():
@@ -339,20 +357,21 @@ def test_reference_schedule_steps_like_the_reference_scheduler():
     import warnings
 
     from datagen.training.train import reference_lr_factor
+    ref = reference_values("sun360")
+    lr, epochs, step_epoch = ref["lr"], ref["epochs"], ref["step_epoch"]
     per_epoch = 3
-    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=REF_LR)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, reference_lambda)
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda ep: reference_lambda(ep, step_epoch))
     expect = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # step(epoch) is deprecated in torch
-        for epoch in range(REF_EPOCHS):
+        for epoch in range(epochs):
             expect += [opt.param_groups[0]["lr"]] * per_epoch
             sched.step(epoch=epoch)
-    total = REF_EPOCHS * per_epoch
-    got = [REF_LR * reference_lr_factor(s, total, REF_LR, REF_FLOOR * REF_LR, REF_EPOCHS, REF_STEP_EPOCH)
-           for s in range(total)]
+    total = epochs * per_epoch
+    got = [lr * reference_lr_factor(s, total, lr, ref["lr_min"], epochs, step_epoch) for s in range(total)]
     assert got == pytest.approx(expect, rel=1e-9)
-    assert got[0] == got[7 * per_epoch - 1] == REF_LR and got[11 * per_epoch] == pytest.approx(5e-6)
+    assert got[0] == got[7 * per_epoch - 1] == lr and got[11 * per_epoch] == pytest.approx(5e-6)
 
 
 def test_train_uses_the_preset_betas_and_schedule(tmp_path):
@@ -361,12 +380,14 @@ def test_train_uses_the_preset_betas_and_schedule(tmp_path):
           log_every=1, checkpoint_every=0, width=PLUMBING_WIDTH)
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt", keys=("optimizer", "config"))
     group = state["optimizer"]["param_groups"][0]
-    assert group["betas"] == (REF_BETA1, REF_BETA2) and group["weight_decay"] == REF_WD
+    ref = reference_values("sun360")
+    assert group["betas"] == (ref["beta1"], ref["beta2"]) and group["weight_decay"] == ref["weight_decay"]
     cfg = state["config"]
-    assert cfg["preset"] == "sun360" and cfg["batch_size"] == REF_BATCH and cfg["image_size"] == 64
+    assert cfg["preset"] == "sun360" and cfg["batch_size"] == ref["batch_size"] and cfg["image_size"] == 64
     lrs = [json.loads(x)["lr"] for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     # logged after step s (1-based): the lr of step s, laid out on 20 epochs of 6/20 steps
-    assert lrs == pytest.approx([REF_LR * reference_lr_factor(s, 6, REF_LR, 5e-6, 20, 10) for s in range(1, 7)])
+    assert lrs == pytest.approx([ref["lr"] * reference_lr_factor(s, 6, ref["lr"], ref["lr_min"], ref["epochs"],
+                                                                 ref["step_epoch"]) for s in range(1, 7)])
     with pytest.raises(DatagenError, match="--preset 'sun361'"):
         train(None, tmp_path / "r2", loader=FixedBatch(), steps=1, preset="sun361", image_size=64)
 
