@@ -185,29 +185,50 @@ import resource, sys
 limit = int(sys.argv[2])
 resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 from datagen.pairs.stage import pair_dataset
+if sys.argv[4] == "leak":  # the negative control: every label row made is kept, the whole table in one process
+    from datagen.pairs.labels import Labeller
+    kept, batch = [], Labeller.batch
+    Labeller.batch = lambda self, c, w0, w1: kept.append(batch(self, c, w0, w1)) or kept[-1]
 s = pair_dataset(sys.argv[1], max_translation=10.0, store="index", workers=1, progress=False,
                  unit_views=int(sys.argv[3]), bucket_pairs=50_000)
 # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the parent (a big pytest process)
-hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
-print(s.pairs, hwm)
+status = {line.split(":")[0]: int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("Vm")}
+print(s.pairs, status["VmHWM"], status["VmPeak"])
 """
-AS_LIMIT = int(0.8 * 2 ** 30)
+AS_LIMIT = 612 * 2 ** 20
 
 
-def test_pair_stage_runs_under_a_memory_limit(tmp_path):
-    """8,000 panoramas x 10 views, ~690K pairs, under RLIMIT_AS 0.8 GiB.
-
-    The in-memory stage the units replaced (every pair and its labels of the whole table in one
-    process) peaked at ~800 MiB RSS on this catalog and dies of MemoryError under this limit
-    (measured); units of 5,000 views peak at ~260 MiB whatever the catalog size.
-    """
-    d = write_views_dir(tmp_path / "big", street_views(8000, 10, n_streets=40))
+def _pair_limited(tmp_path, keep_labels: bool) -> subprocess.CompletedProcess:
+    """Pair 2,000 panoramas x 10 views (~172K pairs) in units of 5,000 views under RLIMIT_AS."""
+    d = write_views_dir(tmp_path / "d", street_views(2000, 10, n_streets=10))
     # RLIMIT_AS counts address space reserved, not used: the driver runs here with the allocator
     # settings the stage gives its workers (mimalloc and per-thread arenas reserve far more)
     from datagen.pairs.work import UNIT_ENV
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", **UNIT_ENV)
-    out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(d), str(AS_LIMIT), "5000"], env=env,
-                         capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(d), str(AS_LIMIT), "5000",
+                           "leak" if keep_labels else "units"], env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_pair_stage_runs_under_a_memory_limit(tmp_path):
+    """The units fit under RLIMIT_AS 612 MiB; the same stage keeping every label row does not.
+
+    Measured (2-core dev VM, load ~1, no limit set; MiB): importing datagen.pairs.stage peaks at
+    VmHWM 105, VmPeak 395 (address space: what RLIMIT_AS counts); the units at VmHWM 231-238,
+    VmPeak 571-578; one unit of all 20,000 views at VmHWM 229, VmPeak 591 (no leak at this size:
+    a unit labels its pairs a window at a time); the negative control (every label row kept, what
+    the in-memory stage held) at VmHWM 304-311, VmPeak 647-653. 612 MiB leaves the units 34 MiB
+    and puts the leak 35 MiB over.
+    """
+    out = _pair_limited(tmp_path, keep_labels=False)
     assert out.returncode == 0, out.stderr[-3000:]
-    pairs, rss_kib = map(int, out.stdout.split())
-    assert pairs > 500_000 and rss_kib * 1024 < AS_LIMIT
+    pairs, hwm_kib, peak_kib = map(int, out.stdout.split())
+    # half the measured margin kept: units grown towards the limit fail here, not by chance later
+    assert pairs > 150_000 and peak_kib * 1024 < AS_LIMIT - 16 * 2 ** 20 and hwm_kib < peak_kib
+
+
+def test_memory_limit_stops_a_stage_that_keeps_every_label_row(tmp_path):
+    """The negative control: the limit is low enough that the whole label table in one process fails."""
+    out = _pair_limited(tmp_path, keep_labels=True)
+    # out of address space: MemoryError from numpy/Arrow, or ENOMEM from mmap of a work file
+    oom = "MemoryError" in out.stderr or "Cannot allocate memory" in out.stderr
+    assert out.returncode != 0 and oom, (out.returncode, out.stdout, out.stderr[-3000:])
