@@ -142,6 +142,9 @@ def open_batches(path, columns=None, mapped: bool = True) -> pa.ipc.RecordBatchF
             raise DatagenError(f"{path}: columns {r.schema.names} where {list(columns)} were expected")
         return r
     except (pa.ArrowException, OSError) as e:
+        if isinstance(e, MemoryError) or "Cannot allocate memory" in str(e):  # the process, not the file
+            raise DatagenError(f"{path}: out of memory while mapping this work file ({e}); give the stage more "
+                               "memory or fewer --workers and rerun: the finished work files are kept") from e
         raise DatagenError(f"{path}: unreadable work file ({e}); remove {WORK_DIR}/ and rerun") from e
 
 
