@@ -49,7 +49,7 @@ from datagen.loader import PairLoader  # noqa: E402
 from datagen.loader.decode import decode_image, parse_labels  # noqa: E402
 from datagen.loader.slots import blob_params, normalise, planes  # noqa: E402
 from datagen.shards.index import crc_problem  # noqa: E402
-from datagen.shards.pairs import CRC_COLUMNS, RUN_COLUMN, TABLE_COLUMNS  # noqa: E402
+from datagen.shards.pairs import CAMERA_COLUMNS, CAMERA_VIEW_COLUMN, CRC_COLUMNS, RUN_COLUMN, TABLE_COLUMNS  # noqa: E402
 from datagen.shards.manifest import write_table  # noqa: E402
 from datagen.shards.tar import write_shard  # noqa: E402
 
@@ -97,6 +97,10 @@ def pair_json(pid: str, i: int, rng, shard: int, index: int, jpg1: bytes, jpg2: 
             meta[name] = "0123456789abcdef"
         elif name == "pair_id":
             meta[name] = pid
+        elif name in CAMERA_COLUMNS:  # a level 256 x 256 pinhole of 90 degrees
+            meta[name] = {"camera_model": "pinhole", "fx": 128.0, "fy": 128.0, "cx": 127.5, "cy": 127.5,
+                          "camera_params": [], "width": 256, "height": 256, "roll_deg": 0.0,
+                          "gravity": [0.0, 1.0, 0.0]}[CAMERA_VIEW_COLUMN[name]]
         elif name in ("rotation", "translation"):
             meta[name] = rng.normal(size=9 if name == "rotation" else 3).tolist()
         elif name == "overlap":

@@ -45,6 +45,7 @@ LENS_TESTS = ("tests/test_cameras.py", "tests/test_camera_views.py")
 VIEW_LABEL_TESTS = ("tests/test_render.py", "tests/test_default_render.py")
 LINK_TESTS = ("tests/test_links.py",)
 WORK_TESTS = ("tests/test_pair_work.py",)
+PAIR_CAMERA_TESTS = ("tests/test_pair_cameras.py",)
 DISK_TESTS = ("tests/test_disk_full.py",)
 OVERLAP_TESTS = ("tests/test_overlap.py",)
 FIELD_TESTS = ("tests/test_fields.py",)
@@ -417,6 +418,16 @@ MUTANTS = [
     m("calibration-hfov-is-vfov", "the calibration table's hfov_deg is the vertical fov",
       [('fl(views["fov_deg"][i]), views["camera_model"][i]', 'fl(views["vfov_deg"][i]), views["camera_model"][i]')],
       WILD_TESTS),
+    # --- each view's camera in the pair rows (issue 18, item 3) ---
+    m("pair-camera-fx1-from-view2", "a pair row's fx1 is its second view's",
+      [('rows = r1 if "1" in name else r2', 'rows = r1 if "1" in name and name != "fx1" else r2')],
+      PAIR_CAMERA_TESTS),
+    m("pair-camera-gravity-sign", "a pair row's gravity is its views' negated (world up, not down)",
+      [("out[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)",
+        "out[name] = pa.nulls(len(rows), field.type) if src is None else (list_column(-np.array("
+        "src.take(rows).to_pylist(), np.float64).reshape(len(rows), 3)) if name.startswith('gravity') "
+        "else src.take(rows).cast(field.type))")],
+      PAIR_CAMERA_TESTS),
 ]
 
 

@@ -19,7 +19,7 @@ from datagen import DatagenError
 from datagen.loader.sources import READ_ERRORS, DatasetChanged, IndexSource, PairRun, check_run
 from datagen.loader.stages import BadSample, Counters
 from datagen.shards.index import ViewReader, pair_samples
-from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS, open_part
+from datagen.shards.pairs import open_part
 
 CHUNK = 64  # rows converted and read at a time: one batch of ranged reads remotely
 
@@ -95,7 +95,7 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
     """(where, key, {ext: bytes}) for samples start..stop-1 of each (virtual shard url, start, stop)
     piece, as read_samples gives them from tars; `where` names the row and the view shards. A file
     that cannot be read while dataset.json says the folder was re-paired is DatasetChanged."""
-    rows = PairRows(src, dict.fromkeys((*TABLE_COLUMNS, *INDEX_COLUMNS)))
+    rows = PairRows(src, src.columns)
     reader = ViewReader(src.folder, src.view_sizes)
     try:
         last, pending = None, 0

@@ -74,7 +74,7 @@ def sample_camera(meta: Mapping, k: int) -> Camera | None:
     """View k's (1 or 2) camera from a pair sample's JSON; None when the sample carries none (no
     `camera{k}_model`); DatagenError when it carries part of one or values a camera refuses."""
     keys = [key.format(k=k) for key in CAMERA_KEYS]
-    if keys[0] not in meta:
+    if meta.get(keys[0]) is None:  # not there, or null (views.parquet without a camera for it)
         return None
     missing = [key for key in keys if key not in meta and key != f"camera{k}_params"]
     if missing:

@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 from datagen import DatagenError, storage
 from datagen.shards import manifest
 from datagen.shards.layout import DATASET_JSON, PAIR_MEMBERS, PAIRS_PARQUET, SPLITS
-from datagen.shards.pairs import INDEX_COLUMNS, TABLE_COLUMNS, open_part, part_paths, read_pairs, shard_plan
+from datagen.shards.pairs import INDEX_COLUMNS, REQUIRED_COLUMNS, TABLE_COLUMNS, open_part, part_paths, read_pairs, shard_plan
 from datagen.shards.tar import TarError, tar_samples
 
 # What a shard that cannot be read raises (storage turns remote errors into OSError/DatagenError).
@@ -95,6 +95,7 @@ class IndexSource:
     parts: tuple[tuple[str, int], ...]  # each part's (url, rows): a changed part is refused
     shards: dict = field(default_factory=dict)  # virtual shard url -> (relpath, first row, count)
     view_sizes: dict = field(default_factory=dict)  # view shard relpath -> size (checked at construction)
+    columns: tuple = (*TABLE_COLUMNS, *INDEX_COLUMNS)  # what its rows hold of these (no cameras: paired before them)
 
 
 def missing_members(parts) -> str:
@@ -157,9 +158,10 @@ def index_shards(folder: str, split: str, parts: list, doc: dict) -> tuple[list[
         raise DatagenError(f"{where}: the pair section records the {store!r} store, but {path} has the index "
                            "store's columns; rerun `datagen pair`")
     for url, pf in parts:
-        missing = [c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c not in pf.schema_arrow.names]
+        missing = [c for c in (*REQUIRED_COLUMNS, *INDEX_COLUMNS) if c not in pf.schema_arrow.names]
         if missing:
             raise DatagenError(f"{url}: missing column(s) {', '.join(missing)}")
+    columns = tuple(c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c in parts[0][1].schema_arrow.names)
     n, shard_size = _split_counts(section, where)
     rows = sum(pf.metadata.num_rows for _, pf in parts)
     if rows != sum(n.values()):
@@ -190,7 +192,7 @@ def index_shards(folder: str, split: str, parts: list, doc: dict) -> tuple[list[
     shards = [Shard(storage.join(folder, rel), c, r0) for rel, r0, c in mine]
     src = IndexSource(os.fspath(folder), path, split, rows, tuple(starts), tuple(groups),
                       tuple((url, pf.metadata.num_rows) for url, pf in parts),
-                      {sh.url: (rel, sh.row0, sh.count) for sh, (rel, _, _) in zip(shards, mine)}, sizes)
+                      {sh.url: (rel, sh.row0, sh.count) for sh, (rel, _, _) in zip(shards, mine)}, sizes, columns)
     return shards, src
 
 

@@ -22,7 +22,9 @@ from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.pairs.candidates import Candidates, ViewIds
 from datagen.shards.layout import SPLITS
-from datagen.shards.pairs import CRC_COLUMNS, INDEX_COLUMNS, LABEL_SCHEMA, list_column, overlap_names
+from datagen.shards.layout import VIEW_CAMERA_COLUMNS
+from datagen.shards.pairs import (CAMERA_COLUMNS, CAMERA_VIEW_COLUMN, CRC_COLUMNS, INDEX_COLUMNS, LABEL_SCHEMA,
+                                  list_column, overlap_names)
 
 CHUNK = 1 << 18  # pairs per block: keeps the (m, 3, 3) temporaries in cache
 LABEL_ROWS = 16384  # candidates labelled at once
@@ -122,6 +124,9 @@ class Labeller:
         self.rot = view_rotations(views)
         self.enu = view_positions(views)
         self.col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
+        # each view's camera; null where the views table has none (rendered before the cameras)
+        self.camera = {n: table.column(n).combine_chunks() if n in table.column_names else None
+                       for n in VIEW_CAMERA_COLUMNS}
         self.off, self.size = (table.column(n).to_numpy().astype(np.int64) for n in ("offset", "size"))
         crc = table.column("crc32")
         if crc.null_count:
@@ -146,7 +151,11 @@ class Labeller:
             name = field.name
             if name == "pair_id":
                 continue
-            if name in strings:
+            if name in CAMERA_COLUMNS:  # the view's own camera, as views.parquet holds it
+                rows = r1 if "1" in name else r2
+                src = self.camera[CAMERA_VIEW_COLUMN[name]]
+                out[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)
+            elif name in strings:
                 src, rows = strings[name]
                 out[name] = src.take(rows)
             elif name == "split":

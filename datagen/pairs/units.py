@@ -37,14 +37,15 @@ from datagen.pairs.options import check_output_options, pair_params
 from datagen.pairs.split import scene_keys, test_rule
 from datagen.pairs.work import RUN_BATCH, Readers, Runs, one_chunk, open_batches, peak_rss, unit_result, \
     work_path, write_batches
-from datagen.shards.layout import VIEW_COLUMNS
+from datagen.shards.layout import VIEW_CAMERA_COLUMNS, VIEW_COLUMNS
 from datagen.shards.manifest import check_view_columns
 from datagen.shards.pairs import INDEX_COLUMNS, counts_doc, empty_batch, table_columns
 
-PART_COLUMNS = (*VIEW_COLUMNS, "scene_id")
+PART_COLUMNS = (*VIEW_COLUMNS, "scene_id", *(c for c in VIEW_CAMERA_COLUMNS if c not in VIEW_COLUMNS))
 SCAN_COLUMNS = ("view_id", "pano_id", "scene_id", "heading_deg", "yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg",
                 "east_m", "north_m", "up_m")
-DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "crc32", "_core")
+DRAW_COLUMNS = ("view_id", "pano_id", "scene_id", *NUMERIC_VIEW_COLUMNS, "shard", "offset", "size", "crc32",
+                *(c for c in VIEW_CAMERA_COLUMNS if c not in NUMERIC_VIEW_COLUMNS), "_core")
 FINE_BITS = 3  # a shuffle holds one of its bucket's 2**FINE_BITS key ranges of label rows at a time
 HOLD_ROWS = 4096  # a shuffle holds up to max(this, a fine range's rows) test rows, else reads them again
 

@@ -159,7 +159,8 @@ def pair_samples(cols: Mapping[str, Sequence], reader: ViewReader,
     INDEX_COLUMNS and CRC_COLUMNS; numpy, pyarrow or lists), in row order. A row whose values cannot
     be read (a null offset or shard, a NaN label: a hand-edited file) is a bad sample."""
     keys = _values(cols["pair_id"])
-    jsons = sample_jsons(cols, names, strict=False)
+    # rows paired before the cameras have no CAMERA_COLUMNS: their JSON has none (as their tars')
+    jsons = sample_jsons(cols, [n for n in names if n in cols], strict=False)
     refs = {j: list(zip(*(_values(cols[f"view{j}_{c}"]) for c in ("shard", "offset", "size", "crc32"))))
             for j in "12"}
     n = len(keys)

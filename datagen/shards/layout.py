@@ -39,9 +39,13 @@ VIEW_SCHEMA = pa.schema([
 VIEW_PLACE = ("shard", "offset", "size", "crc32")
 # The per-view JSON member holds every other column (the place is not known inside the tar).
 VIEW_JSON_FIELDS = [n for n in VIEW_SCHEMA.names if n not in VIEW_PLACE]
-# What the pair stage reads of views.parquet.
+# What the pair stage requires of views.parquet.
 VIEW_COLUMNS = ("view_id", "pano_id", "yaw_deg", "pitch_deg", "roll_deg", "shard", "offset", "size",
                 "heading_deg", "world_yaw_deg", "east_m", "north_m", "up_m", "crc32")
+# A view's camera, which the pair stage copies into each pair row (datagen.shards.pairs.CAMERA_COLUMNS)
+# where views.parquet has it (a views table without it gives null cameras: the loader says so).
+VIEW_CAMERA_COLUMNS = ("camera_model", "fx", "fy", "cx", "cy", "camera_params", "width", "height", "roll_deg",
+                       "gravity")
 
 PANORAMA_SCHEMA = pa.schema([
     ("pano_id", pa.string()), ("pano_key", pa.string()), ("scene_id", pa.string()),

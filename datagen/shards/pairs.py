@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from datagen import FORMAT_VERSION, DatagenError, geometry as geo, storage
 from datagen.shards import manifest
-from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS
+from datagen.shards.layout import PAIRS_DIR, PAIRS_KIND, PAIRS_PARQUET, SPLITS, VIEW_CAMERA_COLUMNS
 from datagen.shards.tar import sha256_file, shard_name
 
 _STR, _F64, _I64, _VEC = pa.string(), pa.float64(), pa.int64(), pa.list_(pa.float64())
@@ -40,8 +40,17 @@ LABEL_SCHEMA = pa.schema([
     ("world_yaw2_deg", _F64), ("pitch1_deg", _F64), ("pitch2_deg", _F64), ("rel_yaw_deg", _F64),
     ("rel_yaw_bin", _I64), ("pitch1_bin", _I64), ("pitch2_bin", _I64), ("rotation", _VEC), ("angle_deg", _F64),
     ("overlap", _STR), ("translation", _VEC), ("translation_m", _F64),
+    *((f"{name}{k}{unit}", t) for k in "12" for name, unit, t in (
+        ("camera", "_model", _STR), ("fx", "", _F64), ("fy", "", _F64), ("cx", "", _F64), ("cy", "", _F64),
+        ("camera", "_params", _VEC), ("width", "", _I64), ("height", "", _I64), ("roll", "_deg", _F64),
+        ("gravity", "", _VEC))),
 ])
 LABEL_COLUMNS = tuple(LABEL_SCHEMA.names)
+# Each view's camera in a pair (the names datagen.loader.letterbox.sample_camera reads): view k's
+# camera{k}_model, fx{k}, fy{k}, cx{k}, cy{k}, camera{k}_params, width{k}, height{k}, roll{k}_deg,
+# gravity{k}, copied from its views.parquet row (CAMERA_VIEW_COLUMN names the column of each).
+CAMERA_COLUMNS = LABEL_COLUMNS[LABEL_COLUMNS.index("camera1_model"):]
+CAMERA_VIEW_COLUMN = {name: VIEW_CAMERA_COLUMNS[i % len(VIEW_CAMERA_COLUMNS)] for i, name in enumerate(CAMERA_COLUMNS)}
 # A pair's two views' checksums (views.parquet's crc32): in pairs.parquet and in every sample's JSON
 # (both stores), so a sample's images can be checked wherever they were read from.
 CRC_COLUMNS = ("view1_crc32", "view2_crc32")
@@ -53,6 +62,9 @@ RUN_COLUMN = "pair_run"
 TABLE_SCHEMA = pa.schema([*LABEL_SCHEMA, ("shard", _STR), ("index", _I64), *((c, _I64) for c in CRC_COLUMNS),
                           (RUN_COLUMN, _STR)])
 TABLE_COLUMNS = tuple(TABLE_SCHEMA.names)
+# What a reader requires of pairs.parquet: datasets paired before the cameras lack CAMERA_COLUMNS
+# (their samples carry no camera; the loader says so when asked for intrinsics or fields).
+REQUIRED_COLUMNS = tuple(c for c in TABLE_COLUMNS if c not in CAMERA_COLUMNS)
 # The index store's extra columns: where each view's JPEG lies in the view shards.
 INDEX_SCHEMA = pa.schema([(f"view{j}_{c}", t) for j in "12" for c, t in (("shard", _STR), ("offset", _I64),
                                                                            ("size", _I64))])

@@ -165,7 +165,8 @@ def read_samples(data, split: str = "test"):
 def _index_pairs(data: str, path: str, split: str, doc: dict, chunk: int = 256):
     """The same, for an index-store folder: each sample built from its row, JPEGs read by offset."""
     from datagen.shards.index import ViewReader, pair_samples
-    t = read_pairs(data, columns=[*TABLE_COLUMNS, *INDEX_COLUMNS], doc=doc)
+    have = set(pairs_schema(data, doc).names)  # no camera columns: paired before them
+    t = read_pairs(data, columns=[c for c in (*TABLE_COLUMNS, *INDEX_COLUMNS) if c in have], doc=doc)
     t = t.filter(pc.equal(t.column("split"), split)).sort_by([("shard", "ascending"), ("index", "ascending")])
     if not t.num_rows:
         raise DatagenError(f"{path}: no {split} pairs")
