@@ -7,7 +7,7 @@ class (which the mix cuts by) is taken from the very rotation its labels carry, 
 never disagree. Types and column names are pairs.parquet's (datagen.shards.pairs).
 
 A unit labels its candidates a window at a time (LABEL_ROWS, `Labeller`), so label rows (~390
-bytes a pair) never all exist at once: what it holds for every candidate is the compact form
+bytes a pair, ~230 more with the views' cameras) never all exist at once: what it holds for every candidate is the compact form
 (candidates.Candidates, ~23 bytes). What is per view (rotations, positions, the id columns) is
 made once per unit.
 """
