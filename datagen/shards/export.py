@@ -68,84 +68,82 @@ def export_extremerotation(data_dir, dest, *, overwrite: bool = False) -> Export
     return _export(data_dir, dest, overwrite)
 
 
-@locks.locks_output("dest", command="export", option="--dest")
-def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
+def _pairs_and_views(data_dir, required: list[str]) -> tuple[dict, dict, dict, list[int], str]:
+    """DIR's finished pairs (with `required` columns), its views, and the pairs' manifest order
+    (split, shard, index: the reference indexes its dict 0..n-1)."""
     pairs_path = data_dir / PAIRS_PARQUET
     if not pairs_path.exists():
         raise DatagenError(f"{pairs_path}: does not exist (run `datagen pair` first)")
     doc = manifest.check_finished(data_dir, "pair", what="export")
     pairs = read_pairs(data_dir, doc=doc, required=[
         "view1", "view2", "pano1", "pano2", "split", "world_yaw1_deg", "world_yaw2_deg",
-        "pitch1_deg", "pitch2_deg", "shard", "index", *CRC_COLUMNS]).to_pydict()
+        "pitch1_deg", "pitch2_deg", "shard", "index", *CRC_COLUMNS, *required]).to_pydict()
     views = read_views(data_dir)
-    if np.any(np.asarray(views["roll_deg"], float) != 0):
-        raise DatagenError(f"{data_dir / VIEWS_PARQUET}: views with roll cannot be exported "
-                           "(the reference layout has yaw and pitch only)")
-    targets = [dest / f"{s}_pair_rotation.npy" for s in ("train", "test")]
-    if not overwrite and any(t.exists() for t in targets):
-        raise DatagenError(f"{dest}: already holds an export; pass --overwrite to replace it")
-    run = (doc.get("pair") or {}).get("run")  # the pairs' identity, whichever store holds them
-    record = {"format": "extremerotation", **({"pair_run": run} if run else {"pairs_sha256": parts_sha256(data_dir)}),
-              "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
-    _check_dest(dest, record, overwrite)
-    row_of = {v: i for i, v in enumerate(views["view_id"])}
-    # pairs in manifest order (shard, then index): the reference indexes its dict 0..n-1
     order = sorted(range(len(pairs["view1"])), key=lambda k: (pairs["split"][k], pairs["shard"][k], pairs["index"][k]))
-    out: dict[str, dict] = {"train": {}, "test": {}}
+    return doc, pairs, views, order, str(pairs_path)
+
+
+def _view_rows(pairs: dict, views: dict, order: list[int], where: str) -> tuple[dict, dict]:
+    """Each pair's views as views.parquet rows ({"1": rows, "2": rows} in `order`) and the views used
+    ({view_id: row}); a view missing, or not the one paired (panorama or crc32), or whose ids cannot
+    be a path under --dest, is one line."""
+    row_of = {v: i for i, v in enumerate(views["view_id"])}
+    rows: dict[str, list[int]] = {"1": [], "2": []}
     used: dict[str, int] = {}
-    where = str(pairs_path)
     for k in order:
-        rec = {}
         for n in ("1", "2"):
             vid = pairs[f"view{n}"][k]
             i = row_of.get(vid)
             if i is None:
                 raise DatagenError(f"{where}: view {vid!r} is not in views.parquet (re-run `datagen pair`)")
-            pano = views["pano_id"][i]
-            if pairs[f"pano{n}"][k] != pano or pairs[f"view{n}_crc32"][k] != int(views["crc32"][i]):
+            if pairs[f"pano{n}"][k] != views["pano_id"][i] or pairs[f"view{n}_crc32"][k] != int(views["crc32"][i]):
                 raise DatagenError(f"{where}: view {vid!r} is not the one views.parquet holds (panorama or "
                                    "crc32 differs): the views changed since pairing; rerun `datagen pair`")
-            storage.check_name(pano, "pano id", where)  # both become a path under --dest
+            storage.check_name(views["pano_id"][i], "pano id", where)  # both become a path under --dest
             storage.check_name(f"{vid}.jpg", "view id", where)
             used[vid] = i
-            rec[f"img{n}"] = {"path": f"{pano}/{vid}.jpg",
-                              "x": float(np.deg2rad(pairs[f"world_yaw{n}_deg"][k])),
-                              "y": float(np.deg2rad(pairs[f"pitch{n}_deg"][k]))}
-        split = out[pairs["split"][k]]
-        split[len(split)] = rec
-    storage.refuse_link(*sorted({dest / views["pano_id"][i] for i in used.values()}))  # never write through one
-    makedirs(dest)
-    with atomic_write(dest / RECORD) as f:  # first: what a resumed export checks its --dest against
-        f.write(manifest.json_bytes(record, indent=2) + b"\n")
-    # images: grouped per view shard, read by offset and checked, written under the final name atomically
-    by_shard: dict[str, list[str]] = {}
-    for vid, i in used.items():
-        by_shard.setdefault(views["shard"][i], []).append(vid)
-    sizes = {r["path"]: int(r["size"]) for r in (doc.get("render") or {}).get("shards", [])} or None
-    kept = 0
-    with ViewReader(data_dir, sizes) as reader:
-        for shard, vids in sorted(by_shard.items()):
-            vids = sorted(vids)
-            refs = [(shard, int(views["offset"][used[v]]), int(views["size"][used[v]]), int(views["crc32"][used[v]]))
-                    for v in vids]
-            todo = []
-            for v, ref in zip(vids, refs):
-                target = dest / views["pano_id"][used[v]] / f"{v}.jpg"
-                if not overwrite and target.is_file() and zlib.crc32(target.read_bytes()) == ref[3]:
-                    kept += 1  # a resumed export's image, its content checked
-                    continue
-                todo.append((target, v, ref))
-            for (target, v, ref), (data, bad, lost) in zip(todo, reader.read([r for _, _, r in todo])):
-                if bad or lost:
-                    raise DatagenError(f"{reader.url(shard)}: view {v} at offset {ref[1]}: {bad or lost}; "
-                                       "rerun datagen render")
-                with atomic_write(target) as f:
-                    f.write(data)
+            rows[n].append(i)
+    return rows, used
+
+
+def _record(fmt: str, data_dir, doc: dict) -> dict:
+    """What an export is of: its pair run's token (or the parts' sha256) and views.parquet's sha256."""
+    run = (doc.get("pair") or {}).get("run")  # the pairs' identity, whichever store holds them
+    return {"format": fmt, **({"pair_run": run} if run else {"pairs_sha256": parts_sha256(data_dir)}),
+            "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
+
+
+def _save_splits(out: dict, targets) -> None:
+    """The pickled {i: pair} dicts the reference codes load; written last, so their presence means
+    a finished export."""
     for split, target in zip(("train", "test"), targets):
         buf = io.BytesIO()
         np.save(buf, np.array(out[split], dtype=object), allow_pickle=True)
         with atomic_write(target) as f:
             f.write(buf.getvalue())
+
+
+@locks.locks_output("dest", command="export", option="--dest")
+def _export(data_dir, dest, overwrite: bool) -> ExportSummary:
+    doc, pairs, views, order, where = _pairs_and_views(data_dir, [])
+    if np.any(np.asarray(views["roll_deg"], float) != 0):
+        raise DatagenError(f"{data_dir / VIEWS_PARQUET}: views with roll cannot be exported "
+                           "(the reference layout has yaw and pitch only)")
+    targets = [dest / f"{s}_pair_rotation.npy" for s in ("train", "test")]
+    rows, used = _view_rows(pairs, views, order, where)
+    out: dict[str, dict] = {"train": {}, "test": {}}
+    for j, k in enumerate(order):
+        rec = {}
+        for n in ("1", "2"):
+            i = rows[n][j]
+            rec[f"img{n}"] = {"path": f"{views['pano_id'][i]}/{views['view_id'][i]}.jpg",
+                              "x": float(np.deg2rad(pairs[f"world_yaw{n}_deg"][k])),
+                              "y": float(np.deg2rad(pairs[f"pitch{n}_deg"][k]))}
+        split = out[pairs["split"][k]]
+        split[len(split)] = rec
+    _start(dest, _record("extremerotation", data_dir, doc), targets, used, views, overwrite)
+    kept = _copy_images(data_dir, dest, doc, views, used, overwrite)
+    _save_splits(out, targets)
     return ExportSummary(str(dest), {s: len(out[s]) for s in out}, len(used), kept)
 
 
@@ -262,33 +260,10 @@ def _check_wild_views(path, views: dict, rows: np.ndarray) -> None:
 def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
     from datagen.cameras.overlap import Cameras, pair_overlaps  # here only: the other exports need no lens code
 
-    pairs_path = data_dir / PAIRS_PARQUET
-    if not pairs_path.exists():
-        raise DatagenError(f"{pairs_path}: does not exist (run `datagen pair` first)")
-    doc = manifest.check_finished(data_dir, "pair", what="export")
-    pairs = read_pairs(data_dir, doc=doc, required=[
-        "view1", "view2", "pano1", "pano2", "split", "world_yaw1_deg", "world_yaw2_deg",
-        "pitch1_deg", "pitch2_deg", "rotation", "overlap", "shard", "index", *CRC_COLUMNS]).to_pydict()
-    views = read_views(data_dir)
+    doc, pairs, views, order, where = _pairs_and_views(data_dir, ["rotation", "overlap"])
     _need_cameras(data_dir, views, WILD)
-    where = str(pairs_path)
-    row_of = {v: i for i, v in enumerate(views["view_id"])}
-    order = sorted(range(len(pairs["view1"])), key=lambda k: (pairs["split"][k], pairs["shard"][k], pairs["index"][k]))
-    rows = {"1": [], "2": []}
-    used: dict[str, int] = {}
+    rows, used = _view_rows(pairs, views, order, where)
     for k in order:
-        for n in ("1", "2"):
-            vid = pairs[f"view{n}"][k]
-            i = row_of.get(vid)
-            if i is None:
-                raise DatagenError(f"{where}: view {vid!r} is not in views.parquet (re-run `datagen pair`)")
-            if pairs[f"pano{n}"][k] != views["pano_id"][i] or pairs[f"view{n}_crc32"][k] != int(views["crc32"][i]):
-                raise DatagenError(f"{where}: view {vid!r} is not the one views.parquet holds (panorama or "
-                                   "crc32 differs): the views changed since pairing; rerun `datagen pair`")
-            storage.check_name(views["pano_id"][i], "pano id", where)  # both become a path under --dest
-            storage.check_name(vid + ".jpg", "view id", where)
-            used[vid] = i
-            rows[n].append(i)
         if pairs["overlap"][k] not in ("large", "small", "none"):
             raise DatagenError(f"{where}: pair {k} has overlap {pairs['overlap'][k]!r}: expected large, small or none")
     _check_wild_views(data_dir / VIEWS_PARQUET, views, np.asarray(rows["1"] + rows["2"], np.int64))
@@ -311,17 +286,9 @@ def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
         split = out[pairs["split"][k]]
         split[len(split)] = rec
     targets = [dest / f"{s}_pair_rotation.npy" for s in ("train", "test")]
-    run = (doc.get("pair") or {}).get("run")
-    record = {"format": "extremerotation-wild",
-              **({"pair_run": run} if run else {"pairs_sha256": parts_sha256(data_dir)}),
-              "views_sha256": sha256_file(data_dir / VIEWS_PARQUET)}
-    _start(dest, record, targets, used, views, overwrite)
+    _start(dest, _record("extremerotation-wild", data_dir, doc), targets, used, views, overwrite)
     kept = _copy_images(data_dir, dest, doc, views, used, overwrite)
-    for split, target in zip(("train", "test"), targets):  # last: their presence means a finished export
-        buf = io.BytesIO()
-        np.save(buf, np.array(out[split], dtype=object), allow_pickle=True)
-        with atomic_write(target) as f:
-            f.write(buf.getvalue())
+    _save_splits(out, targets)
     return ExportSummary(str(dest), {s: len(out[s]) for s in out}, len(used), kept)
 
 
