@@ -195,7 +195,7 @@ s = pair_dataset(sys.argv[1], max_translation=10.0, store="index", workers=1, pr
 status = {line.split(":")[0]: int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("Vm")}
 print(s.pairs, status["VmHWM"], status["VmPeak"])
 """
-AS_LIMIT = 612 * 2 ** 20
+AS_LIMIT = 640 * 2 ** 20
 
 
 def _pair_limited(tmp_path, keep_labels: bool) -> subprocess.CompletedProcess:
@@ -210,20 +210,19 @@ def _pair_limited(tmp_path, keep_labels: bool) -> subprocess.CompletedProcess:
 
 
 def test_pair_stage_runs_under_a_memory_limit(tmp_path):
-    """The units fit under RLIMIT_AS 612 MiB; the same stage keeping every label row does not.
+    """The units fit under RLIMIT_AS 640 MiB; the same stage keeping every label row does not.
 
-    Measured (2-core dev VM, load ~1, no limit set; MiB): importing datagen.pairs.stage peaks at
-    VmHWM 105, VmPeak 395 (address space: what RLIMIT_AS counts); the units at VmHWM 231-238,
-    VmPeak 571-578; one unit of all 20,000 views at VmHWM 229, VmPeak 591 (no leak at this size:
-    a unit labels its pairs a window at a time); the negative control (every label row kept, what
-    the in-memory stage held) at VmHWM 304-311, VmPeak 647-653. 612 MiB leaves the units 34 MiB
-    and puts the leak 35 MiB over.
+    Measured (2-core dev VM, no limit set; MiB; label rows with the views' cameras): importing
+    datagen.pairs.stage peaks at VmHWM 105, VmPeak 394 (address space: what RLIMIT_AS counts); the
+    units at VmHWM 250-257, VmPeak 589-596; the negative control (every label row kept, what the
+    in-memory stage held) at VmHWM 352, VmPeak 691. 640 MiB leaves the units 44 MiB and puts the
+    leak 51 MiB over.
     """
     out = _pair_limited(tmp_path, keep_labels=False)
     assert out.returncode == 0, out.stderr[-3000:]
     pairs, hwm_kib, peak_kib = map(int, out.stdout.split())
-    # half the measured margin kept: units grown towards the limit fail here, not by chance later
-    assert pairs > 150_000 and peak_kib * 1024 < AS_LIMIT - 16 * 2 ** 20 and hwm_kib < peak_kib
+    # 24 MiB kept (3x the 7 MiB spread measured): units grown towards the limit fail here, not by chance later
+    assert pairs > 150_000 and peak_kib * 1024 < AS_LIMIT - 24 * 2 ** 20 and hwm_kib < peak_kib
 
 
 def test_memory_limit_stops_a_stage_that_keeps_every_label_row(tmp_path):
