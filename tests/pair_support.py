@@ -172,7 +172,7 @@ def _touch(p: Path) -> Path:
 # pair_dataset options of the street_views tests, and units small enough that there are many
 KW = dict(max_translation=10.0, min_translation=2.0, pairs_per_pano=8, cross_pairs_per_pano=24, test_pairs=150,
           shard_size=100, store="index", progress=False, seed=3)
-SMALL = dict(unit_views=250, bucket_pairs=1000)  # ~10 pairing units, 16 buckets
+SMALL = dict(unit_views=300, bucket_pairs=2000)  # on streets_dir: 8 pairing units, 32 shuffles (was 10 and 64: 2x slower)
 
 
 @pytest.fixture(scope="module")

@@ -77,7 +77,7 @@ def test_lr_schedule_holds_then_decays_linearly_to_min():
 def test_training_steps_reduce_loss_on_a_fixed_batch(tmp_path):
     # "half": the reference schedule laid out on 6 steps would decay from the third one.
     summary = train(None, tmp_path / "run", loader=FixedBatch(batch_size=4), steps=6, image_size=64, log_every=1,
-                    checkpoint_every=0, progress=True, lr_schedule="half")  # the bar (datagen.runtime.progress) on stderr
+                    checkpoint_every=0, progress=True, lr_schedule="half", width=PLUMBING_WIDTH)  # the bar (datagen.runtime.progress) on stderr
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == list(range(1, 7))
     assert lines[-1]["loss"] < 0.5 * lines[0]["loss"]
@@ -406,7 +406,7 @@ def test_resuming_a_run_saved_before_the_reference_options_keeps_its_old_setting
     from datagen.model.checkpoint import save_checkpoint
     from datagen.training.train import LEGACY, RESUME_KEYS
     run = tmp_path / "run"
-    train(None, run, loader=TinyLoader(), steps=2, image_size=64, stop_after=1, checkpoint_every=0)
+    train(None, run, loader=TinyLoader(), steps=2, image_size=64, stop_after=1, checkpoint_every=0, width=PLUMBING_WIDTH)
     state = load_checkpoint(run / "checkpoint.pt", keys=RESUME_KEYS)
     for k in LEGACY:
         del state["config"][k]
@@ -416,7 +416,7 @@ def test_resuming_a_run_saved_before_the_reference_options_keeps_its_old_setting
     assert (cfg["lr_schedule"], cfg["beta1"], cfg["beta2"], cfg["encoder_pass"]) == ("half", 0.5, 0.9, "joint")
 
 
-ONE_STEP = dict(steps=2, image_size=64, log_every=1, checkpoint_every=0, seed=3)
+ONE_STEP = dict(steps=2, image_size=64, log_every=1, checkpoint_every=0, seed=3, width=PLUMBING_WIDTH)
 
 
 @pytest.fixture(scope="module")
