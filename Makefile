@@ -23,7 +23,7 @@ demo-train: install
 	$(DATAGEN) demo-train --out $(DEMO)-train --overwrite
 
 test: install
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q -n auto --dist loadfile --durations=15  # one process per core, a test file per process
 
 bench: install
 	$(PY) bench/render.py

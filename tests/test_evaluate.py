@@ -98,7 +98,7 @@ def test_empty_class_and_constant_predictor():
 
 def test_predict_keeps_each_pair_once():
     torch.manual_seed(0)
-    model = RotationModel(64)
+    model = RotationModel(64, width=0.125)  # the reduced-width encoder: plumbing
     g = torch.Generator().manual_seed(1)
 
     def batch(ids):

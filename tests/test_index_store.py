@@ -156,7 +156,8 @@ def test_train_and_eval_read_the_index_store(stores, tmp_path):
     for d in (shards, index):
         runs[d.name] = run = tmp_path / f"run-{d.name}"
         r = runner.invoke(app, ["train", str(d), "--out", str(run), "--steps", "1", "--batch-size", "4",
-                                "--image-size", "64", "--workers", "0", "--checkpoint-every", "0", "--device", "cpu"])
+                                "--image-size", "64", "--workers", "0", "--checkpoint-every", "0", "--device", "cpu",
+                                "--width", "0.125"])  # the reduced-width encoder: plumbing, not learning
         assert r.exit_code == 0, r.output
     a, b = _losses(runs["shards"]), _losses(runs["index"])
     assert len(a) >= 1 and a == b
