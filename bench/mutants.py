@@ -51,6 +51,7 @@ OVERLAP_TESTS = ("tests/test_overlap.py",)
 FIELD_TESTS = ("tests/test_fields.py",)
 LETTERBOX_TESTS = ("tests/test_letterbox.py",)
 WILD_TESTS = ("tests/test_export_wild.py",)
+PAIR_OVERLAP_TESTS = ("tests/test_pair_overlap.py",)
 
 
 @dataclass(frozen=True)
@@ -142,8 +143,7 @@ MUTANTS = [
         "w, h = (spec.size, short) if portrait[k] else (short, spec.size)")], ("tests/test_distributions.py",)),
     # --- cameras (issue 18): overlap as a fraction, Perspective Fields ---
     m("overlap-direction-swapped", "pair_overlaps returns (image 2 in image 1, image 1 in image 2)",
-      [("return overlap_fraction(cams1, cams2, r, **kw), overlap_fraction(cams2, cams1, np.swapaxes(r, -1, -2), **kw)",
-        "return overlap_fraction(cams2, cams1, np.swapaxes(r, -1, -2), **kw), overlap_fraction(cams1, cams2, r, **kw)")],
+      [("return _exact_chunks(cams1, cams2, r, both=True)", "return _exact_chunks(cams1, cams2, r, both=True)[::-1]")],
       OVERLAP_TESTS),
     m("overlap-rotation-transposed", "the exact overlap carries camera 2's planes into camera 1 with R, not R^T",
       [("lines.append(tuple(n0 * r[:, 0, k] + n1 * r[:, 1, k] + n2 * r[:, 2, k] for k in range(3)))",
@@ -423,11 +423,17 @@ MUTANTS = [
       [('rows = r1 if "1" in name else r2', 'rows = r1 if "1" in name and name != "fx1" else r2')],
       PAIR_CAMERA_TESTS),
     m("pair-camera-gravity-sign", "a pair row's gravity is its views' negated (world up, not down)",
-      [("out[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)",
-        "out[name] = pa.nulls(len(rows), field.type) if src is None else (list_column(-np.array("
+      [("cameras[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)",
+        "cameras[name] = pa.nulls(len(rows), field.type) if src is None else (list_column(-np.array("
         "src.take(rows).to_pylist(), np.float64).reshape(len(rows), 3)) if name.startswith('gravity') "
         "else src.take(rows).cast(field.type))")],
       PAIR_CAMERA_TESTS),
+    # --- overlap as fractions in the pair rows, --overlap-by fraction (issue 18, item 4) ---
+    m("pair-overlap-fractions-swapped", "a pair row's overlap12 is the share of view 2 inside view 1 (and 21 the reverse)",
+      [('o12[rows], o21[rows] = pair_overlaps(c1, c2, r, method="exact")',
+        'o21[rows], o12[rows] = pair_overlaps(c1, c2, r, method="exact")')], PAIR_OVERLAP_TESTS),
+    m("pair-overlap-none-strict", "--overlap-by fraction: none only below T_none, so the default T_none = 0 gives none no pair",
+      [("np.where(hi <= none, codes[2], codes[1])", "np.where(hi < none, codes[2], codes[1])")], PAIR_OVERLAP_TESTS),
 ]
 
 

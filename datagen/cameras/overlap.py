@@ -128,10 +128,8 @@ def _rotations(r_rel, m: int) -> np.ndarray:
     return r
 
 
-def overlap_fraction(cams1: Cameras, cams2: Cameras, r_rel, *, method: str = "auto", grid: int = GRID) -> np.ndarray:
-    """(m,) share of image 1 whose rays fall inside image 2 (see the module docstring), for the m
-    pairs (cams1[k], cams2[k], r_rel[k]). method: `exact` (pinhole pairs only), `grid` (any lens,
-    `grid` x `grid` cells), `auto` (exact where both are pinhole, else grid)."""
+def _checked(cams1: Cameras, cams2: Cameras, r_rel, method: str, grid: int) -> tuple[np.ndarray, bool]:
+    """The rotations (m, 3, 3) and whether the exact method applies, after the checks of the inputs."""
     if method not in METHODS:
         raise DatagenError(f"overlap method {method!r}: use {', '.join(METHODS)}")
     m = len(cams1)
@@ -143,19 +141,48 @@ def overlap_fraction(cams1: Cameras, cams2: Cameras, r_rel, *, method: str = "au
         raise DatagenError(f"the exact overlap is for pinhole pairs ({cams1.model}, {cams2.model}): use grid")
     if int(grid) < 1:
         raise DatagenError(f"overlap grid must be at least 1, got {grid}")
+    return r, pinholes and method != "grid"
+
+
+def _exact_chunks(cams1: Cameras, cams2: Cameras, r: np.ndarray, both: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The exact shares of image 1 in image 2 and (with `both`, else zeros) of image 2 in image 1, CHUNK
+    pairs at a time; pairs whose overlap is all or nothing (`_all_or_nothing`) skip the clip."""
+    m = len(cams1)
+    f12, f21 = np.zeros(m), np.zeros(m)
+    for a in range(0, m, CHUNK):
+        b = min(m, a + CHUNK)
+        c1, c2 = cams1.take(slice(a, b)), cams2.take(slice(a, b))
+        empty, whole = _all_or_nothing(c1, c2, r[a:b])
+        rest = ~empty if both else ~(empty | whole)  # (image 2's share of a whole image 1 needs the clip)
+        f12[a:b] = np.where(whole, 1.0, 0.0)
+        rest = np.flatnonzero(rest)
+        if len(rest):
+            f12[a + rest], f21[a + rest] = _exact(c1.take(rest), c2.take(rest), r[a:b][rest])
+    return f12, f21
+
+
+def overlap_fraction(cams1: Cameras, cams2: Cameras, r_rel, *, method: str = "auto", grid: int = GRID) -> np.ndarray:
+    """(m,) share of image 1 whose rays fall inside image 2 (see the module docstring), for the m
+    pairs (cams1[k], cams2[k], r_rel[k]). method: `exact` (pinhole pairs only), `grid` (any lens,
+    `grid` x `grid` cells), `auto` (exact where both are pinhole, else grid)."""
+    r, exact = _checked(cams1, cams2, r_rel, method, grid)
+    if exact:
+        return _exact_chunks(cams1, cams2, r, both=False)[0]
+    m = len(cams1)
     out = np.empty(m)
-    exact = pinholes and method != "grid"
-    step = CHUNK if exact else max(1, GRID_POINTS // (int(grid) ** 2))
+    step = max(1, GRID_POINTS // (int(grid) ** 2))
     for a in range(0, m, step):
         b = min(m, a + step)
-        c1, c2 = cams1.take(slice(a, b)), cams2.take(slice(a, b))
-        out[a:b] = _exact(c1, c2, r[a:b]) if exact else _grid(c1, c2, r[a:b], int(grid))
+        out[a:b] = _grid(cams1.take(slice(a, b)), cams2.take(slice(a, b)), r[a:b], int(grid))
     return out
 
 
 def pair_overlaps(cams1: Cameras, cams2: Cameras, r_rel, **kw) -> tuple[np.ndarray, np.ndarray]:
-    """(share of image 1 inside image 2, share of image 2 inside image 1) for each pair."""
-    r = _rotations(r_rel, len(cams1))
+    """(share of image 1 inside image 2, share of image 2 inside image 1) for each pair. Exact: both
+    from one clip (the overlap polygon on image 1's plane, and its projection onto image 2's)."""
+    r, exact = _checked(cams1, cams2, r_rel, kw.get("method", "auto"), kw.get("grid", GRID))
+    if exact:
+        return _exact_chunks(cams1, cams2, r, both=True)
     return overlap_fraction(cams1, cams2, r, **kw), overlap_fraction(cams2, cams1, np.swapaxes(r, -1, -2), **kw)
 
 
@@ -169,6 +196,23 @@ def _edges(c: Cameras) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
             (z, c.fy, c.cy + 0.5), (z, -c.fy, c.height - 0.5 - c.cy)]
 
 
+def _all_or_nothing(c1: Cameras, c2: Cameras, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(empty, whole) per pinhole pair, decided from image 1's four corners alone: on image 1's plane
+    each of camera 2's half-spaces is a half-plane, so the rectangle (the corners' hull) lies outside
+    one of them when all four corners do (share 0), and inside all when every corner is strictly
+    inside every one (share 1). Pairs that are neither go through the clip."""
+    xs = ((-0.5 - c1.cx) / c1.fx, (c1.width - 0.5 - c1.cx) / c1.fx)
+    ys = ((-0.5 - c1.cy) / c1.fy, (c1.height - 0.5 - c1.cy) / c1.fy)
+    empty = np.zeros(len(c1), bool)
+    whole = np.ones(len(c1), bool)
+    for n0, n1, n2 in _edges(c2):
+        a, b, c = (n0 * r[:, 0, k] + n1 * r[:, 1, k] + n2 * r[:, 2, k] for k in range(3))
+        s = [a * x + b * y + c for x in xs for y in ys]
+        empty |= (s[0] < 0) & (s[1] < 0) & (s[2] < 0) & (s[3] < 0)
+        whole &= (s[0] > 0) & (s[1] > 0) & (s[2] > 0) & (s[3] > 0)
+    return empty, whole & ~empty
+
+
 _COINCIDENT = 1e-12  # |distance| (normalised image units) under which two parallel lines are one
 
 
@@ -177,7 +221,8 @@ def _exact(c1: Cameras, c2: Cameras, r: np.ndarray) -> np.ndarray:
     region is the intersection of 8 half-planes a x + b y + c >= 0 (the rectangle's 4, camera 2's
     4), and its area is the sum over the 8 boundary lines of (1/2) P x Q for the segment P -> Q of
     each line that the other 7 leave (traversed with the region on its left). Every step is
-    elementwise over the pairs: no polygon bookkeeping."""
+    elementwise over the pairs: no polygon bookkeeping. (share of image 1, share of image 2): the
+    second is the area of the same segments projected onto image 2's plane, over its rectangle's."""
     x0, x1 = (-0.5 - c1.cx) / c1.fx, (c1.width - 0.5 - c1.cx) / c1.fx
     y0, y1 = (-0.5 - c1.cy) / c1.fy, (c1.height - 0.5 - c1.cy) / c1.fy
     one, zero = np.ones_like(x0), np.zeros_like(x0)
@@ -193,7 +238,7 @@ def _exact(c1: Cameras, c2: Cameras, r: np.ndarray) -> np.ndarray:
         with np.errstate(divide="ignore", invalid="ignore"):
             norm.append((np.where(flat, 0.0, a / h), np.where(flat, 0.0, b / h), np.where(flat, np.sign(c), c / h),
                          flat))
-    area = np.zeros(len(x0))
+    area, area2 = np.zeros(len(x0)), np.zeros(len(x0))
     for i, (ai, bi, ci, flat_i) in enumerate(norm):
         px, py = -ci * ai, -ci * bi  # the point of the line nearest the origin; along it: (bi, -ai)
         lo, hi = np.full(len(x0), -np.inf), np.full(len(x0), np.inf)
@@ -214,8 +259,15 @@ def _exact(c1: Cameras, c2: Cameras, r: np.ndarray) -> np.ndarray:
         lo, hi = np.where(seg, lo, 0.0), np.where(seg, hi, 0.0)
         p_x, p_y, q_x, q_y = px + lo * bi, py - lo * ai, px + hi * bi, py - hi * ai
         area += np.where(seg, 0.5 * (p_x * q_y - p_y * q_x), 0.0)
-    area = np.where(empty, 0.0, area)
-    return np.clip(area / ((x1 - x0) * (y1 - y0)), 0.0, 1.0)
+        # the same segment on image 2's plane: lines stay lines under the central projection, and the
+        # region lies strictly in front of camera 2 (its four half-spaces meet at the centre only)
+        Px, Py, Pz = (r[:, k, 0] * p_x + r[:, k, 1] * p_y + r[:, k, 2] for k in range(3))
+        Qx, Qy, Qz = (r[:, k, 0] * q_x + r[:, k, 1] * q_y + r[:, k, 2] for k in range(3))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            area2 += np.where(seg, 0.5 * (Px * Qy - Py * Qx) / (Pz * Qz), 0.0)
+    area, area2 = np.where(empty, 0.0, area), np.where(empty, 0.0, np.abs(area2))
+    rect2 = (c2.width / c2.fx) * (c2.height / c2.fy)  # image 2's rectangle on its plane z2 = 1
+    return np.clip(area / ((x1 - x0) * (y1 - y0)), 0.0, 1.0), np.clip(area2 / rect2, 0.0, 1.0)
 
 
 # --- grid: a margin at the nodes of a grid over image 1, its positive area per triangle ---

@@ -82,6 +82,13 @@ def pair(
     overlap_mix: str = typer.Option("natural", "--overlap-mix", help="natural, balanced, or weights "
                                     "large=W,small=W,none=W (none=0 drops non-overlapping pairs); a "
                                     "weighted class with no candidate pair is an error."),
+    overlap_by: str = typer.Option("angle", "--overlap-by", help="angle: the class by the rotation angle "
+                                   "(< 45 large, <= 90 small, else none); fraction: by overlap12 and overlap21 "
+                                   "and --overlap-thresholds (pinhole views only)."),
+    overlap_thresholds: Optional[str] = typer.Option(None, "--overlap-thresholds", help="With --overlap-by "
+                                                     "fraction: large=T,none=T (default large=0.5,none=0): "
+                                                     "large if min(overlap12, overlap21) >= large, none if "
+                                                     "max <= none, else small."),
     test_pairs: int = typer.Option(1000, "--test-pairs", help="Test pairs, drawn from held-out scenes only."),
     test_scenes: Optional[str] = typer.Option(None, "--test-scenes", help="Held-out scenes: a fraction in "
                                               "(0, 1) or a comma list of scene ids (default 0.1)."),
@@ -100,7 +107,8 @@ def pair(
         from datagen.pairs.stage import pair_dataset
         summary = pair_dataset(data_dir, max_translation=max_translation, min_translation=min_translation,
                                pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
-                               overlap_mix=overlap_mix, test_pairs=test_pairs, test_scenes=test_scenes,
+                               overlap_mix=overlap_mix, overlap_by=overlap_by,
+                               overlap_thresholds=overlap_thresholds, test_pairs=test_pairs, test_scenes=test_scenes,
                                shard_size=shard_size, seed=seed, workers=workers, overwrite=overwrite,
                                executor=executor.value, ray_address=ray_address, progress=sys.stderr.isatty(),
                                store=store.value)

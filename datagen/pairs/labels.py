@@ -21,10 +21,11 @@ import pyarrow as pa
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.pairs.candidates import Candidates, ViewIds
+from datagen.pairs.fractions import fraction_arrays, fraction_classes, pair_fractions
 from datagen.shards.layout import SPLITS
 from datagen.shards.layout import VIEW_CAMERA_COLUMNS
-from datagen.shards.pairs import (CAMERA_COLUMNS, CAMERA_VIEW_COLUMN, CRC_COLUMNS, INDEX_COLUMNS, LABEL_SCHEMA,
-                                  list_column, overlap_names)
+from datagen.shards.pairs import (CAMERA_COLUMNS, CAMERA_VIEW_COLUMN, CRC_COLUMNS, FRACTION_COLUMNS, INDEX_COLUMNS,
+                                  LABEL_SCHEMA, list_column, overlap_names)
 
 CHUNK = 1 << 18  # pairs per block: keeps the (m, 3, 3) temporaries in cache
 LABEL_ROWS = 16384  # candidates labelled at once
@@ -119,8 +120,11 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
 class Labeller:
     """Label rows for windows of one unit's candidates, from its views (Arrow table + numpy columns)."""
 
-    def __init__(self, table: pa.Table, views: dict, ids: ViewIds):
-        self.views, self.ids = views, ids
+    def __init__(self, table: pa.Table, views: dict, ids: ViewIds, thresholds: tuple | None = None):
+        """thresholds: (large, none) for --overlap-by fraction (every candidate's fractions computed
+        and its class taken from them); None for the angle rule (the fractions left null here, for
+        the shuffle to fill in for the kept pairs: datagen.pairs.fractions.fill_fractions)."""
+        self.views, self.ids, self.thresholds = views, ids, thresholds
         self.rot = view_rotations(views)
         self.enu = view_positions(views)
         self.col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
@@ -137,10 +141,29 @@ class Labeller:
         """Rows lo..hi of the candidates (CANDIDATE_COLUMNS); their overlap class also goes into c.cls."""
         v1, v2 = c.view1[lo:hi], c.view2[lo:hi]
         num = numeric_labels(self.views, v1, v2, self.rot, self.ids.pano_code, self.enu)
-        cls = angle_classes(num["angle_deg"]).astype(np.int8)
-        c.cls[lo:hi] = cls
         split, kind = c.split[lo:hi], c.kind[lo:hi]
         r1, r2 = pa.array(v1), pa.array(v2)
+        cameras = {}
+        for name in CAMERA_COLUMNS:  # the view's own camera, as views.parquet holds it
+            field = LABEL_SCHEMA.field(name)
+            rows = r1 if "1" in name else r2
+            src = self.camera[CAMERA_VIEW_COLUMN[name]]
+            cameras[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)
+        if self.thresholds is None:
+            cls = angle_classes(num["angle_deg"]).astype(np.int8)
+            fractions = [pa.nulls(hi - lo, pa.float64())] * 2
+        else:
+            o12, o21, ok = pair_fractions({"rotation": num["rotation"], **cameras})
+            if not ok.all():
+                j = int(np.flatnonzero(~ok)[0])
+                raise DatagenError(
+                    f"--overlap-by fraction: view {self.col['view_id'][int(v1[j])].as_py()} or "
+                    f"{self.col['view_id'][int(v2[j])].as_py()} is not a pinhole with a camera (its lens: "
+                    f"{cameras['camera1_model'][j].as_py()}, {cameras['camera2_model'][j].as_py()}); the overlap "
+                    "of other lenses takes the grid method at 15-300 pairs/s: use --overlap-by angle")
+            cls = fraction_classes(o12, o21, self.thresholds)
+            fractions = fraction_arrays(o12, o21)
+        c.cls[lo:hi] = cls
         scene = self.ids.scene
         strings = {"view1": (self.col["view_id"], r1), "view2": (self.col["view_id"], r2),
                    "pano1": (self.col["pano_id"], r1), "pano2": (self.col["pano_id"], r2),
@@ -151,10 +174,10 @@ class Labeller:
             name = field.name
             if name == "pair_id":
                 continue
-            if name in CAMERA_COLUMNS:  # the view's own camera, as views.parquet holds it
-                rows = r1 if "1" in name else r2
-                src = self.camera[CAMERA_VIEW_COLUMN[name]]
-                out[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)
+            if name in CAMERA_COLUMNS:
+                out[name] = cameras[name]
+            elif name in FRACTION_COLUMNS:
+                out[name] = fractions[FRACTION_COLUMNS.index(name)]
             elif name in strings:
                 src, rows = strings[name]
                 out[name] = src.take(rows)

@@ -13,6 +13,7 @@ from typing import Mapping
 
 from datagen import DatagenError
 from datagen import geometry as geo
+from datagen.pairs.fractions import OVERLAP_BY, parse_thresholds
 from datagen.runtime import seeding
 
 CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural
@@ -91,6 +92,7 @@ class PairParams:
     mix: str = "natural"
     test_pairs: int = 1000
     seed: int = 0
+    thresholds: tuple | None = None  # (large, none) with --overlap-by fraction; None: the angle rule
 
     @property
     def factor(self) -> int:
@@ -102,8 +104,10 @@ class PairParams:
 
 
 def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=None, cross_pairs_per_pano=None,
-                overlap_mix="natural", test_pairs=1000, seed=0) -> PairParams:
+                overlap_mix="natural", overlap_by="angle", overlap_thresholds=None, test_pairs=1000,
+                seed=0) -> PairParams:
     weights = parse_overlap_mix(overlap_mix)
+    thresholds = overlap_rule(overlap_by, overlap_thresholds)
     if max_translation is not None and not (math.isfinite(max_translation) and max_translation > 0):
         raise DatagenError(f"--max-translation must be > 0 (got {max_translation})")
     if min_translation is not None:
@@ -120,7 +124,19 @@ def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=No
                       None if pairs_per_pano is None else int(pairs_per_pano),
                       None if cross_pairs_per_pano is None else int(cross_pairs_per_pano),
                       None if weights is None else tuple(weights[c] for c in geo.OVERLAP_CLASSES),
-                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed))
+                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed), thresholds)
+
+
+def overlap_rule(overlap_by, overlap_thresholds) -> tuple | None:
+    """--overlap-by and --overlap-thresholds: (large, none) for the fraction rule, None for the angle rule."""
+    if overlap_by not in OVERLAP_BY:
+        raise DatagenError(f"--overlap-by {overlap_by!r}: expected one of {', '.join(OVERLAP_BY)}")
+    if overlap_by == "angle":
+        if overlap_thresholds is not None and str(overlap_thresholds).strip():
+            raise DatagenError("--overlap-thresholds needs --overlap-by fraction (the angle rule's are "
+                               f"{geo.LARGE_MAX_DEG:g} and {geo.SMALL_MAX_DEG:g} degrees)")
+        return None
+    return parse_thresholds(overlap_thresholds)
 
 
 def check_output_options(shard_size, store) -> None:

@@ -160,9 +160,10 @@ def check_pairs_folder(path) -> None:
 
 @locks.locks_output("data_dir", command="pair", option="DIR")
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
-                 cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
-                 shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
-                 progress=True, store="shards", unit_views=UNIT_VIEWS, bucket_pairs=BUCKET_PAIRS) -> PairSummary:
+                 cross_pairs_per_pano=None, overlap_mix="natural", overlap_by="angle", overlap_thresholds=None,
+                 test_pairs=1000, test_scenes=None, shard_size=1000, seed=0, workers=None, overwrite=False,
+                 executor="local", ray_address=None, progress=True, store="shards", unit_views=UNIT_VIEWS,
+                 bucket_pairs=BUCKET_PAIRS) -> PairSummary:
     """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
     t0 = time.perf_counter()
     seed, workers = seeding.check_seed(seed), ex.check_workers(workers)
@@ -172,7 +173,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     check_output_options(shard_size, store)
     pp = pair_params(max_translation=max_translation, min_translation=min_translation,
                      pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
-                     overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)  # bad options: before reading
+                     overlap_mix=overlap_mix, overlap_by=overlap_by, overlap_thresholds=overlap_thresholds,
+                     test_pairs=test_pairs, seed=seed)  # bad options: before reading
     test_spec = parse_test_scenes(test_scenes)
     if not views_path.exists():
         raise DatagenError(f"{views_path}: does not exist (run `datagen render` first)")
@@ -212,6 +214,9 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
               "overlap_mix": overlap_mix if isinstance(overlap_mix, str) else dict(overlap_mix),
               "test_pairs": int(test_pairs), "test_scenes": test_spec, "shard_size": int(shard_size),
               "seed": int(seed), "views_sha256": sha256_file(views_path)}
+    if pp.thresholds is not None:  # recorded only off the default, so the angle rule's params (and token) stay
+        params["overlap_by"] = "fraction"
+        params["overlap_thresholds"] = dict(zip(("large", "none"), pp.thresholds))
     if store != "shards":
         params["store"] = store
     # in every row and sample, so a reader sees a re-pair under it; the store moves bytes, not samples

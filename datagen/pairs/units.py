@@ -32,6 +32,7 @@ from datagen.pairs import cells
 from datagen.pairs.candidates import Candidates, unit_candidates, view_ids
 from datagen.pairs.cuts import (STRATA_BITS, bucket_of, cell_counts, key_order, kept_in_order, plan_run,
                                 stratum_counts)
+from datagen.pairs.fractions import fill_fractions
 from datagen.pairs.labels import COMPACT, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, numeric_columns
 from datagen.pairs.options import check_output_options, pair_params
 from datagen.pairs.split import scene_keys, test_rule
@@ -150,7 +151,7 @@ def draw(unit: tuple) -> dict:
     t0 = time.process_time()
     c, views, ids = sorted_candidates(table, table.column("_core").to_numpy(), params, rule)
     t1 = time.process_time()
-    labeller = Labeller(table, views, ids)
+    labeller = Labeller(table, views, ids, params.thresholds)
     del table  # what labels need of it, the labeller holds
     n, fine = len(c.key), 1 << (bits + FINE_BITS)
     starts = np.searchsorted(bucket_of(c.key, bits + FINE_BITS), np.arange(fine + 1))
@@ -188,9 +189,10 @@ def _fine_rows(readers: Readers, layouts: list, f: int, schema: pa.Schema) -> pa
 
 
 def _taken(table: pa.Table, pos: np.ndarray):
-    """Rows pos of the table, RUN_BATCH at a time (one big take would be a second copy of them)."""
+    """Rows pos of the table, RUN_BATCH at a time (one big take would be a second copy of them), their
+    overlap fractions filled in (the angle rule's draw leaves them null: they cost only the kept pairs)."""
     for i in range(0, len(pos), RUN_BATCH):
-        yield table.take(pa.array(pos[i:i + RUN_BATCH]))
+        yield fill_fractions(table.take(pa.array(pos[i:i + RUN_BATCH])))
 
 
 def shuffle(unit: tuple) -> dict:
@@ -280,15 +282,16 @@ class PairTable:
 
 
 def pair_views(views: pa.Table, *, max_translation=None, min_translation=None, pairs_per_pano=None,
-               cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
-               shard_size=1000, seed=0, run: str = "") -> PairTable:
+               cross_pairs_per_pano=None, overlap_mix="natural", overlap_by="angle", overlap_thresholds=None,
+               test_pairs=1000, test_scenes=None, shard_size=1000, seed=0, run: str = "") -> PairTable:
     """The pairs of a views table (views.parquet's columns), in this process: the stage run as one
     draw unit that holds every view and one shuffle bucket, so the rows are those pair_dataset
     writes (store="index", the pair run's token `run`), in its order. Memory grows with the pairs
     (~400 bytes each): for tests and benchmarks; `datagen pair` runs out of core."""
     params = pair_params(max_translation=max_translation, min_translation=min_translation,
                          pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
-                         overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)
+                         overlap_mix=overlap_mix, overlap_by=overlap_by, overlap_thresholds=overlap_thresholds,
+                         test_pairs=test_pairs, seed=seed)
     check_output_options(shard_size, "index")
     missing = [c for c in VIEW_COLUMNS if c not in views.column_names]
     if missing:
@@ -297,13 +300,13 @@ def pair_views(views: pa.Table, *, max_translation=None, min_translation=None, p
     notes: list[str] = []
     rule = test_rule(scene_keys(views), test_scenes, params, notes)
     c, cols, ids = sorted_candidates(views, np.ones(views.num_rows, bool), params, rule)
-    labeller = Labeller(views, cols, ids)
+    labeller = Labeller(views, cols, ids, params.thresholds)
     schema = labeller.batch(c, 0, 0).schema
     rows = pa.Table.from_batches([labeller.batch(c, w, min(len(c.key), w + LABEL_ROWS))
                                   for w in range(0, len(c.key), LABEL_ROWS)], schema=schema)
     keep = plan_run(stratum_counts(c.key, c.split, c.kind, c.cls), c.stats, params, rule, notes)
     idx = kept_in_order(c.key, c.split, c.kind, c.cls, keep, 0, params.seed)
-    rows = rows.take(pa.array(idx))
+    rows = fill_fractions(rows.take(pa.array(idx)))
     n_train = int(np.sum(c.split[idx] == 0))
     parts = []
     for split, t in (("train", rows.slice(0, n_train)), ("test", rows.slice(n_train))):

@@ -27,7 +27,7 @@ from datagen.shards import manifest
 from datagen.shards.index import ViewReader
 from datagen.shards.layout import PAIRS_PARQUET, VIEWS_PARQUET
 from datagen.shards.manifest import read_views
-from datagen.shards.pairs import CRC_COLUMNS, parts_sha256, read_pairs
+from datagen.shards.pairs import CRC_COLUMNS, FRACTION_COLUMNS, parts_sha256, read_pairs
 from datagen.shards.tar import sha256_file
 from datagen.storage import atomic_write, makedirs
 
@@ -223,8 +223,9 @@ def export_extremerotation_wild(data_dir, dest, *, overwrite: bool = False) -> E
     (np.rad2deg), and forms the ground truth M2 M1^T from x, y exactly as RuojinCai's code does
     (see export_extremerotation). Its evaluation compares overlap_amount with the strings "large",
     "small", "none": it is the pair's `overlap` class from pairs.parquet. Beside it each pair has
-    `overlap_fraction_12` / `overlap_fraction_21` (datagen.cameras.overlap, exact for pinholes: the
-    share of image 1 whose rays fall in image 2, and the reverse; keys that loader does not read).
+    `overlap_fraction_12` / `overlap_fraction_21` (pairs.parquet's overlap12 / overlap21, computed here
+    for pairs paired before those columns: the share of image 1 whose rays fall in image 2, and the
+    reverse, exact for pinholes; keys that loader does not read).
 
     What its format cannot say is refused: roll (x, y have none), lenses other than pinhole (its
     d_fov crop builds a pinhole from fov), non-square images (its crop reads `W, H, C = image.shape`
@@ -256,10 +257,20 @@ def _check_wild_views(path, views: dict, rows: np.ndarray) -> None:
                                + f": the {WILD} layout cannot express it")
 
 
+def _wild_fractions(pairs: dict, views: dict, order: list[int], r1: np.ndarray, r2: np.ndarray):
+    """Each pair's (overlap12, overlap21): pairs.parquet's columns where it has them (every pinhole pair
+    paired since they exist), else computed here as the pair stage computes them (datagen.pairs.fractions)."""
+    if all(pairs.get(c) is not None and all(pairs[c][k] is not None for k in order) for c in FRACTION_COLUMNS):
+        return tuple(np.asarray([pairs[c][k] for k in order], np.float64) for c in FRACTION_COLUMNS)
+    from datagen.cameras.overlap import Cameras, pair_overlaps  # here only: the other exports need no lens code
+    cams = [Cameras.from_columns("pinhole", views["width"][r].astype(np.int64), views["height"][r].astype(np.int64),
+                                 views["fx"][r], views["fy"][r], views["cx"][r], views["cy"][r]) for r in (r1, r2)]
+    r_rel = np.asarray([pairs["rotation"][k] for k in order], np.float64).reshape(-1, 3, 3)
+    return pair_overlaps(cams[0], cams[1], r_rel, method="exact") if order else (np.zeros(0), np.zeros(0))
+
+
 @locks.locks_output("dest", command="export", option="--dest")
 def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
-    from datagen.cameras.overlap import Cameras, pair_overlaps  # here only: the other exports need no lens code
-
     doc, pairs, views, order, where = _pairs_and_views(data_dir, ["rotation", "overlap"])
     _need_cameras(data_dir, views, WILD)
     rows, used = _view_rows(pairs, views, order, where)
@@ -268,10 +279,7 @@ def _export_wild(data_dir, dest, overwrite: bool) -> ExportSummary:
             raise DatagenError(f"{where}: pair {k} has overlap {pairs['overlap'][k]!r}: expected large, small or none")
     _check_wild_views(data_dir / VIEWS_PARQUET, views, np.asarray(rows["1"] + rows["2"], np.int64))
     r1, r2 = (np.asarray(rows[n], np.int64) for n in ("1", "2"))
-    cams = [Cameras.from_columns("pinhole", views["width"][r].astype(np.int64), views["height"][r].astype(np.int64),
-                                 views["fx"][r], views["fy"][r], views["cx"][r], views["cy"][r]) for r in (r1, r2)]
-    r_rel = np.asarray([pairs["rotation"][k] for k in order], np.float64).reshape(-1, 3, 3)
-    f12, f21 = pair_overlaps(cams[0], cams[1], r_rel, method="exact") if order else (np.zeros(0), np.zeros(0))
+    f12, f21 = _wild_fractions(pairs, views, order, r1, r2)
     out: dict[str, dict] = {"train": {}, "test": {}}
     for j, k in enumerate(order):
         rec = {}

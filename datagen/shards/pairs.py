@@ -39,7 +39,7 @@ LABEL_SCHEMA = pa.schema([
     ("scene2", _STR), ("split", _STR), ("yaw1_deg", _F64), ("yaw2_deg", _F64), ("world_yaw1_deg", _F64),
     ("world_yaw2_deg", _F64), ("pitch1_deg", _F64), ("pitch2_deg", _F64), ("rel_yaw_deg", _F64),
     ("rel_yaw_bin", _I64), ("pitch1_bin", _I64), ("pitch2_bin", _I64), ("rotation", _VEC), ("angle_deg", _F64),
-    ("overlap", _STR), ("translation", _VEC), ("translation_m", _F64),
+    ("overlap", _STR), ("overlap12", _F64), ("overlap21", _F64), ("translation", _VEC), ("translation_m", _F64),
     *((f"{name}{k}{unit}", t) for k in "12" for name, unit, t in (
         ("camera", "_model", _STR), ("fx", "", _F64), ("fy", "", _F64), ("cx", "", _F64), ("cy", "", _F64),
         ("camera", "_params", _VEC), ("width", "", _I64), ("height", "", _I64), ("roll", "_deg", _F64),
@@ -62,9 +62,13 @@ RUN_COLUMN = "pair_run"
 TABLE_SCHEMA = pa.schema([*LABEL_SCHEMA, ("shard", _STR), ("index", _I64), *((c, _I64) for c in CRC_COLUMNS),
                           (RUN_COLUMN, _STR)])
 TABLE_COLUMNS = tuple(TABLE_SCHEMA.names)
+# The overlap as fractions (datagen.pairs.fractions): the share of view 1's pixels whose rays land
+# inside view 2's image, and the reverse; null where a lens is not a pinhole or a view has no camera.
+FRACTION_COLUMNS = ("overlap12", "overlap21")
 # What a reader requires of pairs.parquet: datasets paired before the cameras lack CAMERA_COLUMNS
-# (their samples carry no camera; the loader says so when asked for intrinsics or fields).
-REQUIRED_COLUMNS = tuple(c for c in TABLE_COLUMNS if c not in CAMERA_COLUMNS)
+# (their samples carry no camera; the loader says so when asked for intrinsics or fields), those
+# paired before the fractions lack FRACTION_COLUMNS.
+REQUIRED_COLUMNS = tuple(c for c in TABLE_COLUMNS if c not in CAMERA_COLUMNS and c not in FRACTION_COLUMNS)
 # The index store's extra columns: where each view's JPEG lies in the view shards.
 INDEX_SCHEMA = pa.schema([(f"view{j}_{c}", t) for j in "12" for c, t in (("shard", _STR), ("offset", _I64),
                                                                            ("size", _I64))])

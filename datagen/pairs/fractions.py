@@ -1,0 +1,132 @@
+"""A pair's overlap as fractions (pairs.parquet's overlap12, overlap21), and its class by them.
+
+overlap12 is the share of view 1's pixels whose rays, turned by the pair's rotation (camera 1 ->
+camera 2, the `rotation` column), land inside view 2's image; overlap21 the reverse. They come from
+datagen.cameras.overlap's exact method (Green's theorem on the clipped rectangle), from the pair's
+own label columns (each view's camera and the rotation), so they can never disagree with them. A
+function of rotation only: exact for two views of one panorama, at infinite depth for views of two.
+
+Only pinhole pairs have them: the other lenses' grid method runs at 15-300 pairs/s, too slow for
+every pair of a dataset, so their rows (and rows whose views carry no camera) hold null.
+
+With the angle rule (the default) they are computed for the kept pairs only, by the shuffle
+(`fill_fractions`); with --overlap-by fraction the class of every candidate comes from them
+(`fraction_classes`), so the draw computes them for every candidate before the cuts.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from datagen import DatagenError
+from datagen import geometry as geo
+from datagen.cameras.overlap import Cameras, pair_overlaps
+from datagen.shards.pairs import FRACTION_COLUMNS
+
+OVERLAP_BY = ("angle", "fraction")
+# large if min(overlap12, overlap21) >= large, none if max(overlap12, overlap21) <= none, else small.
+# The defaults give the angle rule's classes for the paper's cameras (90 degrees, square, level,
+# pinhole) turned by yaw alone: overlap12 = (1 - tan(yaw - 45 deg)) / 2, 0.5 at 45 deg, 0 at 90 deg.
+THRESHOLDS_DEFAULT = {"large": 0.5, "none": 0.0}
+_CAMERA = ("camera{k}_model", "width{k}", "height{k}", "fx{k}", "fy{k}", "cx{k}", "cy{k}")
+
+
+def parse_thresholds(text) -> tuple[float, float]:
+    """(large, none) from 'large=T,none=T' (either may be left out: its default), 0 <= none < large <= 1."""
+    if text is None or (isinstance(text, str) and not text.strip()):
+        return THRESHOLDS_DEFAULT["large"], THRESHOLDS_DEFAULT["none"]
+    given = dict(text) if isinstance(text, Mapping) else None
+    if given is None:
+        given = {}
+        for part in str(text).split(","):
+            name, eq, value = part.partition("=")
+            name = name.strip()
+            if not eq or name not in THRESHOLDS_DEFAULT or name in given:
+                raise DatagenError(f"--overlap-thresholds {text!r}: expected large=T,none=T (got {part.strip()!r})")
+            given[name] = value
+    bad = set(given) - set(THRESHOLDS_DEFAULT)
+    if bad:
+        raise DatagenError(f"--overlap-thresholds: unknown class(es) {sorted(bad)}; expected large, none")
+    try:
+        large, none = (float(given.get(c, THRESHOLDS_DEFAULT[c])) for c in ("large", "none"))
+    except (TypeError, ValueError):
+        raise DatagenError(f"--overlap-thresholds {text!r}: a threshold is not a number") from None
+    if not (math.isfinite(large) and math.isfinite(none) and 0.0 <= none < large <= 1.0):
+        raise DatagenError(f"--overlap-thresholds {text!r}: need 0 <= none < large <= 1 (got large={large:g}, "
+                           f"none={none:g})")
+    return large, none
+
+
+def fraction_classes(o12: np.ndarray, o21: np.ndarray, thresholds: tuple[float, float]) -> np.ndarray:
+    """The overlap class code (index into geometry.OVERLAP_CLASSES, int8) of each pair by its fractions."""
+    large, none = thresholds
+    lo, hi = np.minimum(o12, o21), np.maximum(o12, o21)
+    codes = [geo.OVERLAP_CLASSES.index(c) for c in ("large", "small", "none")]
+    return np.where(lo >= large, codes[0], np.where(hi <= none, codes[2], codes[1])).astype(np.int8)
+
+
+def _numpy(col) -> np.ndarray:
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    if isinstance(col, pa.Array):
+        return col.to_numpy(zero_copy_only=False)  # float, with NaN for null (int: object with None)
+    return np.asarray(col)
+
+
+def _pinhole(col) -> np.ndarray:
+    """Where a camera_model column says pinhole (False where null), without Python strings."""
+    if isinstance(col, (pa.Array, pa.ChunkedArray)):
+        return pc.fill_null(pc.equal(col, "pinhole"), False).to_numpy(zero_copy_only=False)
+    return np.asarray(col) == "pinhole"
+
+
+def _rotations(col, m: int) -> np.ndarray:
+    if isinstance(col, (pa.Array, pa.ChunkedArray)):
+        col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+        flat = pc.list_flatten(col).to_numpy(zero_copy_only=False)
+        return np.asarray(flat, np.float64).reshape(m, 3, 3)
+    return np.asarray(col, np.float64).reshape(m, 3, 3)
+
+
+def pair_fractions(cols: Mapping) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(overlap12, overlap21, computed) for label rows (`cols`: their camera columns and `rotation`,
+    numpy or Arrow): NaN and computed False where a view's lens is not a pinhole or it has no camera."""
+    m = len(cols["rotation"])
+    cam = [{f.format(k=""): _numpy(cols[f.format(k=k)]) for f in _CAMERA[1:]} for k in "12"]
+    ok = _pinhole(cols["camera1_model"]) & _pinhole(cols["camera2_model"])
+    for c in cam:
+        for n in ("width", "height", "fx", "fy", "cx", "cy"):
+            ok &= np.array([v is not None for v in c[n]], bool) if c[n].dtype == object else np.isfinite(
+                c[n].astype(np.float64))
+    o12, o21 = np.full(m, np.nan), np.full(m, np.nan)
+    rows = np.flatnonzero(ok)
+    if len(rows):
+        r = _rotations(cols["rotation"], m)[rows]
+        c1, c2 = (Cameras.from_columns("pinhole", *(c[n][rows].astype(np.int64 if n in ("width", "height") else
+                                                                          np.float64)
+                                                    for n in ("width", "height", "fx", "fy", "cx", "cy")))
+                  for c in cam)
+        o12[rows], o21[rows] = pair_overlaps(c1, c2, r, method="exact")
+    return o12, o21, ok
+
+
+def fraction_arrays(o12: np.ndarray, o21: np.ndarray) -> list[pa.Array]:
+    """The two columns as Arrow float64, null where NaN (not computed)."""
+    return [pa.array(x, pa.float64(), from_pandas=True) for x in (o12, o21)]
+
+
+def fill_fractions(table: pa.Table) -> pa.Table:
+    """Label rows with their fraction columns filled where null (the angle rule's kept pairs: the draw
+    leaves them null; rows whose lens is not a pinhole stay null)."""
+    if not table.num_rows or table.column(FRACTION_COLUMNS[0]).null_count == 0:
+        return table
+    o12, o21, _ = pair_fractions({n: table.column(n) for n in ("rotation", *(f.format(k=k) for k in "12"
+                                                                             for f in _CAMERA))})
+    for name, col in zip(FRACTION_COLUMNS, fraction_arrays(o12, o21)):
+        i = table.schema.get_field_index(name)
+        table = table.set_column(i, table.schema.field(i), col)
+    return table

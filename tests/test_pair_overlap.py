@@ -1,0 +1,213 @@
+"""Overlap as fractions for every pair (pairs.parquet's overlap12 / overlap21) and --overlap-by fraction.
+
+(a) each pair's fractions against a Monte-Carlo oracle in float64 written here (uniform points of
+    image 1's pixel area, unprojected with view 1's pinhole K, turned by the pair's rotation, projected
+    with view 2's K, counted inside image 2): within 3 of the estimate's own sigma per pair, and the
+    z-scores' RMS near 1 (a bias of a fraction of a sigma on every pair shows there), on views with
+    per-view fov, aspect, portraits, pitch and roll, same-panorama and cross pairs;
+(b) the sample JSONs carry the same fractions;
+(c) --overlap-by fraction: every row's class is the thresholds' rule applied here to its own
+    fractions; a balanced mix keeps exactly equal counts per class (rows and dataset.json);
+(d) the bytes do not depend on the workers or the unit size (both rules);
+(e) the default (--overlap-by angle) writes what main wrote before the fractions, column for column
+    (a digest of the rows minus overlap12/overlap21, recorded from main at 3377dec);
+(f) lenses other than pinhole: null fractions under the angle rule, a one-line refusal under the
+    fraction rule; bad option values are one line each.
+
+Swapping 12 and 21 in fill_fractions, or a large threshold compared with > instead of >=, fails
+(a)/(c) (bench/mutants.py pair-overlap-fractions-swapped, pair-overlap-threshold-strict).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import sample_dir
+from datagen import DatagenError
+from datagen.pairs import pair_dataset
+from datagen.shards.tar import read_shard
+from datagen.views.render import render_dataset
+from pair_support import street, write_catalog
+
+CAMERAS = dict(fov="uniform:50:110", fov_axis="long", roll="uniform:-40:40", aspect="choice:4/3,2", portrait=0.5,
+               pitch="uniform:-35:35")
+NEW = ("overlap12", "overlap21")
+MC_POINTS = 40_000  # points per pair and direction: sigma <= 0.0025
+
+
+def _rows(d) -> list[dict]:
+    parts = sorted((d / "pairs.parquet").glob("part-*.parquet"))
+    return [r for p in parts for r in pq.read_table(p).to_pylist()]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """Views of six panoramas 3 m apart (cross pairs) with per-view cameras, all pinhole."""
+    root = tmp_path_factory.mktemp("overlap")
+    cat = write_catalog(root / "catalog.csv", street(n=6, spacing=3.0, scenes=2))
+    d = root / "views"
+    render_dataset(cat, d, views_per_pano=8, size=40, workers=1, progress=False, seed=3, **CAMERAS)
+    return d
+
+
+def _pair(src, dst, **kw):
+    import shutil
+    shutil.copytree(src, dst)
+    kw = dict(dict(max_translation=4.0, pairs_per_pano=20, cross_pairs_per_pano=20, test_pairs=20, shard_size=16,
+                   workers=1, progress=False), **kw)
+    return pair_dataset(dst, **kw)
+
+
+@pytest.fixture(scope="module")
+def by_angle(rendered, tmp_path_factory):
+    d = tmp_path_factory.mktemp("angle") / "d"
+    _pair(rendered, d)
+    return d
+
+
+def _mc(r: dict, one: str, two: str, rot: np.ndarray, rng) -> tuple[float, float]:
+    """(share, sigma) of image `one` whose rays land inside image `two`, by uniform points."""
+    w1, h1 = r[f"width{one}"], r[f"height{one}"]
+    u = rng.uniform(-0.5, w1 - 0.5, MC_POINTS)
+    v = rng.uniform(-0.5, h1 - 0.5, MC_POINTS)
+    d1 = np.stack([(u - r[f"cx{one}"]) / r[f"fx{one}"], (v - r[f"cy{one}"]) / r[f"fy{one}"], np.ones_like(u)])
+    d2 = rot @ d1
+    z = d2[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u2 = r[f"fx{two}"] * d2[0] / z + r[f"cx{two}"]
+        v2 = r[f"fy{two}"] * d2[1] / z + r[f"cy{two}"]
+    inside = (z > 0) & (u2 >= -0.5) & (u2 < r[f"width{two}"] - 0.5) & (v2 >= -0.5) & (v2 < r[f"height{two}"] - 0.5)
+    p = float(inside.mean())
+    return p, math.sqrt(max(p * (1 - p), 1.0 / MC_POINTS) / MC_POINTS)
+
+
+def test_fractions_against_monte_carlo(by_angle):
+    rows = _rows(by_angle)
+    kinds = {r["pano1"] == r["pano2"] for r in rows}
+    assert kinds == {True, False}, "needs same-panorama and cross pairs"
+    assert len({(r["width1"], r["height1"]) for r in rows}) >= 3 and any(abs(r["roll1_deg"]) > 10 for r in rows)
+    rng = np.random.default_rng(12)
+    z = []
+    for r in rows:
+        rot = np.asarray(r["rotation"], np.float64).reshape(3, 3)  # camera 1 -> camera 2
+        for got, (one, two, m) in ((r["overlap12"], ("1", "2", rot)), (r["overlap21"], ("2", "1", rot.T))):
+            p, sigma = _mc(r, one, two, m, rng)
+            assert abs(got - p) <= 4 * sigma, (r["pair_id"], one, got, p, sigma)  # ~100 directions: 4, not 3
+            if 0.02 < p < 0.98:  # a partial overlap: the z-score is a standard normal's
+                z.append((got - p) / sigma)
+            else:  # all or nothing: exactly so here too (no point near an edge)
+                assert got == pytest.approx(p, abs=3 * sigma)
+    assert len(z) >= 40, f"only {len(z)} directions with partial overlap"
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    print(f"{len(z)} partial directions of {2 * len(rows)}, z rms {rms:.3f}, max |z| {np.max(np.abs(z)):.2f}")
+    assert 0.7 < rms < 1.3, rms  # measured 0.85-1.05 over MC seeds 2, 3, 4, 12 (sd of the RMS of 98: ~0.07)
+
+
+def test_sample_jsons_carry_the_fractions(by_angle):
+    rows = {r["pair_id"]: r for r in _rows(by_angle)}
+    n = 0
+    for tar in sorted((by_angle / "pairs").glob("*.tar")):
+        for key, parts in read_shard(tar):
+            m = json.loads(parts["json"])
+            assert (m["overlap12"], m["overlap21"]) == (rows[key]["overlap12"], rows[key]["overlap21"])
+            n += 1
+    assert n == len(rows)
+
+
+def _classes(r, large, none):
+    lo, hi = min(r["overlap12"], r["overlap21"]), max(r["overlap12"], r["overlap21"])
+    return "large" if lo >= large else "none" if hi <= none else "small"
+
+
+@pytest.mark.parametrize("thresholds,large,none", [(None, 0.5, 0.0), ("large=0.35,none=0.1", 0.35, 0.1)])
+def test_class_by_fraction_follows_the_thresholds(rendered, tmp_path, thresholds, large, none):
+    d = tmp_path / "d"
+    _pair(rendered, d, overlap_by="fraction", overlap_thresholds=thresholds)
+    rows = _rows(d)
+    got = [r["overlap"] for r in rows]
+    assert got == [_classes(r, large, none) for r in rows]
+    assert set(got) == {"large", "small", "none"}
+    params = json.loads((d / "dataset.json").read_text())["pair"]["params"]
+    assert params["overlap_by"] == "fraction" and params["overlap_thresholds"] == {"large": large, "none": none}
+
+
+def test_fraction_rule_with_a_balanced_mix_keeps_exact_counts(rendered, tmp_path):
+    d = tmp_path / "d"
+    s = _pair(rendered, d, overlap_by="fraction", overlap_mix="balanced", pairs_per_pano=28, cross_pairs_per_pano=80,
+              overlap_thresholds="large=0.3,none=0")  # large by 0.5 is rare among these cameras
+    rows = _rows(d)
+    for split in ("train", "test"):
+        for kind in ("same", "cross"):
+            have = [r["overlap"] for r in rows
+                    if r["split"] == split and (r["pano1"] == r["pano2"]) == (kind == "same")]
+            n = {c: have.count(c) for c in ("large", "small", "none")}
+            assert n == s.counts[split][kind]
+            # train: exactly equal; test: --test-pairs scales its cells by largest remainders (one apart)
+            assert max(n.values()) - min(n.values()) <= (split == "test"), (split, kind, n)
+    assert min(s.counts["train"]["same"].values()) >= 4 and min(s.counts["train"]["cross"].values()) >= 4, s.counts
+    assert [r["overlap"] for r in rows] == [_classes(r, 0.3, 0.0) for r in rows]
+
+
+def _digest(d) -> str:
+    """sha256 of every row of pairs.parquet and every sample (JSON keys, image bytes), minus the fractions."""
+    sha = hashlib.sha256()
+    for p in sorted((d / "pairs.parquet").glob("part-*.parquet")):
+        t = pq.read_table(p)
+        sha.update(json.dumps(t.drop_columns([c for c in NEW if c in t.column_names]).to_pylist()).encode())
+    for tar in sorted((d / "pairs").glob("*.tar")):
+        for key, parts in read_shard(tar):
+            m = {k: v for k, v in json.loads(parts["json"]).items() if k not in NEW}
+            sha.update(json.dumps([key, m]).encode() + parts["img1.jpg"] + parts["img2.jpg"])
+    return sha.hexdigest()
+
+
+@pytest.mark.parametrize("rule", ["angle", "fraction"])
+def test_bytes_do_not_depend_on_workers_or_units(rendered, tmp_path, rule):
+    docs = []
+    for name, kw in (("a", dict(workers=1)), ("b", dict(workers=2, unit_views=10, bucket_pairs=100))):
+        d = tmp_path / name
+        _pair(rendered, d, overlap_by=rule, **kw)
+        doc = json.loads((d / "dataset.json").read_text())["pair"]
+        docs.append((doc["pairs_parquet"]["sha256"], [(s["path"], s["sha256"]) for s in doc["shards"]]))
+    assert docs[0] == docs[1]
+
+
+# main at 3377dec (before the fractions), this fixture's `by_angle` run: every column but the new two
+MAIN_DIGEST = "b5c5d8116a25cfbe5a31932b74445b081bfffc49d2f46a74cb4a2ba37e9ebb8d"
+
+
+def test_default_rule_writes_what_main_wrote(by_angle):
+    rows = _rows(by_angle)
+    assert all(r["overlap"] == ("large" if r["angle_deg"] < 45 else "small" if r["angle_deg"] <= 90 else "none")
+               for r in rows)
+    assert "overlap_by" not in json.loads((by_angle / "dataset.json").read_text())["pair"]["params"]
+    assert _digest(by_angle) == MAIN_DIGEST
+
+
+def test_other_lenses(tmp_path):
+    d = tmp_path / "v"
+    render_dataset(sample_dir(), d, views_per_pano=5, size=32, workers=1, progress=False, seed=1, fov=100.0,
+                   lens="radial", lens_params=["k1=uniform:-0.05:0.05"])
+    pair_dataset(d, pairs_per_pano=5, test_pairs=2, shard_size=8, workers=1, progress=False)
+    rows = _rows(d)
+    assert rows and all(r["overlap12"] is None and r["overlap21"] is None for r in rows)
+    with pytest.raises(DatagenError, match=r"--overlap-by fraction: view .* radial.*use --overlap-by angle"):
+        pair_dataset(d, pairs_per_pano=5, test_pairs=2, workers=1, progress=False, overlap_by="fraction",
+                     overwrite=True)
+
+
+@pytest.mark.parametrize("kw,msg", [
+    (dict(overlap_by="area"), r"--overlap-by 'area': expected one of angle, fraction"),
+    (dict(overlap_thresholds="large=0.5"), r"--overlap-thresholds needs --overlap-by fraction"),
+    (dict(overlap_by="fraction", overlap_thresholds="large=0.2,none=0.3"), r"need 0 <= none < large <= 1"),
+    (dict(overlap_by="fraction", overlap_thresholds="big=0.2"), r"expected large=T,none=T"),
+    (dict(overlap_by="fraction", overlap_thresholds="large=x"), r"not a number"),
+])
+def test_bad_options_are_one_line(tmp_path, kw, msg):
+    with pytest.raises(DatagenError, match=msg):
+        pair_dataset(tmp_path / "nothing", workers=1, progress=False, **kw)
