@@ -52,6 +52,7 @@ FIELD_TESTS = ("tests/test_fields.py",)
 LETTERBOX_TESTS = ("tests/test_letterbox.py",)
 WILD_TESTS = ("tests/test_export_wild.py",)
 PAIR_OVERLAP_TESTS = ("tests/test_pair_overlap.py",)
+ANGLE_MIX_TESTS = ("tests/test_pair_angle_mix.py",)
 
 
 @dataclass(frozen=True)
@@ -434,6 +435,12 @@ MUTANTS = [
         'o21[rows], o12[rows] = pair_overlaps(c1, c2, r, method="exact")')], PAIR_OVERLAP_TESTS),
     m("pair-overlap-none-strict", "--overlap-by fraction: none only below T_none, so the default T_none = 0 gives none no pair",
       [("np.where(hi <= none, codes[2], codes[1])", "np.where(hi < none, codes[2], codes[1])")], PAIR_OVERLAP_TESTS),
+    # --- the angle-balanced mix (issue 18, item 5) ---
+    m("angle-mix-no-redistribution", "--overlap-mix angle:W: every bin keeps total / bins, the short bins' shortfall lost",
+      [("    return np.minimum(avail, lo)\n", "    return np.minimum(avail, total // max(1, len(avail)))\n")],
+      ANGLE_MIX_TESTS),
+    m("angle-mix-bins-of-360", "--overlap-mix angle:W: the cuts' angle bins span [0, 360], twice their width",
+      [("np.floor(a * (bins / 180.0))", "np.floor(a * (bins / 360.0))")], ANGLE_MIX_TESTS),
 ]
 
 

@@ -81,7 +81,9 @@ def pair(
                                                        "neighbours (default: 10 x its views)."),
     overlap_mix: str = typer.Option("natural", "--overlap-mix", help="natural, balanced, or weights "
                                     "large=W,small=W,none=W (none=0 drops non-overlapping pairs); a "
-                                    "weighted class with no candidate pair is an error."),
+                                    "weighted class with no candidate pair is an error; angle:W "
+                                    "(e.g. angle:10, angle:1): a flat histogram of the rotation angle over W-degree "
+                                    "bins where candidates allow."),
     overlap_by: str = typer.Option("angle", "--overlap-by", help="angle: the class by the rotation angle "
                                    "(< 45 large, <= 90 small, else none); fraction: by overlap12 and overlap21 "
                                    "and --overlap-thresholds (pinhole views only)."),

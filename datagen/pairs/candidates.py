@@ -226,8 +226,9 @@ def cross_pairs(p: Panoramas, pos, split, core, per_pano, max_t, min_t, tag: np.
 
 @dataclass
 class Candidates:
-    """One unit's candidate pairs: rows into its views table, order key, split, kind, overlap class
-    (int32/uint64/int8: ~23 bytes a pair; the class is filled in when the pairs are labelled)."""
+    """One unit's candidate pairs: rows into its views table, order key, split, kind, the cuts' class
+    (its overlap class, or its angle bin under an angle-balanced mix; int32/uint64/int8/int16: ~24
+    bytes a pair; the class is filled in when the pairs are labelled)."""
     view1: np.ndarray
     view2: np.ndarray
     key: np.ndarray
@@ -301,4 +302,4 @@ def unit_candidates(views: Mapping[str, np.ndarray], ids: ViewIds, core: np.ndar
     rows = np.int32 if len(order) < 2 ** 31 else np.int64
     v1, v2 = order[a].astype(rows), order[b].astype(rows)
     test = sorted({scenes[i] for i in pano_scene[pano_core & (pano_split == 1)].tolist()})
-    return Candidates(v1, v2, key, split, kind, np.zeros(len(key), np.int8), stats, test)
+    return Candidates(v1, v2, key, split, kind, np.zeros(len(key), np.int16), stats, test)

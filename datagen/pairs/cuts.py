@@ -33,7 +33,7 @@ from datagen.shards.pairs import CROSS, SAME
 KIND_TEXT = ("same-panorama", "cross-panorama")
 SPLIT_TEXT = ("train", "test")
 STRATA_BITS = 12  # 4,096 strata; buckets never outnumber them
-CELLS = 12  # (split, kind, class)
+CELLS = 12  # (split, kind, overlap class); an angle-balanced mix has 4 x its bins
 
 
 def key_order(key: np.ndarray) -> np.ndarray:
@@ -51,19 +51,19 @@ def bucket_of(key: np.ndarray, bits: int) -> np.ndarray:
     return (np.asarray(key, np.uint64) >> np.uint64(64 - bits)).astype(np.int64)
 
 
-def cell_of(split, kind, cls) -> np.ndarray:
-    return (np.asarray(split, np.int64) * 2 + np.asarray(kind, np.int64)) * 3 + np.asarray(cls, np.int64)
+def cell_of(split, kind, cls, classes: int = 3) -> np.ndarray:
+    return (np.asarray(split, np.int64) * 2 + np.asarray(kind, np.int64)) * classes + np.asarray(cls, np.int64)
 
 
-def cell_counts(split, kind, cls) -> np.ndarray:
+def cell_counts(split, kind, cls, classes: int = 3) -> np.ndarray:
     """Pairs per (split, kind, class)."""
-    return np.bincount(cell_of(split, kind, cls), minlength=CELLS).reshape(2, 2, 3)
+    return np.bincount(cell_of(split, kind, cls, classes), minlength=4 * classes).reshape(2, 2, classes)
 
 
-def stratum_counts(key, split, kind, cls) -> np.ndarray:
-    """Candidates per (stratum, split, kind, class)."""
-    flat = bucket_of(key, STRATA_BITS) * CELLS + cell_of(split, kind, cls)
-    return np.bincount(flat, minlength=(1 << STRATA_BITS) * CELLS).reshape(1 << STRATA_BITS, 2, 2, 3)
+def stratum_counts(key, split, kind, cls, classes: int = 3) -> np.ndarray:
+    """Candidates per (stratum, split, kind, class); `classes`: the overlap classes (3) or the angle bins."""
+    flat = bucket_of(key, STRATA_BITS) * (4 * classes) + cell_of(split, kind, cls, classes)
+    return np.bincount(flat, minlength=(1 << STRATA_BITS) * 4 * classes).reshape(1 << STRATA_BITS, 2, 2, classes)
 
 
 def selection_keys(key: np.ndarray, seed: int) -> np.ndarray:
@@ -104,11 +104,53 @@ def apportion(total: int, sizes: np.ndarray) -> np.ndarray:
     return out.reshape(sizes.shape)
 
 
+def flat_quota(avail: np.ndarray, total: int) -> np.ndarray:
+    """Pairs to keep per angle bin for a flat histogram: the same count L in every bin that has L
+    candidates, all of its candidates in a bin that has fewer (the shortfall goes to the others: L is
+    the largest level whose sum stays within `total`)."""
+    avail = np.asarray(avail, np.int64)
+    total = min(int(total), int(avail.sum()))
+    lo, hi = 0, int(avail.max()) if len(avail) else 0
+    while lo < hi:  # the largest L with sum(min(avail, L)) <= total
+        mid = (lo + hi + 1) // 2
+        lo, hi = (mid, hi) if int(np.minimum(avail, mid).sum()) <= total else (lo, mid - 1)
+    return np.minimum(avail, lo)
+
+
+def _flat_note(mix: str, what: str, avail: np.ndarray, quota: np.ndarray, total: int) -> str | None:
+    if quota.max() == 0:
+        return (f"--overlap-mix {mix}: no {what} pair of {total} asked: fewer than one a bin for the "
+                f"{int((avail > 0).sum())} bins with candidates")
+    short = np.flatnonzero(quota < quota.max())
+    if not len(short) and int(quota.sum()) == total:
+        return None
+    w = 180 // len(quota)
+    shown = ", ".join(f"{b * w}-{(b + 1) * w} deg: {int(avail[b])}" for b in short[:6]) + (" ..." if len(short) > 6 else "")
+    return (f"--overlap-mix {mix}: {int(quota.sum())} {what} pairs of {total} asked, {int(quota.max())} per bin; "
+            f"{len(short)} of {len(quota)} bins have fewer candidates and give all they have"
+            + (f" ({shown})" if len(short) else "") + ", the others make up the shortfall")
+
+
 def quotas(totals: np.ndarray, want: np.ndarray, weights: dict | None, test_pairs: int, mix: str,
-           notes: list[str]) -> np.ndarray:
-    """Pairs kept per (split, kind, class) from the candidates per cell (2, 2, 3)."""
+           notes: list[str], flat: bool = False) -> np.ndarray:
+    """Pairs kept per (split, kind, class) from the candidates per cell (2, 2, classes); `flat`: the
+    classes are angle bins and every (split, kind) keeps a flat histogram (`flat_quota`)."""
     totals = np.asarray(totals, np.int64)
     quota = totals.copy()
+    if flat:
+        for k, kind in enumerate(KIND_TEXT):
+            quota[0, k] = flat_quota(totals[0, k], int(want[0, k]))
+            quota[1, k] = flat_quota(totals[1, k], int(want[1, k]))
+        test = apportion(int(test_pairs), quota[1].sum(axis=1))  # --test-pairs over the kinds, then flat again
+        for k, kind in enumerate(KIND_TEXT):
+            quota[1, k] = flat_quota(quota[1, k], int(test[k]))
+        for s in range(2):
+            for k, kind in enumerate(KIND_TEXT):
+                asked = int(want[s, k]) if s == 0 else int(test[k])
+                note = _flat_note(mix, f"{SPLIT_TEXT[s]} {kind}", totals[s, k], quota[s, k], asked) if asked else None
+                if note:
+                    notes.append(note)
+        return quota
     if weights is not None:
         w = np.array([weights[c] for c in geo.OVERLAP_CLASSES])
         for k, kind in enumerate(KIND_TEXT):
@@ -128,16 +170,19 @@ def quotas(totals: np.ndarray, want: np.ndarray, weights: dict | None, test_pair
 
 def plan_cuts(counts: np.ndarray, want: np.ndarray, weights: dict | None, test_pairs: int, mix: str,
               notes: list[str], seed: int) -> np.ndarray:
-    """Pairs kept per (stratum, split, kind, class), from the candidate counts of the same shape.
+    """Pairs kept per (stratum, split, kind, class), from the candidate counts of the same shape (the
+    classes: the 3 overlap classes, or more, the angle bins of an angle-balanced mix).
 
     `want` (split, kind): the pairs the mix aims at. Each cell's quota goes to the strata by a
     multivariate hypergeometric draw (seeded by the cell), so the kept pairs of a cell are a
     uniformly random subset of its candidates.
     """
     counts = np.asarray(counts, np.int64)
-    quota = quotas(counts.sum(axis=0), np.asarray(want, np.int64), weights, test_pairs, mix, notes)
+    cells = 4 * counts.shape[-1]
+    quota = quotas(counts.sum(axis=0), np.asarray(want, np.int64), weights, test_pairs, mix, notes,
+                   flat=counts.shape[-1] != len(geo.OVERLAP_CLASSES))
     keep = counts.copy()
-    flat_counts, flat_keep = counts.reshape(len(counts), CELLS), keep.reshape(len(counts), CELLS)
+    flat_counts, flat_keep = counts.reshape(len(counts), cells), keep.reshape(len(counts), cells)
     for cell, q in enumerate(quota.ravel().tolist()):
         if q < int(flat_counts[:, cell].sum()):
             rng = seeding.generator(seed, seeding.tag_key("strata"), cell)
@@ -152,7 +197,8 @@ def apply_cuts(key, split, kind, cls, keep: np.ndarray, first_stratum: int, seed
     that many of its candidates, those with the smallest selection keys.
     """
     key = np.asarray(key, np.uint64)
-    group = (bucket_of(key, STRATA_BITS) - first_stratum) * CELLS + cell_of(split, kind, cls)
+    classes = np.shape(keep)[-1]
+    group = (bucket_of(key, STRATA_BITS) - first_stratum) * (4 * classes) + cell_of(split, kind, cls, classes)
     by_group = np.lexsort((selection_keys(key, seed), group))
     g = group[by_group]
     start = np.flatnonzero(np.r_[True, g[1:] != g[:-1]]) if len(g) else np.zeros(0, np.int64)

@@ -17,6 +17,7 @@ from typing import Mapping
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from datagen import DatagenError
 from datagen import geometry as geo
@@ -31,7 +32,8 @@ CHUNK = 1 << 18  # pairs per block: keeps the (m, 3, 3) temporaries in cache
 LABEL_ROWS = 16384  # candidates labelled at once
 # the numeric view columns labels and selection read (the string ones stay Arrow)
 NUMERIC_VIEW_COLUMNS = ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
-# What the cuts need of a candidate: its order key, split, kind and overlap class (never written out).
+# What the cuts need of a candidate: its order key, split, kind and class (its overlap class, or its
+# angle bin under an angle-balanced mix; never written out).
 COMPACT = ("_key", "_split", "_kind", "_cls")
 # Labeller.batch's columns, in order: the labels (no pair_id yet), the views' crc32 and where their
 # JPEGs lie (pairs.parquet columns), the compact ones.
@@ -78,6 +80,12 @@ def angle_classes(angle_deg: np.ndarray) -> np.ndarray:
     return np.where(a < geo.LARGE_MAX_DEG, large, np.where(a <= geo.SMALL_MAX_DEG, small, none)).astype(np.int64)
 
 
+def angle_bins(angle_deg: np.ndarray, bins: int) -> np.ndarray:
+    """Bin of each geodesic angle among `bins` equal bins of [0, 180] (180 itself in the last), int16."""
+    a = np.asarray(angle_deg, np.float64).reshape(-1)
+    return np.clip(np.floor(a * (bins / 180.0)), 0, bins - 1).astype(np.int16)
+
+
 def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray, rotations: np.ndarray,
                    pano_code: np.ndarray, enu: np.ndarray) -> dict[str, np.ndarray]:
     """The numeric label columns (no ids, no overlap class name) for pairs of rows (view1[k], view2[k]).
@@ -117,14 +125,23 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     }
 
 
+def class_counts(rows) -> np.ndarray:
+    """Label rows per (split, kind, overlap class) (2, 2, 3), from their _split, _kind and overlap
+    columns: the overlap class, whatever class the cuts used (an angle-balanced mix cuts by angle bin)."""
+    split, kind = (rows.column(k).to_numpy().astype(np.int64) for k in ("_split", "_kind"))
+    ov = pc.index_in(rows.column("overlap"), value_set=pa.array(geo.OVERLAP_CLASSES)).to_numpy(zero_copy_only=False)
+    return np.bincount((split * 2 + kind) * 3 + ov.astype(np.int64), minlength=12).reshape(2, 2, 3)
+
+
 class Labeller:
     """Label rows for windows of one unit's candidates, from its views (Arrow table + numpy columns)."""
 
-    def __init__(self, table: pa.Table, views: dict, ids: ViewIds, thresholds: tuple | None = None):
+    def __init__(self, table: pa.Table, views: dict, ids: ViewIds, thresholds: tuple | None = None,
+                 angle_bins: int = 0):
         """thresholds: (large, none) for --overlap-by fraction (every candidate's fractions computed
         and its class taken from them); None for the angle rule (the fractions left null here, for
         the shuffle to fill in for the kept pairs: datagen.pairs.fractions.fill_fractions)."""
-        self.views, self.ids, self.thresholds = views, ids, thresholds
+        self.views, self.ids, self.thresholds, self.angle_bins = views, ids, thresholds, angle_bins
         self.rot = view_rotations(views)
         self.enu = view_positions(views)
         self.col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
@@ -163,7 +180,8 @@ class Labeller:
                     "of other lenses takes the grid method at 15-300 pairs/s: use --overlap-by angle")
             cls = fraction_classes(o12, o21, self.thresholds)
             fractions = fraction_arrays(o12, o21)
-        c.cls[lo:hi] = cls
+        cut = cls if not self.angle_bins else angle_bins(num["angle_deg"], self.angle_bins)
+        c.cls[lo:hi] = cut
         scene = self.ids.scene
         strings = {"view1": (self.col["view_id"], r1), "view2": (self.col["view_id"], r2),
                    "pano1": (self.col["pano_id"], r1), "pano2": (self.col["pano_id"], r2),
@@ -197,5 +215,6 @@ class Labeller:
             out[f"view{j}_offset"] = pa.array(self.off.take(rows))
             out[f"view{j}_size"] = pa.array(self.size.take(rows))
         out["_key"] = pa.array(c.key[lo:hi], pa.uint64())
-        out["_split"], out["_kind"], out["_cls"] = (pa.array(x.astype(np.int8)) for x in (split, kind, cls))
+        out["_split"], out["_kind"] = (pa.array(x.astype(np.int8)) for x in (split, kind))
+        out["_cls"] = pa.array(np.asarray(cut).astype(np.int16))
         return pa.RecordBatch.from_pydict(out)

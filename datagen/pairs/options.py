@@ -21,9 +21,25 @@ STORES = ("shards", "index")
 STORE_DEFAULT = {"store": "shards"}  # params record the store only when it is not the default
 
 
+def parse_angle_mix(mix) -> int:
+    """The number of angle bins of an angle-balanced mix 'angle:W' (W degrees dividing 180); 0 for any other mix."""
+    if not (isinstance(mix, str) and mix.strip().startswith("angle:")):
+        return 0
+    width = mix.strip()[len("angle:"):]
+    try:
+        w = float(width)
+    except ValueError:
+        w = math.nan
+    if not (math.isfinite(w) and 0 < w <= 180 and w == int(w) and 180 % int(w) == 0):
+        raise DatagenError(f"--overlap-mix {mix!r}: angle:W takes a bin width W in whole degrees that divides 180 "
+                           "(e.g. angle:10, angle:1)")
+    return 180 // int(w)
+
+
 def parse_overlap_mix(mix: str | Mapping[str, float] | None) -> dict[str, float] | None:
-    """None for 'natural'; otherwise weights {large, small, none} summing to 1."""
-    if mix is None or (isinstance(mix, str) and mix.strip() in ("", "natural")):
+    """None for 'natural' and the angle-balanced mixes (no class weights: parse_angle_mix); otherwise
+    weights {large, small, none} summing to 1."""
+    if mix is None or (isinstance(mix, str) and mix.strip() in ("", "natural")) or parse_angle_mix(mix):
         return None
     if isinstance(mix, str) and mix.strip() == "balanced":
         return {c: 1.0 / 3.0 for c in geo.OVERLAP_CLASSES}
@@ -93,10 +109,16 @@ class PairParams:
     test_pairs: int = 1000
     seed: int = 0
     thresholds: tuple | None = None  # (large, none) with --overlap-by fraction; None: the angle rule
+    angle_bins: int = 0  # --overlap-mix angle:W: 180 / W bins of the geodesic angle, the cuts' class; 0: overlap class
+
+    @property
+    def classes(self) -> int:
+        """The cuts' class dimension: the angle bins of an angle-balanced mix, else the 3 overlap classes."""
+        return self.angle_bins or len(geo.OVERLAP_CLASSES)
 
     @property
     def factor(self) -> int:
-        return 1 if self.weights is None else CANDIDATE_FACTOR
+        return 1 if self.weights is None and not self.angle_bins else CANDIDATE_FACTOR
 
     @property
     def weight_map(self) -> dict | None:
@@ -124,7 +146,8 @@ def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=No
                       None if pairs_per_pano is None else int(pairs_per_pano),
                       None if cross_pairs_per_pano is None else int(cross_pairs_per_pano),
                       None if weights is None else tuple(weights[c] for c in geo.OVERLAP_CLASSES),
-                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed), thresholds)
+                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed), thresholds,
+                      parse_angle_mix(overlap_mix))
 
 
 def overlap_rule(overlap_by, overlap_thresholds) -> tuple | None:

@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 
 from datagen import DatagenError, storage
-from datagen.pairs.cuts import cell_counts
+from datagen.pairs.labels import class_counts
 from datagen.pairs.work import RUN_BATCH, open_batches, work_path
 from datagen.shards.index import crc_problem, sample_jsons
 from datagen.shards.layout import SPLITS
@@ -110,8 +110,7 @@ def write_part_unit(unit: tuple) -> dict:
         nonlocal counts
         for split, pos0, slices in groups:
             rows = read_rows(slices)
-            code = [rows.column(k).to_numpy().astype(np.int64) for k in ("_split", "_kind", "_cls")]
-            counts += cell_counts(*code)
+            counts += class_counts(rows)
             yield final_rows(rows, split, pos0, shard_size, run, index)
 
     rec = write_part(storage.join(data_dir, rel), schema, tables())

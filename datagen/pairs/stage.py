@@ -257,7 +257,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
             if not work.complete(out[u], stamp)]
     peaks = {"draw": max(((r["vm_hwm"], r["candidates"], r["pid"]) for r in _map(draw, todo, label="pair units",
                                                                                   **run)), default=(0, 0, 0))}
-    counts = np.zeros((1 << STRATA_BITS, 2, 2, 3), np.int64)
+    counts = np.zeros((1 << STRATA_BITS, 2, 2, pp.classes), np.int64)
     stats: dict = {}
     test_list: set = set()
     unit_seconds = {"select": 0.0, "labels": 0.0}
@@ -270,7 +270,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         counts += np.asarray(r["counts"], np.int64)
         stats = merge_stats(stats, r["stats"])
         test_list.update(r["test_scenes"])
-    keep = plan_run(counts, stats, pp, rule, notes).reshape(1 << bits, -1, 2, 2, 3)  # bucket, its strata, split, kind, class
+    # bucket, its strata, split, kind, class (overlap class or angle bin)
+    keep = plan_run(counts, stats, pp, rule, notes).reshape(1 << bits, -1, 2, 2, pp.classes)
 
     # 4. shuffle each bucket
     runs = [work.work_path(data_dir, "runs", b) for b in range(1 << bits)]

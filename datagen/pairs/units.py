@@ -30,10 +30,9 @@ import pyarrow.parquet as pq
 from datagen import DatagenError, storage
 from datagen.pairs import cells
 from datagen.pairs.candidates import Candidates, unit_candidates, view_ids
-from datagen.pairs.cuts import (STRATA_BITS, bucket_of, cell_counts, key_order, kept_in_order, plan_run,
-                                stratum_counts)
+from datagen.pairs.cuts import STRATA_BITS, bucket_of, key_order, kept_in_order, plan_run, stratum_counts
 from datagen.pairs.fractions import fill_fractions
-from datagen.pairs.labels import COMPACT, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, numeric_columns
+from datagen.pairs.labels import COMPACT, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, class_counts, numeric_columns
 from datagen.pairs.options import check_output_options, pair_params
 from datagen.pairs.split import scene_keys, test_rule
 from datagen.pairs.work import RUN_BATCH, Readers, Runs, one_chunk, open_batches, peak_rss, unit_result, \
@@ -151,7 +150,7 @@ def draw(unit: tuple) -> dict:
     t0 = time.process_time()
     c, views, ids = sorted_candidates(table, table.column("_core").to_numpy(), params, rule)
     t1 = time.process_time()
-    labeller = Labeller(table, views, ids, params.thresholds)
+    labeller = Labeller(table, views, ids, params.thresholds, params.angle_bins)
     del table  # what labels need of it, the labeller holds
     n, fine = len(c.key), 1 << (bits + FINE_BITS)
     starts = np.searchsorted(bucket_of(c.key, bits + FINE_BITS), np.arange(fine + 1))
@@ -170,7 +169,7 @@ def draw(unit: tuple) -> dict:
 
     def result():  # for the driver; "seconds" for benchmarks only, never in an output
         seconds["write"] = time.process_time() - c0 - sum(seconds.values())
-        return {"counts": stratum_counts(c.key, c.split, c.kind, c.cls).tolist(), "stats": c.stats,
+        return {"counts": stratum_counts(c.key, c.split, c.kind, c.cls, params.classes).tolist(), "stats": c.stats,
                 "test_scenes": c.test_scenes, "views": n_views, "candidates": n, "seconds": seconds}
 
     layout = np.searchsorted(cuts, starts).astype("<i8")  # first batch of each fine key range, then the end
@@ -300,11 +299,11 @@ def pair_views(views: pa.Table, *, max_translation=None, min_translation=None, p
     notes: list[str] = []
     rule = test_rule(scene_keys(views), test_scenes, params, notes)
     c, cols, ids = sorted_candidates(views, np.ones(views.num_rows, bool), params, rule)
-    labeller = Labeller(views, cols, ids, params.thresholds)
+    labeller = Labeller(views, cols, ids, params.thresholds, params.angle_bins)
     schema = labeller.batch(c, 0, 0).schema
     rows = pa.Table.from_batches([labeller.batch(c, w, min(len(c.key), w + LABEL_ROWS))
                                   for w in range(0, len(c.key), LABEL_ROWS)], schema=schema)
-    keep = plan_run(stratum_counts(c.key, c.split, c.kind, c.cls), c.stats, params, rule, notes)
+    keep = plan_run(stratum_counts(c.key, c.split, c.kind, c.cls, params.classes), c.stats, params, rule, notes)
     idx = kept_in_order(c.key, c.split, c.kind, c.cls, keep, 0, params.seed)
     rows = fill_fractions(rows.take(pa.array(idx)))
     n_train = int(np.sum(c.split[idx] == 0))
@@ -314,5 +313,5 @@ def pair_views(views: pa.Table, *, max_translation=None, min_translation=None, p
         for name in INDEX_COLUMNS:
             out = out.append_column(name, t.column(name))
         parts.append(out)
-    counts = cell_counts(c.split[idx], c.kind[idx], c.cls[idx])
+    counts = class_counts(rows)
     return PairTable(pa.concat_tables(parts).combine_chunks(), counts_doc(counts), c.test_scenes, notes)
