@@ -17,20 +17,23 @@ from typing import Mapping
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from datagen import DatagenError
 from datagen import geometry as geo
 from datagen.pairs.candidates import Candidates, ViewIds
+from datagen.pairs.fractions import fraction_arrays, fraction_classes, pair_fractions
 from datagen.shards.layout import SPLITS
 from datagen.shards.layout import VIEW_CAMERA_COLUMNS
-from datagen.shards.pairs import (CAMERA_COLUMNS, CAMERA_VIEW_COLUMN, CRC_COLUMNS, INDEX_COLUMNS, LABEL_SCHEMA,
-                                  list_column, overlap_names)
+from datagen.shards.pairs import (CAMERA_COLUMNS, CAMERA_VIEW_COLUMN, CRC_COLUMNS, FRACTION_COLUMNS, INDEX_COLUMNS,
+                                  LABEL_SCHEMA, list_column, overlap_names)
 
 CHUNK = 1 << 18  # pairs per block: keeps the (m, 3, 3) temporaries in cache
 LABEL_ROWS = 16384  # candidates labelled at once
 # the numeric view columns labels and selection read (the string ones stay Arrow)
 NUMERIC_VIEW_COLUMNS = ("yaw_deg", "pitch_deg", "roll_deg", "world_yaw_deg", "east_m", "north_m", "up_m")
-# What the cuts need of a candidate: its order key, split, kind and overlap class (never written out).
+# What the cuts need of a candidate: its order key, split, kind and class (its overlap class, or its
+# angle bin under an angle-balanced mix; never written out).
 COMPACT = ("_key", "_split", "_kind", "_cls")
 # Labeller.batch's columns, in order: the labels (no pair_id yet), the views' crc32 and where their
 # JPEGs lie (pairs.parquet columns), the compact ones.
@@ -77,6 +80,12 @@ def angle_classes(angle_deg: np.ndarray) -> np.ndarray:
     return np.where(a < geo.LARGE_MAX_DEG, large, np.where(a <= geo.SMALL_MAX_DEG, small, none)).astype(np.int64)
 
 
+def angle_bins(angle_deg: np.ndarray, bins: int) -> np.ndarray:
+    """Bin of each geodesic angle among `bins` equal bins of [0, 180] (180 itself in the last), int16."""
+    a = np.asarray(angle_deg, np.float64).reshape(-1)
+    return np.clip(np.floor(a * (bins / 180.0)), 0, bins - 1).astype(np.int16)
+
+
 def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np.ndarray, rotations: np.ndarray,
                    pano_code: np.ndarray, enu: np.ndarray) -> dict[str, np.ndarray]:
     """The numeric label columns (no ids, no overlap class name) for pairs of rows (view1[k], view2[k]).
@@ -116,11 +125,23 @@ def numeric_labels(views: Mapping[str, np.ndarray], view1: np.ndarray, view2: np
     }
 
 
+def class_counts(rows) -> np.ndarray:
+    """Label rows per (split, kind, overlap class) (2, 2, 3), from their _split, _kind and overlap
+    columns: the overlap class, whatever class the cuts used (an angle-balanced mix cuts by angle bin)."""
+    split, kind = (rows.column(k).to_numpy().astype(np.int64) for k in ("_split", "_kind"))
+    ov = pc.index_in(rows.column("overlap"), value_set=pa.array(geo.OVERLAP_CLASSES)).to_numpy(zero_copy_only=False)
+    return np.bincount((split * 2 + kind) * 3 + ov.astype(np.int64), minlength=12).reshape(2, 2, 3)
+
+
 class Labeller:
     """Label rows for windows of one unit's candidates, from its views (Arrow table + numpy columns)."""
 
-    def __init__(self, table: pa.Table, views: dict, ids: ViewIds):
-        self.views, self.ids = views, ids
+    def __init__(self, table: pa.Table, views: dict, ids: ViewIds, thresholds: tuple | None = None,
+                 angle_bins: int = 0):
+        """thresholds: (large, none) for --overlap-by fraction (every candidate's fractions computed
+        and its class taken from them); None for the angle rule (the fractions left null here, for
+        the shuffle to fill in for the kept pairs: datagen.pairs.fractions.fill_fractions)."""
+        self.views, self.ids, self.thresholds, self.angle_bins = views, ids, thresholds, angle_bins
         self.rot = view_rotations(views)
         self.enu = view_positions(views)
         self.col = {n: table.column(n).combine_chunks() for n in ("view_id", "pano_id", "shard")}
@@ -137,10 +158,30 @@ class Labeller:
         """Rows lo..hi of the candidates (CANDIDATE_COLUMNS); their overlap class also goes into c.cls."""
         v1, v2 = c.view1[lo:hi], c.view2[lo:hi]
         num = numeric_labels(self.views, v1, v2, self.rot, self.ids.pano_code, self.enu)
-        cls = angle_classes(num["angle_deg"]).astype(np.int8)
-        c.cls[lo:hi] = cls
         split, kind = c.split[lo:hi], c.kind[lo:hi]
         r1, r2 = pa.array(v1), pa.array(v2)
+        cameras = {}
+        for name in CAMERA_COLUMNS:  # the view's own camera, as views.parquet holds it
+            field = LABEL_SCHEMA.field(name)
+            rows = r1 if "1" in name else r2
+            src = self.camera[CAMERA_VIEW_COLUMN[name]]
+            cameras[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)
+        if self.thresholds is None:
+            cls = angle_classes(num["angle_deg"]).astype(np.int8)
+            fractions = [pa.nulls(hi - lo, pa.float64())] * 2
+        else:
+            o12, o21, ok = pair_fractions({"rotation": num["rotation"], **cameras})
+            if not ok.all():
+                j = int(np.flatnonzero(~ok)[0])
+                raise DatagenError(
+                    f"--overlap-by fraction: view {self.col['view_id'][int(v1[j])].as_py()} or "
+                    f"{self.col['view_id'][int(v2[j])].as_py()} is not a pinhole with a camera (its lens: "
+                    f"{cameras['camera1_model'][j].as_py()}, {cameras['camera2_model'][j].as_py()}); the overlap "
+                    "of other lenses takes the grid method at 15-300 pairs/s: use --overlap-by angle")
+            cls = fraction_classes(o12, o21, self.thresholds)
+            fractions = fraction_arrays(o12, o21)
+        cut = cls if not self.angle_bins else angle_bins(num["angle_deg"], self.angle_bins)
+        c.cls[lo:hi] = cut
         scene = self.ids.scene
         strings = {"view1": (self.col["view_id"], r1), "view2": (self.col["view_id"], r2),
                    "pano1": (self.col["pano_id"], r1), "pano2": (self.col["pano_id"], r2),
@@ -151,10 +192,10 @@ class Labeller:
             name = field.name
             if name == "pair_id":
                 continue
-            if name in CAMERA_COLUMNS:  # the view's own camera, as views.parquet holds it
-                rows = r1 if "1" in name else r2
-                src = self.camera[CAMERA_VIEW_COLUMN[name]]
-                out[name] = pa.nulls(len(rows), field.type) if src is None else src.take(rows).cast(field.type)
+            if name in CAMERA_COLUMNS:
+                out[name] = cameras[name]
+            elif name in FRACTION_COLUMNS:
+                out[name] = fractions[FRACTION_COLUMNS.index(name)]
             elif name in strings:
                 src, rows = strings[name]
                 out[name] = src.take(rows)
@@ -174,5 +215,6 @@ class Labeller:
             out[f"view{j}_offset"] = pa.array(self.off.take(rows))
             out[f"view{j}_size"] = pa.array(self.size.take(rows))
         out["_key"] = pa.array(c.key[lo:hi], pa.uint64())
-        out["_split"], out["_kind"], out["_cls"] = (pa.array(x.astype(np.int8)) for x in (split, kind, cls))
+        out["_split"], out["_kind"] = (pa.array(x.astype(np.int8)) for x in (split, kind))
+        out["_cls"] = pa.array(np.asarray(cut).astype(np.int16))
         return pa.RecordBatch.from_pydict(out)

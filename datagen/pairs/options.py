@@ -13,6 +13,7 @@ from typing import Mapping
 
 from datagen import DatagenError
 from datagen import geometry as geo
+from datagen.pairs.fractions import OVERLAP_BY, parse_thresholds
 from datagen.runtime import seeding
 
 CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural
@@ -20,9 +21,25 @@ STORES = ("shards", "index")
 STORE_DEFAULT = {"store": "shards"}  # params record the store only when it is not the default
 
 
+def parse_angle_mix(mix) -> int:
+    """The number of angle bins of an angle-balanced mix 'angle:W' (W degrees dividing 180); 0 for any other mix."""
+    if not (isinstance(mix, str) and mix.strip().startswith("angle:")):
+        return 0
+    width = mix.strip()[len("angle:"):]
+    try:
+        w = float(width)
+    except ValueError:
+        w = math.nan
+    if not (math.isfinite(w) and 0 < w <= 180 and w == int(w) and 180 % int(w) == 0):
+        raise DatagenError(f"--overlap-mix {mix!r}: angle:W takes a bin width W in whole degrees that divides 180 "
+                           "(e.g. angle:10, angle:1)")
+    return 180 // int(w)
+
+
 def parse_overlap_mix(mix: str | Mapping[str, float] | None) -> dict[str, float] | None:
-    """None for 'natural'; otherwise weights {large, small, none} summing to 1."""
-    if mix is None or (isinstance(mix, str) and mix.strip() in ("", "natural")):
+    """None for 'natural' and the angle-balanced mixes (no class weights: parse_angle_mix); otherwise
+    weights {large, small, none} summing to 1."""
+    if mix is None or (isinstance(mix, str) and mix.strip() in ("", "natural")) or parse_angle_mix(mix):
         return None
     if isinstance(mix, str) and mix.strip() == "balanced":
         return {c: 1.0 / 3.0 for c in geo.OVERLAP_CLASSES}
@@ -91,10 +108,17 @@ class PairParams:
     mix: str = "natural"
     test_pairs: int = 1000
     seed: int = 0
+    thresholds: tuple | None = None  # (large, none) with --overlap-by fraction; None: the angle rule
+    angle_bins: int = 0  # --overlap-mix angle:W: 180 / W bins of the geodesic angle, the cuts' class; 0: overlap class
+
+    @property
+    def classes(self) -> int:
+        """The cuts' class dimension: the angle bins of an angle-balanced mix, else the 3 overlap classes."""
+        return self.angle_bins or len(geo.OVERLAP_CLASSES)
 
     @property
     def factor(self) -> int:
-        return 1 if self.weights is None else CANDIDATE_FACTOR
+        return 1 if self.weights is None and not self.angle_bins else CANDIDATE_FACTOR
 
     @property
     def weight_map(self) -> dict | None:
@@ -102,8 +126,10 @@ class PairParams:
 
 
 def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=None, cross_pairs_per_pano=None,
-                overlap_mix="natural", test_pairs=1000, seed=0) -> PairParams:
+                overlap_mix="natural", overlap_by="angle", overlap_thresholds=None, test_pairs=1000,
+                seed=0) -> PairParams:
     weights = parse_overlap_mix(overlap_mix)
+    thresholds = overlap_rule(overlap_by, overlap_thresholds)
     if max_translation is not None and not (math.isfinite(max_translation) and max_translation > 0):
         raise DatagenError(f"--max-translation must be > 0 (got {max_translation})")
     if min_translation is not None:
@@ -120,7 +146,20 @@ def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=No
                       None if pairs_per_pano is None else int(pairs_per_pano),
                       None if cross_pairs_per_pano is None else int(cross_pairs_per_pano),
                       None if weights is None else tuple(weights[c] for c in geo.OVERLAP_CLASSES),
-                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed))
+                      mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed), thresholds,
+                      parse_angle_mix(overlap_mix))
+
+
+def overlap_rule(overlap_by, overlap_thresholds) -> tuple | None:
+    """--overlap-by and --overlap-thresholds: (large, none) for the fraction rule, None for the angle rule."""
+    if overlap_by not in OVERLAP_BY:
+        raise DatagenError(f"--overlap-by {overlap_by!r}: expected one of {', '.join(OVERLAP_BY)}")
+    if overlap_by == "angle":
+        if overlap_thresholds is not None and str(overlap_thresholds).strip():
+            raise DatagenError("--overlap-thresholds needs --overlap-by fraction (the angle rule's are "
+                               f"{geo.LARGE_MAX_DEG:g} and {geo.SMALL_MAX_DEG:g} degrees)")
+        return None
+    return parse_thresholds(overlap_thresholds)
 
 
 def check_output_options(shard_size, store) -> None:

@@ -160,9 +160,10 @@ def check_pairs_folder(path) -> None:
 
 @locks.locks_output("data_dir", command="pair", option="DIR")
 def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_per_pano=None,
-                 cross_pairs_per_pano=None, overlap_mix="natural", test_pairs=1000, test_scenes=None,
-                 shard_size=1000, seed=0, workers=None, overwrite=False, executor="local", ray_address=None,
-                 progress=True, store="shards", unit_views=UNIT_VIEWS, bucket_pairs=BUCKET_PAIRS) -> PairSummary:
+                 cross_pairs_per_pano=None, overlap_mix="natural", overlap_by="angle", overlap_thresholds=None,
+                 test_pairs=1000, test_scenes=None, shard_size=1000, seed=0, workers=None, overwrite=False,
+                 executor="local", ray_address=None, progress=True, store="shards", unit_views=UNIT_VIEWS,
+                 bucket_pairs=BUCKET_PAIRS) -> PairSummary:
     """Pair the views of DIR (written by `datagen render`) into pair shards and pairs.parquet."""
     t0 = time.perf_counter()
     seed, workers = seeding.check_seed(seed), ex.check_workers(workers)
@@ -172,7 +173,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
     check_output_options(shard_size, store)
     pp = pair_params(max_translation=max_translation, min_translation=min_translation,
                      pairs_per_pano=pairs_per_pano, cross_pairs_per_pano=cross_pairs_per_pano,
-                     overlap_mix=overlap_mix, test_pairs=test_pairs, seed=seed)  # bad options: before reading
+                     overlap_mix=overlap_mix, overlap_by=overlap_by, overlap_thresholds=overlap_thresholds,
+                     test_pairs=test_pairs, seed=seed)  # bad options: before reading
     test_spec = parse_test_scenes(test_scenes)
     if not views_path.exists():
         raise DatagenError(f"{views_path}: does not exist (run `datagen render` first)")
@@ -212,6 +214,9 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
               "overlap_mix": overlap_mix if isinstance(overlap_mix, str) else dict(overlap_mix),
               "test_pairs": int(test_pairs), "test_scenes": test_spec, "shard_size": int(shard_size),
               "seed": int(seed), "views_sha256": sha256_file(views_path)}
+    if pp.thresholds is not None:  # recorded only off the default, so the angle rule's params (and token) stay
+        params["overlap_by"] = "fraction"
+        params["overlap_thresholds"] = dict(zip(("large", "none"), pp.thresholds))
     if store != "shards":
         params["store"] = store
     # in every row and sample, so a reader sees a re-pair under it; the store moves bytes, not samples
@@ -252,7 +257,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
             if not work.complete(out[u], stamp)]
     peaks = {"draw": max(((r["vm_hwm"], r["candidates"], r["pid"]) for r in _map(draw, todo, label="pair units",
                                                                                   **run)), default=(0, 0, 0))}
-    counts = np.zeros((1 << STRATA_BITS, 2, 2, 3), np.int64)
+    counts = np.zeros((1 << STRATA_BITS, 2, 2, pp.classes), np.int64)
     stats: dict = {}
     test_list: set = set()
     unit_seconds = {"select": 0.0, "labels": 0.0}
@@ -265,7 +270,8 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         counts += np.asarray(r["counts"], np.int64)
         stats = merge_stats(stats, r["stats"])
         test_list.update(r["test_scenes"])
-    keep = plan_run(counts, stats, pp, rule, notes).reshape(1 << bits, -1, 2, 2, 3)  # bucket, its strata, split, kind, class
+    # bucket, its strata, split, kind, class (overlap class or angle bin)
+    keep = plan_run(counts, stats, pp, rule, notes).reshape(1 << bits, -1, 2, 2, pp.classes)
 
     # 4. shuffle each bucket
     runs = [work.work_path(data_dir, "runs", b) for b in range(1 << bits)]
