@@ -12,23 +12,15 @@ It is a function of rotation only: exact for two views of one panorama (they sha
 views of two panoramas it is the overlap at infinite depth (the translation is ignored), which is
 what the panoramas' distant content shows and an upper bound on what near content shares.
 
-Two methods:
-- `exact` (both cameras pinhole): camera 2's image is the cone of four half-spaces through its
-  centre, n_k . d2 >= 0 (left, right, top, bottom edges); together they imply z2 >= 0, so rays
-  behind camera 2 are excluded without a special case. In camera 1 they are (R_rel^T n_k) . d1 >= 0,
-  and on image 1's plane (d1 = (x, y, 1), every ray of image 1 has z1 > 0) each is a half-plane.
-  Image 1's rectangle clipped by the four (Sutherland-Hodgman, at most 8 vertices) is the overlap
-  polygon exactly; its area over the rectangle's is the fraction (pixels are affine in x, y).
-- `grid` (any lens): image 1 divided into grid x grid equal cells, each split along its diagonal
-  into two triangles. At every node a value that is > 0 exactly where the node's ray lands inside
-  image 2 (a pinhole's: the least signed distance to its four edge planes, linear in the ray;
-  another lens's: the pixel distance to image 2's nearest edge, -1 off its valid field), and one
-  that is > 0 where the node has a ray at all. The boundary crosses a triangle's edges where the
-  value changes sign: for a pinhole pair at the linear estimate (exact there: both values are
-  linear in the pixel), otherwise found on the true value by Illinois steps along the edge; the
-  triangle's share is then the corner those crossings cut off. The error is where the boundary
-  curves or turns a corner inside a triangle: against the exact fraction (pinhole) and a 256-grid
-  (the other lenses) it is measured in tests/test_overlap.py and stated in docs/renderer.md.
+Two methods (the details at `_exact` and `_grid`; their measured errors in docs/renderer.md):
+- `exact` (both cameras pinhole): camera 2's image is the cone of four half-spaces n_k . d2 >= 0
+  through its centre (they imply z2 >= 0: rays behind camera 2 drop out without a special case);
+  on image 1's plane each is a half-plane, and the overlap is image 1's rectangle cut by the four,
+  its area by Green's theorem over the boundary lines (pixels are affine in x, y on that plane).
+- `grid` (any lens): image 1 in grid x grid cells, each two triangles; at every node a value that is
+  > 0 exactly where its ray lands inside image 2, the boundary found on each triangle edge where the
+  value changes sign (linear for pinhole pairs, else Illinois steps on the true value), and each
+  triangle's share the corner those crossings cut off.
 
 Cameras come as `Cameras`: one lens model, per-pair arrays of sizes, intrinsics and parameters.
 """
@@ -132,11 +124,9 @@ def _checked(cams1: Cameras, cams2: Cameras, r_rel, method: str, grid: int) -> t
     """The rotations (m, 3, 3) and whether the exact method applies, after the checks of the inputs."""
     if method not in METHODS:
         raise DatagenError(f"overlap method {method!r}: use {', '.join(METHODS)}")
-    m = len(cams1)
-    if len(cams2) != m:
-        raise DatagenError(f"{m} cameras 1 and {len(cams2)} cameras 2")
-    r = _rotations(r_rel, m)
-    pinholes = cams1.model == cams2.model == "pinhole"
+    if len(cams2) != len(cams1):
+        raise DatagenError(f"{len(cams1)} cameras 1 and {len(cams2)} cameras 2")
+    r, pinholes = _rotations(r_rel, len(cams1)), cams1.model == cams2.model == "pinhole"
     if method == "exact" and not pinholes:
         raise DatagenError(f"the exact overlap is for pinhole pairs ({cams1.model}, {cams2.model}): use grid")
     if int(grid) < 1:
@@ -145,8 +135,8 @@ def _checked(cams1: Cameras, cams2: Cameras, r_rel, method: str, grid: int) -> t
 
 
 def _exact_chunks(cams1: Cameras, cams2: Cameras, r: np.ndarray, both: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The exact shares of image 1 in image 2 and (with `both`, else zeros) of image 2 in image 1, CHUNK
-    pairs at a time; pairs whose overlap is all or nothing (`_all_or_nothing`) skip the clip."""
+    """The exact shares of image 1 in image 2 and (`both`, else zeros) the reverse, CHUNK pairs at a
+    time; pairs whose overlap is all or nothing (`_all_or_nothing`) skip the clip."""
     m = len(cams1)
     f12, f21 = np.zeros(m), np.zeros(m)
     for a in range(0, m, CHUNK):
@@ -197,10 +187,8 @@ def _edges(c: Cameras) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
 
 
 def _all_or_nothing(c1: Cameras, c2: Cameras, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(empty, whole) per pinhole pair, decided from image 1's four corners alone: on image 1's plane
-    each of camera 2's half-spaces is a half-plane, so the rectangle (the corners' hull) lies outside
-    one of them when all four corners do (share 0), and inside all when every corner is strictly
-    inside every one (share 1). Pairs that are neither go through the clip."""
+    """(empty, whole) per pinhole pair from image 1's four corners: the rectangle is outside one of
+    camera 2's half-planes when all four corners are (share 0), inside all when every corner is (1)."""
     xs = ((-0.5 - c1.cx) / c1.fx, (c1.width - 0.5 - c1.cx) / c1.fx)
     ys = ((-0.5 - c1.cy) / c1.fy, (c1.height - 0.5 - c1.cy) / c1.fy)
     empty = np.zeros(len(c1), bool)
