@@ -73,6 +73,8 @@ def test_order_is_independent_of_the_labels(tmp_path, streets_dir, mix, units):
             if w is not None:  # 6 seeds x 4 mixes: at most 1.4 pairs off w * n; verify allows < 5
                 assert all(abs(got[c] - w[c] * n) < 3.5 for c in got), (split, kind, got)
     assert not _pair_problems(d)
+    text = str(dataset_stats(d, write_png=False))
+    assert "p = " in text and "ORDER DEPENDS" not in text
 
 
 @pytest.mark.parametrize("mix", ["natural", "large=0.8,small=0.1,none=0.1"])
@@ -129,12 +131,7 @@ def test_stats_and_verify_flag_an_order_that_depends_on_the_labels(tmp_path, str
     assert "ORDER DEPENDS ON THE LABELS" in text
     o = order_report(pq.read_table(d / "pairs.parquet").to_pydict())["train"]
     assert o.p < ALPHA and o.worst().label in ("overlap", "angle")
-    # the same data in a random order passes
-    good = copy_dir(streets_dir, tmp_path / "good")
-    pair_dataset(good, workers=1, overlap_mix="large=0.8,small=0.1,none=0.1", **SMALL, **KW)
-    assert not _pair_problems(good)
-    assert "p = " in str(dataset_stats(good, write_png=False)) and "ORDER DEPENDS" not in str(
-        dataset_stats(good, write_png=False))
+    # the same pairing in a random order passes: test_order_is_independent_of_the_labels[many-large=0.8,...]
 
 
 def test_verify_checks_the_recorded_mix_shares(tmp_path, streets_dir):

@@ -42,9 +42,10 @@ def test_units_and_buckets_never_change_the_pairs(tmp_path, streets_dir, monkeyp
     pair_dataset(many, workers=1, **SMALL, **kw)
     assert len(draws) >= 8 and len(shuffles) >= 8  # really split up
     monkeypatch.undo()
-    two = copy_dir(streets_dir, tmp_path / "two")
-    pair_dataset(two, workers=2, **SMALL, **kw)
-    assert parquet_bytes(many) == parquet_bytes(two)
+    if mix != "natural":  # 2 workers on the natural mix: test_shard_store_bytes_do_not_depend_on_units
+        two = copy_dir(streets_dir, tmp_path / "two")
+        pair_dataset(two, workers=2, **SMALL, **kw)
+        assert parquet_bytes(many) == parquet_bytes(two)
     a, b = pq.read_table(one / "pairs.parquet"), pq.read_table(many / "pairs.parquet")
     assert a.num_rows > 4000 and a.equals(b)
     assert not (many / WORK_DIR).exists()
