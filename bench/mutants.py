@@ -341,6 +341,13 @@ MUTANTS = [
        ("h[0:len(name)] = name", "h[0:min(len(name), 100)] = name[:100]")], ("tests/test_tar.py",)),
     m("run-token-unchecked", "the loader takes samples of another pair run (the folder re-paired under it)",
       [("elif got != want:", "elif False:")], ("tests/test_concurrent_repair.py", *INDEX_TESTS)),
+    m("repair-marks-after-removing", "a re-pair removes the old pair shards before dataset.json records the new run",
+      [('    manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "run": token, "shards": []})\n'
+        '    for rel in existing:', "    for rel in existing:"),
+       ("        remove_temporaries(folder)\n    for r in _map(write_shard_unit",
+        '        remove_temporaries(folder)\n    manifest.update_dataset(data_dir, "pair", {"status": "writing", '
+        '"params": params, "run": token, "shards": []})\n    for r in _map(write_shard_unit')],
+      ("tests/test_concurrent_repair.py",)),
     m("loader-writing-status-unchecked", "the shard-store loader reads a folder whose pair stage is still writing",
       [('doc = manifest.check_finished(folder, "pair", what="the loader")', "doc = manifest.read_dataset(folder)")],
       LOADER_TESTS),

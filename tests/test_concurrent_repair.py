@@ -22,7 +22,7 @@ import pytest
 
 from datagen import DatagenError
 from datagen.loader import PairLoader
-from datagen.loader.sources import DatasetChanged
+from datagen.loader.sources import DatasetChanged, PairRun, check_run
 from datagen.pairs.stage import pair_dataset
 from datagen.views.render import render_dataset
 
@@ -113,3 +113,29 @@ def test_repair_while_reading_never_mixes(rendered, tmp_path):
     with pytest.raises(DatasetChanged, match="re-paired while this loader read it"):
         list(ld)  # and it stays stopped
     assert len(list(PairLoader(d, batch_size=2, image_size=32, num_workers=0, world_size=1))) > 0  # a new one reads
+
+
+@pytest.mark.parametrize("store", ["shards", "index"])
+def test_a_repair_marks_the_new_run_before_a_shard_goes(rendered, tmp_path, monkeypatch, store):
+    """Every pair shard the re-pair removes goes after dataset.json records the new run as writing:
+    a loader that finds a shard gone then reads the change and stops (DatasetChanged), instead of
+    counting the shard corrupt and padding the epoch with repeats of the old run's samples."""
+    from datagen.shards import manifest
+    d = tmp_path / "d"
+    shutil.copytree(rendered, d)
+    pair_dataset(d, seed=0, **PAIR)
+    old = manifest.read_dataset(d)["pair"]["run"]
+    import datagen.pairs.stage as stage
+    real, seen = stage.remove, []
+
+    def remove(path):
+        if str(path).endswith(".tar"):
+            s = manifest.read_dataset(d)["pair"]
+            seen.append((s["status"], s["run"] != old))
+        return real(path)
+
+    monkeypatch.setattr(stage, "remove", remove)
+    pair_dataset(d, seed=1, overwrite=True, store=store, **PAIR)
+    assert seen and set(seen) == {("writing", True)}, seen
+    with pytest.raises(DatasetChanged, match="re-paired while this loader read it"):
+        check_run(PairRun(str(d), old))

@@ -142,7 +142,7 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
                 counters.events.append((f, f"{f}: unreadable ({why}): {n} sample(s) of {url} {start}..{stop - 1} "
                                            "skipped, replaced by repeats"))
         if pending:
-            last = _first_sample(rows, reader, src, fallback)
+            last = _first_sample(rows, reader, src, fallback, run)
             for _ in range(pending):
                 counters.add("padded_samples")
                 yield last
@@ -150,8 +150,9 @@ def read_index_samples(pieces: Iterable[tuple[str, int, int]], counters: Counter
         reader.close()
 
 
-def _first_sample(rows: PairRows, reader: ViewReader, src: IndexSource, urls: Sequence[str]):
-    """Nothing readable in a worker's range: borrow the first good sample of any shard."""
+def _first_sample(rows: PairRows, reader: ViewReader, src: IndexSource, urls: Sequence[str], run: PairRun | None):
+    """Nothing readable in a worker's range: borrow the first good sample of any shard (none anywhere
+    while the folder is re-paired: DatasetChanged)."""
     for url in urls:
         rel, row0, count = src.shards[url]
         try:
@@ -163,4 +164,5 @@ def _first_sample(rows: PairRows, reader: ViewReader, src: IndexSource, urls: Se
         for i, s in enumerate(pair_samples(cols, reader)):
             if not (s.lost or s.bad):
                 return f"{src.pairs} row {row0 + i} ({s.where})", s.key, s.parts
-    raise DatagenError("no readable sample in any shard")
+    check_run(run)
+    raise DatagenError(f"{src.pairs}: no readable sample in any of its {len(urls)} shards")

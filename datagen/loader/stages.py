@@ -88,14 +88,15 @@ def read_samples(pieces: Iterable[tuple[str, int, int]], counters: Counters,
                 counters.add("padded_samples")
                 yield last
     if pending:
-        last = _first_sample(fallback)
+        last = _first_sample(fallback, run)
         for _ in range(pending):
             counters.add("padded_samples")
             yield last
 
 
-def _first_sample(urls: Sequence[str]) -> tuple[str, str, dict]:
-    """Nothing readable in a worker's range: borrow the first complete sample of any shard."""
+def _first_sample(urls: Sequence[str], run: PairRun | None = None) -> tuple[str, str, dict]:
+    """Nothing readable in a worker's range: borrow the first complete sample of any shard (none
+    anywhere while the folder is re-paired: DatasetChanged)."""
     for url in urls:
         try:
             with storage.open_stream(url) as f:
@@ -104,7 +105,8 @@ def _first_sample(urls: Sequence[str]) -> tuple[str, str, dict]:
             found = None
         if found is not None:
             return found
-    raise DatagenError("no readable sample in any shard")
+    check_run(run)
+    raise DatagenError(f"no readable sample in any shard ({len(urls)} of them, {urls[0] if urls else 'none'} first)")
 
 
 def shuffled(items: Iterable[Any], order: Sequence[int], skip: int = 0) -> Iterator[Any]:

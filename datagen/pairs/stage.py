@@ -311,13 +311,14 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         for j in "12":
             used.update(pc.unique(rows.column(f"view{j}_shard")).to_pylist())
     check_view_shards(data_dir, sorted(used), doc["render"], n_workers, digest=store == "shards")
+    # mark the plan before anything in the folder changes: a loader reading it sees the new run (and
+    # stops) before a shard goes, and an interrupted run's complete shards count on rerun
+    manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "run": token, "shards": []})
     for rel in existing:  # stale shards (another plan or store, or names this plan no longer has)
         if not same_plan or rel not in shard_rel or store != "shards":
             remove(data_dir / rel)
     for folder in (data_dir, data_dir / PAIRS_DIR):  # a killed run's temporaries: never merged
         remove_temporaries(folder)
-    # mark the plan before writing, so an interrupted run's complete shards count on rerun
-    manifest.update_dataset(data_dir, "pair", {"status": "writing", "params": params, "run": token, "shards": []})
     for r in _map(write_shard_unit, todo, label="pair shards", **run):
         done[r["path"]] = r
 
