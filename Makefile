@@ -39,7 +39,7 @@ mutants: install
 gpu: install
 	PY=$(PY) sh bench/gpu.sh
 
-# A CPU run that learns relative yaw, and its swapped / negated twins (~14 min on 2 quiet cores).
+# A CPU run that learns relative yaw, and its swapped / negated twins (~10 min on 2 quiet cores).
 learn: install
 	$(PY) bench/learn.py --out learn-out
 
