@@ -12,11 +12,24 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
+import signal
 import socket
 import uuid
 from pathlib import Path
 
 import pytest
+
+
+def pytest_configure(config):
+    """The interrupt tests send SIGINT / SIGHUP to the commands they start, as a terminal would. A
+    suite started in the background (`cmd &` ignores SIGINT) or under nohup (SIGHUP) would pass the
+    ignored signals on to every command, and those tests would wait for exits that never come: the
+    pytest process (not a worker that imports this module) takes them back; each child gets the
+    default at exec."""
+    for sig in (signal.SIGINT, signal.SIGHUP):
+        if signal.getsignal(sig) == signal.SIG_IGN:
+            signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
+
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_PANORAMAS = ROOT / "datagen" / "data" / "panoramas"

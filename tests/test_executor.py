@@ -121,7 +121,9 @@ def fail_while_another_runs(args) -> int:
         while not list(Path(folder).glob("start-*")) and time.monotonic() < deadline:
             time.sleep(0.01)
         raise ValueError("unit 0 is broken")
-    Path(folder, f"start-{i}").write_text(str(os.getpid()))
+    tmp = Path(folder, f".start-{i}")  # written, then renamed: unit 0 may fail (and this worker
+    tmp.write_text(str(os.getpid()))    # be ended) the moment the name appears
+    tmp.rename(Path(folder, f"start-{i}"))
     time.sleep(STOPPABLE_S)
     Path(folder, f"ran-{i}").touch()
     return i

@@ -261,3 +261,24 @@ def test_file_system_without_flock_warns_and_writes(tmp_path, monkeypatch):
         with output_lock(tmp_path, command="render"):
             assert (tmp_path / LOCK_NAME).exists()
     assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_a_holder_still_writing_itself_is_named(tmp_path):
+    """The lock file is locked but still empty (its holder between flock and write): the refusal
+    waits for the holder's record and names it, rather than 'another process'."""
+    import fcntl
+    import threading
+    out = tmp_path / "o"
+    out.mkdir()
+    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    record = json.dumps({"pid": 4242, "host": "elsewhere", "command": "render", "started": "now"}).encode()
+    writer = threading.Timer(0.1, lambda: os.pwrite(fd, record, 0))
+    writer.start()
+    try:
+        with pytest.raises(DatagenError, match=r"in use by datagen render \(pid 4242@elsewhere"):
+            with output_lock(out, command="pair"):
+                pass
+    finally:
+        writer.join()
+        os.close(fd)

@@ -22,6 +22,7 @@ import inspect
 import json
 import os
 import socket
+import time
 import uuid
 import warnings
 from pathlib import Path
@@ -128,6 +129,9 @@ def _local_lock(folder, holder: dict):
                     break
 
 
+HOLDER_WAITS = 50  # 10 ms reads of a locked, still empty lock file before it is "another process"
+
+
 def _flock(path: Path) -> int:
     """An open descriptor of `path` holding its exclusive flock; DatagenError naming the holder."""
     while True:
@@ -142,6 +146,11 @@ def _flock(path: Path) -> int:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = _parse(os.pread(fd, 4096, 0))
+            for _ in range(HOLDER_WAITS):  # a holder writes itself just after it locks: give it that moment
+                if holder is not None:
+                    break
+                time.sleep(0.01)
+                holder = _parse(os.pread(fd, 4096, 0))
             os.close(fd)
             raise _busy(path.parent, holder) from None
         except OSError as e:
