@@ -124,11 +124,13 @@ def _flat_note(mix: str, what: str, avail: np.ndarray, quota: np.ndarray, total:
     short = np.flatnonzero(quota < quota.max())
     if not len(short) and int(quota.sum()) == total:
         return None
+    head = f"--overlap-mix {mix}: {int(quota.sum())} {what} pairs of {total} asked, {int(quota.max())} per bin"
+    if not len(short):
+        return f"{head} in all {len(quota)} bins (the rest, under one a bin, left out: the bins stay equal)"
     w = 180 // len(quota)
     shown = ", ".join(f"{b * w}-{(b + 1) * w} deg: {int(avail[b])}" for b in short[:6]) + (" ..." if len(short) > 6 else "")
-    return (f"--overlap-mix {mix}: {int(quota.sum())} {what} pairs of {total} asked, {int(quota.max())} per bin; "
-            f"{len(short)} of {len(quota)} bins have fewer candidates and give all they have"
-            + (f" ({shown})" if len(short) else "") + ", the others make up the shortfall")
+    return (f"{head}; {len(short)} of {len(quota)} bins have fewer candidates and give all they have ({shown}), "
+            "the others make up the shortfall")
 
 
 def quotas(totals: np.ndarray, want: np.ndarray, weights: dict | None, test_pairs: int, mix: str,
