@@ -37,7 +37,7 @@ def candidates(streets_dir, tmp_path_factory):
     return pq.read_table(d / "pairs.parquet").to_pydict()
 
 
-@pytest.mark.parametrize("width", [10, 1])
+@pytest.mark.parametrize("width", [10, 1, 60])  # 60: three bins, as many as the overlap classes
 def test_histogram_is_flat_where_candidates_allow(tmp_path, streets_dir, candidates, width):
     d = copy_dir(streets_dir, tmp_path / "d")
     s = pair_dataset(d, workers=1, overlap_mix=f"angle:{width}", **dict(KW, test_pairs=600))
@@ -59,7 +59,10 @@ def test_histogram_is_flat_where_candidates_allow(tmp_path, streets_dir, candida
     assert 300 <= sum(x == "test" for x in t["split"]) <= 600
     if width == 10:  # the fixture's candidates: some 10-degree bins short, most not
         assert levels["train", True][0] >= 10 and levels["train", False][0] >= 10, levels
-    assert any("angle:" in n for n in s.notes) == any(n for _, n in levels.values()), s.notes
+    # a short bin is always said; a note without one says the remainder (under one a bin) was left out
+    said = [n for n in s.notes if "angle:" in n]
+    assert bool(said) >= any(n for _, n in levels.values()), s.notes
+    assert all("give all they have" in n or "left out" in n for n in said), said
     # the overlap class is still the angle rule's, and dataset.json counts it
     assert all(o == ("large" if a < 45 else "small" if a <= 90 else "none") for o, a in zip(t["overlap"], t["angle_deg"]))
     assert sum(sum(k.values()) for v in s.counts.values() for k in v.values()) == len(t["pair_id"])

@@ -112,10 +112,10 @@ def test_selection_inside_a_stratum_is_independent_of_the_order():
     assert abs(z) < 5.0
 
 
-def _front_filled(counts, want, weights, test_pairs, mix, notes, seed):
+def _front_filled(counts, want, weights, test_pairs, mix, notes, seed, flat=False):
     """The allocation the old mix made: each cell's quota from the front of the order."""
     counts = np.asarray(counts, np.int64)
-    quota = cuts.quotas(counts.sum(axis=0), np.asarray(want, np.int64), weights, test_pairs, mix, notes)
+    quota = cuts.quotas(counts.sum(axis=0), np.asarray(want, np.int64), weights, test_pairs, mix, notes, flat)
     before = np.cumsum(counts, axis=0) - counts
     return np.clip(quota[None] - before, 0, counts)
 

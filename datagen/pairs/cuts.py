@@ -140,11 +140,11 @@ def quotas(totals: np.ndarray, want: np.ndarray, weights: dict | None, test_pair
     totals = np.asarray(totals, np.int64)
     quota = totals.copy()
     if flat:
-        for k, kind in enumerate(KIND_TEXT):
+        for k in range(len(KIND_TEXT)):
             quota[0, k] = flat_quota(totals[0, k], int(want[0, k]))
             quota[1, k] = flat_quota(totals[1, k], int(want[1, k]))
         test = apportion(int(test_pairs), quota[1].sum(axis=1))  # --test-pairs over the kinds, then flat again
-        for k, kind in enumerate(KIND_TEXT):
+        for k in range(len(KIND_TEXT)):
             quota[1, k] = flat_quota(quota[1, k], int(test[k]))
         for s in range(2):
             for k, kind in enumerate(KIND_TEXT):
@@ -171,7 +171,7 @@ def quotas(totals: np.ndarray, want: np.ndarray, weights: dict | None, test_pair
 
 
 def plan_cuts(counts: np.ndarray, want: np.ndarray, weights: dict | None, test_pairs: int, mix: str,
-              notes: list[str], seed: int) -> np.ndarray:
+              notes: list[str], seed: int, flat: bool = False) -> np.ndarray:
     """Pairs kept per (stratum, split, kind, class), from the candidate counts of the same shape (the
     classes: the 3 overlap classes, or more, the angle bins of an angle-balanced mix).
 
@@ -181,8 +181,7 @@ def plan_cuts(counts: np.ndarray, want: np.ndarray, weights: dict | None, test_p
     """
     counts = np.asarray(counts, np.int64)
     cells = 4 * counts.shape[-1]
-    quota = quotas(counts.sum(axis=0), np.asarray(want, np.int64), weights, test_pairs, mix, notes,
-                   flat=counts.shape[-1] != len(geo.OVERLAP_CLASSES))
+    quota = quotas(counts.sum(axis=0), np.asarray(want, np.int64), weights, test_pairs, mix, notes, flat=flat)
     keep = counts.copy()
     flat_counts, flat_keep = counts.reshape(len(counts), cells), keep.reshape(len(counts), cells)
     for cell, q in enumerate(quota.ravel().tolist()):
@@ -249,7 +248,7 @@ def plan_run(counts: np.ndarray, stats: dict, params: PairParams, rule, notes: l
     """Pairs kept per (stratum, split, kind, class), from every unit's candidate counts and merged
     statistics; the notes on what the cuts could not give are added to `notes`."""
     keep = plan_cuts(counts, mix_targets(stats, params), params.weight_map, params.test_pairs, params.mix, notes,
-                     params.seed)
+                     params.seed, flat=params.angle_bins > 0)  # from the params: angle:60 has 3 bins too
     notes += selection_notes(stats, keep, params, rule)
     return keep
 
