@@ -151,7 +151,9 @@ from pathlib import Path
 
 def sleepy(args):
     folder, i = args
-    Path(folder, f"start-{i}").write_text(str(os.getpid()))
+    tmp = Path(folder, f".start-{i}")  # written, then renamed: the test reads it once it appears
+    tmp.write_text(str(os.getpid()))
+    tmp.rename(Path(folder, f"start-{i}"))
     time.sleep(3600)  # never ends within the test: stopped, or the test times out
     Path(folder, f"done-{i}").touch()
     return i
@@ -162,7 +164,9 @@ import os, signal, sys, time
 from pathlib import Path
 if __name__ == "__mp_main__":  # a worker re-imports this file before its initializer runs
     blocked = signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
-    Path(sys.argv[1], f"boot-{os.getpid()}").write_text(str(blocked))
+    tmp = Path(sys.argv[1], f".boot-{os.getpid()}")  # written, then renamed: read once it appears
+    tmp.write_text(str(blocked))
+    tmp.rename(Path(sys.argv[1], f"boot-{os.getpid()}"))
     if sys.argv[2] == "hold":
         time.sleep(3600)
 if __name__ == "__main__":
