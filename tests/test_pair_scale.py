@@ -229,6 +229,7 @@ def test_pair_stage_runs_under_a_memory_limit(tmp_path):
 def test_memory_limit_stops_a_stage_that_keeps_every_label_row(tmp_path):
     """The negative control: the limit is low enough that the whole label table in one process fails."""
     out = _pair_limited(tmp_path, keep_labels=True)
-    # out of address space: MemoryError from numpy/Arrow, or ENOMEM from mmap of a work file
-    oom = "MemoryError" in out.stderr or "Cannot allocate memory" in out.stderr
+    # out of address space: MemoryError from numpy/Arrow, ENOMEM from mmap of a work file, or the
+    # LZ4 codec's own allocation failure (seen when the limit is hit inside a parquet write)
+    oom = any(s in out.stderr for s in ("MemoryError", "Cannot allocate memory", "ERROR_allocation_failed"))
     assert out.returncode != 0 and oom, (out.returncode, out.stdout, out.stderr[-3000:])
