@@ -149,12 +149,17 @@ class Lens:
 
     @staticmethod
     def _bisect(fn, target, top):
+        target = np.asarray(target, np.float64)
         lo, hi = np.zeros_like(target), np.full_like(target, top)
-        for _ in range(110):
+        live = target > 0  # every profile has fn(0) = 0: a zero target's answer is 0
+        for i in range(110):
             mid = 0.5 * (lo + hi)
+            if i % 8 == 0 and not (live & (mid > lo) & (mid < hi)).any():
+                break  # every bracket is down to two adjacent floats: more steps change nothing
             below = fn(mid) < target
-            lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
-        return 0.5 * (lo + hi)
+            np.copyto(lo, mid, where=below)
+            np.copyto(hi, mid, where=~below)
+        return np.where(live, 0.5 * (lo + hi), 0.0)
 
     def angle(self, r):
         """Incidence angle of the ray seen at normalised radius r (< r_max)."""

@@ -108,3 +108,52 @@ def test_work_file_of_another_kind_or_damaged_is_redone(views, reference, tmp_pa
         work_file(d, "runs").write_bytes(data[:len(data) // 2])
     resume(d)
     assert outputs(d) == reference
+
+
+def _result_file(tmp_path, result, metadata=None) -> Path:
+    from datagen.pairs.work import write_batches
+    (tmp_path / "w" / "buckets").mkdir(parents=True)
+    (tmp_path / "w" / "plan.json").write_text("{}")
+    path = tmp_path / "w" / "buckets" / "unit-000000.arrow"
+    schema = pa.schema([("x", pa.int64())])
+    write_batches(path, schema, [pa.record_batch([pa.array([1, 2])], schema=schema)], result)
+    return path
+
+
+def test_a_unit_result_keeps_its_arrays_exactly(tmp_path):
+    import numpy as np
+    from datagen.pairs.work import unit_result
+    counts = np.arange(4096 * 12, dtype=np.int64).reshape(4096, 2, 2, 3) * (2 ** 40 + 1)
+    path = _result_file(tmp_path, {"counts": counts, "views": 7})
+    got = unit_result(path)
+    assert got["views"] == 7 and got["counts"].dtype == np.int64 and got["counts"].shape == counts.shape
+    assert np.array_equal(got["counts"], counts)
+
+
+@pytest.mark.parametrize("damage", ["bytes", "dtype", "shape"])
+def test_a_damaged_result_array_is_one_line_naming_the_file(tmp_path, damage):
+    """A work file whose result's array bytes, dtype or shape do not hold together: DatagenError
+    naming the file and the fix, never a numpy reshape error or a wrong count."""
+    import numpy as np
+    from datagen import DatagenError
+    from datagen.pairs import work
+    real = work._result_metadata
+
+    def damaged(doc):
+        meta = real(doc)
+        head = json.loads(meta["result"])
+        if damage == "bytes":
+            meta["array:counts"] = meta["array:counts"][:-3]
+        elif damage == "dtype":
+            head["_arrays"]["counts"][0] = "|O"
+        else:
+            head["_arrays"]["counts"][1] = [4096, 2, 2, 4]
+        meta["result"] = json.dumps(head)
+        return meta
+    work._result_metadata = damaged
+    try:
+        path = _result_file(tmp_path, {"counts": np.ones((4096, 2, 2, 3), np.int64)})
+    finally:
+        work._result_metadata = real
+    with pytest.raises(DatagenError, match=r"unit-000000\.arrow: work file without its result.*remove pairs\.work/"):
+        work.unit_result(path)

@@ -267,7 +267,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
         n_candidates += r["candidates"]
         for k in unit_seconds:
             unit_seconds[k] += r["seconds"][k]
-        counts += np.asarray(r["counts"], np.int64)
+        counts += r["counts"]
         stats = merge_stats(stats, r["stats"])
         test_list.update(r["test_scenes"])
     # bucket, its strata, split, kind, class (overlap class or angle bin)
@@ -275,7 +275,7 @@ def pair_dataset(data_dir, *, max_translation=None, min_translation=None, pairs_
 
     # 4. shuffle each bucket
     runs = [work.work_path(data_dir, "runs", b) for b in range(1 << bits)]
-    todo = [(str(data_dir), b, bits, len(bounds), keep[b].tolist(), seed, runs[b]) for b in range(1 << bits)
+    todo = [(str(data_dir), b, bits, len(bounds), keep[b], seed, runs[b]) for b in range(1 << bits)
             if not work.complete(runs[b], stamp)]
     peaks["shuffle"] = max(((r["vm_hwm"], r["rows"], r["pid"]) for r in _map(shuffle, todo, label="pair shuffle",
                                                                              **run)), default=(0, 0, 0))

@@ -169,7 +169,7 @@ def draw(unit: tuple) -> dict:
 
     def result():  # for the driver; "seconds" for benchmarks only, never in an output
         seconds["write"] = time.process_time() - c0 - sum(seconds.values())
-        return {"counts": stratum_counts(c.key, c.split, c.kind, c.cls, params.classes).tolist(), "stats": c.stats,
+        return {"counts": stratum_counts(c.key, c.split, c.kind, c.cls, params.classes), "stats": c.stats,
                 "test_scenes": c.test_scenes, "views": n_views, "candidates": n, "seconds": seconds}
 
     layout = np.searchsorted(cuts, starts).astype("<i8")  # first batch of each fine key range, then the end

@@ -8,7 +8,9 @@ A work file is complete when it exists (written atomically), and it is this run'
 stamp (schema metadata: its kind and the sha256 of the plan.json it was written under) matches:
 a resumed run skips a unit whose file is complete and this plan's, and redoes any other (another
 plan's, another kind's, unreadable). A unit's result rides on an empty last batch, written once
-known; a draw file's schema metadata holds where each fine key range's batches are. Readers and
+known: JSON, and its numpy arrays (a draw's stratum counts) as lz4 bytes beside it (as JSON they
+took a unit ~10 ms each way, ~0.3 s of a small stage); a draw file's schema metadata holds where
+each fine key range's batches are. Readers and
 writers use no threads: a unit has its core, and buffers freed by other threads stay in those
 threads' arenas (a draw unit held ~10 MiB more with them).
 """
@@ -19,6 +21,7 @@ import hashlib
 import json
 import os
 
+import numpy as np
 import pyarrow as pa
 
 from datagen import DatagenError, storage
@@ -121,7 +124,39 @@ def write_batches(path, schema: pa.Schema, batches, result=None) -> None:
                 w.write_batch(b)
             if result is not None:
                 doc = result() if callable(result) else result
-                w.write_batch(empty_batch(schema), custom_metadata={"result": json.dumps(doc)})
+                w.write_batch(empty_batch(schema), custom_metadata=_result_metadata(doc))
+
+
+RESULT_DTYPES = ("<i8",)  # what a result's arrays may hold (a read refuses any other)
+
+
+def _result_metadata(doc: dict) -> dict:
+    """A unit result as custom metadata: b"result" (JSON; its arrays named under "_arrays" with dtype
+    and shape) and each array's lz4 bytes under b"array:<name>"."""
+    plain, arrays, meta = {}, {}, {}
+    for k, v in doc.items():
+        if isinstance(v, np.ndarray):
+            a = np.ascontiguousarray(v, np.dtype(RESULT_DTYPES[0]))
+            arrays[k] = [a.dtype.str, list(a.shape), hashlib.sha256(a).hexdigest()]
+            meta[f"array:{k}"] = pa.compress(a, "lz4", asbytes=True)
+        else:
+            plain[k] = v
+    meta["result"] = json.dumps({**plain, "_arrays": arrays})
+    return meta
+
+
+def _result_of(meta) -> dict:
+    doc = json.loads(meta[b"result"])
+    for k, (dtype, shape, digest) in doc.pop("_arrays", {}).items():
+        if dtype not in RESULT_DTYPES or not all(isinstance(n, int) and n >= 0 for n in shape):
+            raise ValueError(f"array {k!r} of dtype {dtype!r}, shape {shape!r}")
+        size = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        raw = pa.decompress(meta[f"array:{k}".encode()], size, "lz4", asbytes=True)
+        # the codec fills a buffer of the size asked, whatever its input held: the digest says
+        if len(raw) != size or hashlib.sha256(raw).hexdigest() != digest:
+            raise ValueError(f"array {k!r}: its bytes do not match the shape {shape} and sha256 recorded")
+        doc[k] = np.frombuffer(raw, dtype).reshape(shape)
+    return doc
 
 
 def open_batches(path, columns=None, mapped: bool = True) -> pa.ipc.RecordBatchFileReader:
@@ -152,8 +187,8 @@ def unit_result(path, reader=None) -> dict:
     r = open_batches(path) if reader is None else reader
     try:
         _, meta = r.get_batch_with_custom_metadata(r.num_record_batches - 1)
-        return json.loads(meta[b"result"])
-    except (pa.ArrowException, KeyError, IndexError, TypeError, ValueError) as e:
+        return _result_of(meta)
+    except (pa.ArrowException, OSError, KeyError, IndexError, TypeError, ValueError) as e:
         raise DatagenError(f"{path}: work file without its result ({e}); remove {WORK_DIR}/ and rerun") from e
 
 
