@@ -11,7 +11,8 @@ an evaluation, and the figures that say whether the GPU path works and how fast.
    step time, pairs/s, peak GPU memory, the loader's share of the step time (time spent waiting in
    the loader's next() over the wall time of the steps), the loss check, the evaluation medians.
 
-`--device cpu --steps 4 --smoke` runs every step on the CPU at tiny sizes (the tests' twin).
+`--device cpu --steps 4 --smoke` runs every step on the CPU at tiny sizes and an eighth of the width
+(`--width 0.125`; the tests' twin).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ from datagen.training.train import DEFAULTS, train
 from datagen.views.render import render_dataset
 
 TEST_SCENE = "interior"
-SMOKE = dict(image_size=64, view_size=64, batch_size=4, views=12, test_pairs=20, workers=0)
+SMOKE = dict(image_size=64, view_size=64, batch_size=4, views=12, test_pairs=20, workers=0, width=0.125)
 
 
 class TimedLoader:
@@ -77,11 +78,12 @@ def loader_for(data, device, *, batch_size, image_size, workers, seed=0):
                       shuffle_buffer=200, seed=seed, num_workers=workers, ragged="drop", device=device)
 
 
-def loss_check(data, device: torch.device, *, batch_size: int, image_size: int, rtol: float) -> dict:
+def loss_check(data, device: torch.device, *, batch_size: int, image_size: int, rtol: float,
+               width: float = 1.0) -> dict:
     """One model's loss on the same first batch: fp32 on the CPU vs autocast (amp_dtype) on `device`."""
     batch = next(iter(loader_for(data, None, batch_size=batch_size, image_size=image_size, workers=0)))
     torch.manual_seed(0)
-    model = build_model({**DEFAULTS, "image_size": image_size}).train()
+    model = build_model({**DEFAULTS, "image_size": image_size, "width": width}).train()
     state = {k: v.clone() for k, v in model.state_dict().items()}
     with torch.no_grad():
         cpu_loss, _ = rotation_loss(model(batch["img1"], batch["img2"]), batch)
@@ -107,11 +109,12 @@ def run(args) -> dict:
     data = make_data(out, views=args.views, view_size=args.view_size, test_pairs=args.test_pairs,
                      workers=args.workers)
     t_data = time.perf_counter() - t0
-    check = loss_check(data, device, batch_size=args.batch_size, image_size=args.image_size, rtol=args.loss_rtol)
+    check = loss_check(data, device, batch_size=args.batch_size, image_size=args.image_size, rtol=args.loss_rtol,
+                       width=args.width)
 
     run_dir, half = out / "run", max(1, args.steps // 2)
     opts = dict(steps=args.steps, batch_size=args.batch_size, image_size=args.image_size, checkpoint_every=0,
-                log_every=1, device=str(device))
+                log_every=1, device=str(device), width=args.width)
     timed = []
     t1 = time.perf_counter()
     for resume in (False, True):  # stop at half with a checkpoint, then resume from it once
@@ -133,6 +136,7 @@ def run(args) -> dict:
     result = {
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "steps": s["steps"], "resumed_at": half, "batch_size": args.batch_size, "image_size": args.image_size,
+        "width": args.width,
         "amp": s["amp"], "step_s": step_s, "pairs_per_s": args.batch_size / step_s if step_s == step_s else None,
         "loader_share": wait / max(1e-9, t_train), "loader_wait_s": wait, "train_s": t_train, "data_s": t_data,
         "steps_run": steps_run, "peak_gpu_mem_gib": (torch.cuda.max_memory_allocated(device) / 2 ** 30
@@ -157,6 +161,7 @@ def parse(argv=None):
     p.add_argument("--test-pairs", type=int, default=200)
     p.add_argument("--workers", type=int, default=4)
     p.add_argument("--loss-rtol", type=float, default=2e-2)
+    p.add_argument("--width", type=float, default=1.0, help="the encoder's width multiplier (1: the full model)")
     p.add_argument("--smoke", action="store_true", help="tiny sizes (SMOKE); options given still win")
     if p.parse_known_args(argv)[0].smoke:
         p.set_defaults(**SMOKE)

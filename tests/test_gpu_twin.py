@@ -48,7 +48,7 @@ def test_smoke_run_trains_resumes_evaluates_and_reports(smoke):
     c = r["loss_check"]
     assert c["device_dtype"] == "fp32" and c["rel_diff"] == 0.0 and c["match"]
     # The oracle for an untrained model: near-uniform logits give each of the three heads a cross-
-    # entropy of ln 360 (measured: 17.693 against 17.658, first step and loss check alike).
+    # entropy of ln 360 (measured at width 0.125: 17.614 against 17.658, first step and loss check alike).
     assert abs(log[0]["loss"] - 3 * math.log(360)) < 0.1 and abs(c["cpu_fp32"] - 3 * math.log(360)) < 0.1
 
 
