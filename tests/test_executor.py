@@ -143,6 +143,45 @@ def test_local_pool_fails_fast_and_stops_the_running_units(tmp_path):
     assert not list(tmp_path.glob("ran-*")), "a running unit was waited for instead of stopped"
 
 
+# ---- one pool for a stage's waves ----------------------------------------------------------------
+
+def pid_of(n: int) -> tuple[int, int]:
+    time.sleep(0.05)  # long enough that both workers take units
+    if n < 0:
+        raise ValueError("a broken unit")
+    return n, os.getpid()
+
+
+def test_a_shared_pool_starts_its_workers_once_and_a_failure_ends_them():
+    """Waves on one LocalPool run on the same two workers (in unit order); a failing unit ends
+    them, as map_units's own pool's, and the next wave starts new ones; leaving the block ends
+    the rest."""
+    from datagen.runtime.executor import LocalPool
+    with LocalPool(2) as pool:
+        first = list(map_units(pid_of, range(8), 2, pool=pool))
+        second = list(map_units(pid_of, range(8), 2, pool=pool))
+        assert [n for n, _ in first] == [n for n, _ in second] == list(range(8))
+        workers = {pid for _, pid in first}
+        assert len(workers) == 2 and {pid for _, pid in second} == workers and os.getpid() not in workers
+        with pytest.raises(ValueError, match="a broken unit"):
+            list(map_units(pid_of, [0, 1, -1, 3, 4, 5], 2, pool=pool))
+        assert not [pid for pid in workers if pid_alive(pid)], "a failed wave left its workers running"
+        third = {pid for _, pid in map_units(pid_of, range(4), 2, pool=pool)}
+        assert third and not third & workers
+    assert not [pid for pid in third if pid_alive(pid)]
+
+
+def test_the_pair_stage_starts_one_pool_for_all_its_waves(tmp_path, streets_dir, monkeypatch):
+    from datagen.pairs.stage import pair_dataset
+    from datagen.runtime import executor
+    from pair_support import KW, SMALL, copy_dir
+    pools, real = [], executor._new_pool
+    monkeypatch.setattr(executor, "_new_pool", lambda n: pools.append(n) or real(n))
+    s = pair_dataset(copy_dir(streets_dir, tmp_path / "d"), workers=2, **SMALL, **KW)
+    assert s.pairs > 0 and {w for w, (n, _) in s.waves.items() if n > 1} >= {"partition", "units", "shuffle"}, s.waves
+    assert pools == [2]
+
+
 # ---- Ctrl-C -----------------------------------------------------------------------------------
 
 UNITS_PY = '''

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import multiprocessing
 import os
 
 import numpy as np
@@ -190,6 +191,20 @@ def unit_result(path, reader=None) -> dict:
         return _result_of(meta)
     except (pa.ArrowException, OSError, KeyError, IndexError, TypeError, ValueError) as e:
         raise DatagenError(f"{path}: work file without its result ({e}); remove {WORK_DIR}/ and rerun") from e
+
+
+def reset_peak_rss() -> None:
+    """In a worker process, start its peak RSS afresh (Linux: clear_refs 5), so that a unit's peak
+    is its own, not a unit's of an earlier wave on the same worker; where /proc refuses, the peak
+    stays the process's (an upper bound). The driver's (units run in process) is left whole: it is
+    what the run as a whole held. For benchmarks only."""
+    if multiprocessing.parent_process() is None:
+        return
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
 
 
 def peak_rss() -> int:

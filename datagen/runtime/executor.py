@@ -53,13 +53,50 @@ def check_executor(executor: str, ray_address: str | None = None, *, probe: bool
         probe_ray_address(ray_address)
 
 
+class LocalPool:
+    """One spawn process pool for the map_units calls of a stage (its waves): the workers start
+    once, not once a wave (each start imports the stage's modules, ~1 s of CPU). A context
+    manager; map_units(..., pool=it) with the same worker count runs its local units there. A
+    failure or a stop ends its workers, as map_units's own pool's; a later call starts new ones."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._pool: ProcessPoolExecutor | None = None
+
+    def executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = _new_pool(self.workers)
+        return self._pool
+
+    def stop(self) -> None:
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            _stop(pool)
+
+    def __enter__(self) -> "LocalPool":
+        return self
+
+    def __exit__(self, kind, value, tb) -> None:
+        if kind is not None:
+            self.stop()
+        elif self._pool is not None:
+            pool, self._pool = self._pool, None
+            pool.shutdown(wait=True)
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
+    ctx = mp.get_context("spawn")  # torch/OpenCV threads and fork do not mix
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+
+
 def map_units(fn: Callable[[T], R], units: Sequence[T], workers: int = 1,
               on_done: Callable[[R], None] | None = None, *, executor: str = "local",
               ray_address: str | None = None, max_in_flight: int | None = None,
-              retries: int = 2) -> Iterator[R]:
+              retries: int = 2, pool: LocalPool | None = None) -> Iterator[R]:
     """Yield fn(unit) for each unit, in order; `on_done` sees each result as it completes.
 
-    executor="local": in-process (workers <= 1) or a spawn process pool.
+    executor="local": in-process (workers <= 1) or a spawn process pool (`pool`'s, when it has
+    `workers` workers, else one for this call).
     executor="ray": Ray tasks on the cluster at `ray_address` (default: start or join a local
     Ray with `workers` CPUs); at most `max_in_flight` units are submitted or waiting to be
     yielded at once (default 2 x cluster CPUs), and a unit that raises or whose worker dies is
@@ -69,10 +106,10 @@ def map_units(fn: Callable[[T], R], units: Sequence[T], workers: int = 1,
     workers = default_workers() if workers is None else check_workers(workers)
     if executor == "ray":
         return _map_ray(fn, units, workers, on_done, ray_address, max_in_flight, retries)
-    return _map_local(fn, units, workers, on_done)
+    return _map_local(fn, units, workers, on_done, pool if pool is not None and pool.workers == workers else None)
 
 
-def _map_local(fn, units, workers, on_done):
+def _map_local(fn, units, workers, on_done, shared):
     if workers <= 1 or len(units) <= 1:
         for u in units:
             r = fn(u)
@@ -80,8 +117,7 @@ def _map_local(fn, units, workers, on_done):
                 on_done(r)
             yield r
         return
-    ctx = mp.get_context("spawn")  # torch/OpenCV threads and fork do not mix
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_worker_init)
+    pool = shared.executor() if shared is not None else _new_pool(min(workers, len(units)))
     try:
         with _signals_blocked():  # the workers start (spawn) inside submit
             futures = [pool.submit(fn, u) for u in units]
@@ -95,10 +131,14 @@ def _map_local(fn, units, workers, on_done):
     except BaseException:
         # Fail fast: a broken unit, Ctrl-C or an abandoned generator stops the queued units and
         # the running ones (their temporaries are removed by the output lock or the next run).
-        _stop(pool)
+        if shared is not None:
+            shared.stop()
+        else:
+            _stop(pool)
         raise
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        if shared is None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 # CPython runs signal handlers in the main thread only, and a signal the kernel hands to another
