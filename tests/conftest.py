@@ -29,6 +29,24 @@ def pytest_configure(config):
     for sig in (signal.SIGINT, signal.SIGHUP):
         if signal.getsignal(sig) == signal.SIG_IGN:
             signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
+    if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+        one_torch_thread()
+
+
+def one_torch_thread() -> None:
+    """Under pytest-xdist each worker is a process per core: torch's intra-op threads on top of that
+    oversubscribe the cores, and its spinning threads then crawl (test_train.py took 275 s beside
+    other workers' tests, 31 s on a quiet core). Every torch.set_num_threads(n) here means 1."""
+    import torch
+    real = torch.set_num_threads
+    if getattr(real, "one_thread", False):
+        return
+
+    def one(n: int) -> None:
+        real(1)
+    one.one_thread = True
+    torch.set_num_threads = one
+    real(1)
 
 
 ROOT = Path(__file__).resolve().parents[1]
