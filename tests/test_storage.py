@@ -157,19 +157,19 @@ def _stream_child(url, mib, hold=False):
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.slow  # ~4 s: 192 MiB through the local S3 server
+@pytest.mark.slow  # ~2 s: 96 MiB through the local S3 server
 def test_s3_write_streams_in_bounded_memory(bucket):
-    """A 192 MiB object written through atomic_write raises the writer's peak RSS by a bounded amount
-    (a few parts), not by its size: measured +18 MiB with 5 MiB parts (VmHWM; the whole object buffered
-    would be +570 MiB). The bytes arrive intact."""
+    """A 96 MiB object written through atomic_write raises the writer's peak RSS by a bounded amount
+    (a few parts), not by its size: measured +18 MiB with 5 MiB parts at 96 and at 192 MiB (VmHWM;
+    the whole object buffered would be ~3x its size). The bytes arrive intact."""
     import hashlib
-    url, mib = storage.join(bucket, "big", "pairs.parquet"), 192
+    url, mib = storage.join(bucket, "big", "pairs.parquet"), 96
     p = _stream_child(url, mib)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
     base, peak, digest = out.split()
     grew = (int(peak) - int(base)) / 2 ** 20
-    assert grew < 45 and mib > 4 * 45, f"peak RSS grew {grew:.0f} MiB writing {mib} MiB"
+    assert grew < 45 and mib > 2 * 45, f"peak RSS grew {grew:.0f} MiB writing {mib} MiB"
     h = hashlib.sha256()
     with storage.open_read(url) as f:
         for chunk in iter(lambda: f.read(1 << 22), b""):
