@@ -166,6 +166,8 @@ class Lens:
         r = np.asarray(r, np.float64)
         if self.model == "division":
             return self._division_angle(r)
+        if self.model == "pinhole":  # the textbook inverse of tan (bisection gives the same, 60x slower)
+            return np.arctan(r)
         with np.errstate(all="ignore"):
             return self._bisect(self.profile, r, self.theta_max)
 
