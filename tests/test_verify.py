@@ -11,8 +11,10 @@ import sys
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
 from datagen import DatagenError
+from datagen.cli import app
 from datagen.shards.tar import read_shard, write_shard
 from datagen.shards.verify import verify_dataset
 from conftest import SAMPLE_PANORAMAS as PANORAMAS
@@ -170,9 +172,8 @@ def test_unfinished_stage_is_a_problem(ds, stage, change):
     r = verify_dataset(ds)
     assert f"dataset.json: the {stage} stage did not finish" in "\n".join(r.problems), r.problems
     assert not r.ok
-    cmd = [sys.executable, "-c", "from datagen.cli import app; app()", "verify", str(ds)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 1 and f"the {stage} stage did not finish" in res.stdout, res.stdout + res.stderr
+    res = CliRunner().invoke(app, ["verify", str(ds)])  # (the exit codes from a real process: test_cli_exit_codes)
+    assert res.exit_code == 1 and f"the {stage} stage did not finish" in res.stdout, res.output
 
 
 def test_render_only_dataset_needs_no_pair_section(built, tmp_path):

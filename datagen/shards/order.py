@@ -16,7 +16,7 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtrc  # the chi-square survival function (scipy.stats costs 0.8 s to import)
 
 from datagen import geometry as geo
 
@@ -117,7 +117,7 @@ def block_test(codes: np.ndarray, block: np.ndarray, label: str, blocks: str) ->
     # hypergeometric variance of one block's count of one category
     var = expected * (1 - cols / n)[None, :] * ((n - rows) / max(n - 1, 1))[:, None]
     z = np.abs(table - expected) / np.sqrt(np.maximum(var, 1e-300))
-    return BlockTest(label, blocks, chi2, df, float(chi2_dist.sf(chi2, df)), float(z.max()))
+    return BlockTest(label, blocks, chi2, df, float(chdtrc(df, chi2)), float(z.max()))
 
 
 LABELS = (("overlap", "class"), ("cross", "class"), ("scene", "id"), ("panorama", "id"), ("angle", "number"),
