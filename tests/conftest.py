@@ -33,6 +33,19 @@ def pytest_configure(config):
         one_torch_thread()
 
 
+# The files that run longest, handed out first: `make test` gives whole files to its workers in
+# collection order (--dist loadfile --no-loadscope-reorder), so a long file near the end would
+# leave the other core idle; longest first, the rest in their usual order, evens the finish.
+LONGEST_FIRST = ("test_pair_scale.py", "test_train.py", "test_pair_order.py", "test_index_store.py",
+                 "test_executor.py", "test_interrupt.py", "test_camera_views.py", "test_resume.py",
+                 "test_disk_full.py", "test_overlap.py", "test_verify.py", "test_storage.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
+
+
 def one_torch_thread() -> None:
     """Under pytest-xdist each worker is a process per core: torch's intra-op threads on top of that
     oversubscribe the cores, and its spinning threads then crawl (test_train.py took 275 s beside
