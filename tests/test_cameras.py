@@ -210,3 +210,54 @@ def test_newton_solver_is_safeguarded():
     # unbounded field: the bracket is found by doubling
     x = solve_monotone(lambda t: t ** 3 + t, lambda t: 3 * t * t + 1, np.array([0.5, 10.0, 1e6]), math.inf)
     assert np.allclose(x ** 3 + x, [0.5, 10.0, 1e6], rtol=1e-15)
+
+
+# per-element parameters for the array path: from barely distorted to folds inside the image
+MIXED = {
+    "pinhole": lambda rng, n: np.zeros((n, 0)),
+    "radial": lambda rng, n: np.column_stack([rng.uniform(-0.3, 0.15, n), rng.uniform(-0.03, 0.06, n)]),
+    "division": lambda rng, n: rng.uniform(-1.2, 0.4, (n, 1)),
+    "kb": lambda rng, n: np.column_stack([rng.uniform(-0.06, 0.06, n), rng.uniform(-6e-3, 6e-3, n),
+                                          rng.uniform(-5e-4, 5e-4, n), rng.uniform(-5e-5, 5e-5, n)]),
+    "ucm": lambda rng, n: rng.uniform(0.0, 1.6, (n, 1)),
+}
+
+
+@pytest.mark.parametrize("name", list(MIXED))
+def test_array_path_is_the_camera_path(name):
+    """The profile over per-element parameters (one array call for many cameras, as the overlap grid
+    makes it) gives every camera what the Camera itself gives: its field, rays, pixels, radius,
+    inverse and derivative, at pixels over the image and hugging the valid field's edge (where the
+    Newton inverse leaves its plain steps for the bracketed ones, on a subset of the cameras)."""
+    cls, rng, n, k = CAMERA_MODELS[name], np.random.default_rng(11), 60, 400
+    params = MIXED[name](rng, n)
+    w, h = 64, 48
+    f, cx, cy = rng.uniform(12, 40, n), rng.uniform(25, 38, n), rng.uniform(18, 29, n)
+    cams = [cls(w, h, f[i], f[i] * 1.02, cx[i], cy[i], tuple(params[i])) for i in range(n)]
+    p = tuple(params[:, j][:, None] for j in range(params.shape[1]))
+    field = cls.field_of(p)
+    assert np.array_equal(np.broadcast_to(field[0], (n, 1))[:, 0], [c.theta_max for c in cams])
+    assert np.array_equal(np.broadcast_to(field[1], (n, 1))[:, 0], [c.r_max for c in cams])
+    u, v = rng.uniform(-0.5, w - 0.5, (n, k)), rng.uniform(-0.5, h - 0.5, (n, k))
+    a = rng.uniform(0, 2 * np.pi, (n, k // 2))
+    r_edge = np.where(np.isfinite(field[1]), field[1], 1.5) * rng.uniform(0.99, 0.9999, (n, k // 2))
+    u[:, ::2], v[:, ::2] = cx[:, None] + f[:, None] * r_edge * np.cos(a), cy[:, None] + 1.02 * f[:, None] * r_edge * np.sin(a)
+    rays, valid, _ = cls.rays_of(p, field, f[:, None], 1.02 * f[:, None], cx[:, None], cy[:, None], u, v)
+    th = rng.uniform(0, 0.999, (n, k)) * np.broadcast_to(field[0], (n, 1))
+    d = np.stack([np.sin(th) * np.cos(a.repeat(2, 1)), np.sin(th) * np.sin(a.repeat(2, 1)), np.cos(th)], -1)
+    pu, pv, ok = cls.pixels_of(p, field, f[:, None], 1.02 * f[:, None], cx[:, None], cy[:, None], d)
+    r = rng.uniform(0, 0.9999, (n, k)) * np.where(np.isfinite(field[1]), field[1], 3.0)
+    theta = cls.theta_of(p, r, field[2])
+    assert 0.1 < valid.mean() and (name == "pinhole" or valid.mean() < 1) and ok.all()
+    err = 0.0
+    for i, c in enumerate(cams):
+        want, ok1 = c.pixel_to_ray(u[i], v[i])
+        assert np.array_equal(ok1, valid[i])
+        err = max(err, np.abs(want[ok1] - rays[i][ok1]).max(initial=0))
+        qu, qv, _ = c.ray_to_pixel(d[i])
+        err = max(err, np.abs(qu - pu[i]).max() / c.fx, np.abs(qv - pv[i]).max() / c.fx)
+        err = max(err, np.abs(c.theta(r[i]) - theta[i]).max(), np.abs(c.radius(th[i]) - cls.radius_of(
+            tuple(x[i] for x in p), th[i])).max())
+        got = cls.dradius_of(p, th)[i]
+        err = max(err, np.abs(c.dradius(th[i]) - got).max() / np.abs(got).max())
+    assert err == 0.0, err  # the same formulas, elementwise: bit for bit (measured 0 for every model)

@@ -19,15 +19,22 @@ inverse theta(r), both on the model's valid field theta < theta_max (r < r_max =
                                                                      acos(-1/xi), r < 1/sqrt(xi^2 - 1)
 
 Where a direction has no closed form (radial: pixel -> ray; kb: pixel -> ray) it is solved by
-Newton's method (`solve_monotone`): four plain steps from a first-order guess, then, for whatever
-they leave unconverged, a safeguarded iteration (Newton steps kept inside a bracket that shrinks
-with the residual's sign, bisection whenever a step would leave it). The profile is increasing on
+Newton's method (`solve_monotone`, bound and parameters per element): four plain steps from a
+first-order guess, then, for whatever they leave unconverged, a safeguarded iteration (Newton
+steps kept inside a bracket that shrinks with the residual's sign, bisection whenever a step would
+leave it). The profile is increasing on
 the valid field, so it converges for every r in [0, r_max) to ~1e-15 relative.
 Outside the valid field the result is invalid: `valid` False and the ray (or pixel) NaN. The
 renderer fills such pixels with 0 (black). `division` ray -> pixel is the closed-form root of
 k1 sin(theta) r^2 - cos(theta) r + sin(theta) = 0, `ucm` is closed form both ways.
 
-A new model is one subclass: its PARAMS, `radius`, `theta`, `theta_max` (and `check_params`).
+Each model writes its profile once, over arrays of parameters (`radius_of`, `theta_of`, `dradius_of`,
+`field_of`: theta_max, r_max and the Newton bound; `rays_of` / `pixels_of` for pixel <-> ray): a
+`Camera` calls them with its own parameter tuple, `datagen.cameras.overlap` with one entry per
+camera, so many cameras of one model are one array call and the two can never disagree.
+
+A new model is one subclass: its PARAMS, `radius_of`, `theta_of`, `dradius_of`, `field_of` (and
+`params_ok` / `params_problem`).
 """
 from datagen.cameras.base import FOV_AXES, FOV_KINDS, Camera, solve_monotone
 from datagen.cameras.models import (CAMERA_MODELS, Division, KannalaBrandt, Pinhole, Radial, Unified, camera_class,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import ClassVar
 
 import numpy as np
@@ -17,8 +18,10 @@ NEWTON_MAX_ITERATIONS = 200  # (6-10 in practice; bisection-bound cases need mor
 PLAIN_NEWTON_STEPS = 4  # from a first-order guess: ~1e-16 for all but the steepest corners
 
 
-def solve_monotone(g, dg, target: np.ndarray, hi: float, guess: np.ndarray | None = None) -> np.ndarray:
-    """x in [0, hi] with g(x) = target, for g increasing on [0, hi] with g(0) = 0 (hi may be inf).
+def solve_monotone(g, dg, target: np.ndarray, hi, guess: np.ndarray | None = None, args: tuple = ()) -> np.ndarray:
+    """x in [0, hi] with g(x, *args) = target, for g increasing on [0, hi] with g(0) = 0 (hi may be
+    inf). `hi` and each of `args` (the profile's parameters) are scalars or arrays that broadcast
+    with `target`: one solve over cameras of many parameter sets.
 
     First a few plain Newton steps from `guess` (default: target, right to first order for every
     model here); what they leave unconverged, or outside [0, hi], goes to safeguarded Newton
@@ -27,44 +30,47 @@ def solve_monotone(g, dg, target: np.ndarray, hi: float, guess: np.ndarray | Non
     halved (geometrically while it spans orders of magnitude). Converges for every target in
     [0, g(hi)); the caller masks the others out."""
     target = np.asarray(target, np.float64)
-    x = np.array(target if guess is None else guess, np.float64, copy=True)
+    hi = np.asarray(hi, np.float64)
+    args = tuple(np.asarray(a, np.float64) for a in args)
+    shape = np.broadcast_shapes(target.shape, hi.shape, *(a.shape for a in args),
+                                *(() if guess is None else (np.shape(guess),)))
+    target = np.broadcast_to(target, shape)
+    x = np.array(np.broadcast_to(target if guess is None else guess, shape), np.float64, copy=True)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for _ in range(PLAIN_NEWTON_STEPS):
-            x -= (g(x) - target) / dg(x)
-        res = g(x) - target
-        step = res / dg(x)
+            x -= (g(x, *args) - target) / dg(x, *args)
+        res = g(x, *args) - target
+        step = res / dg(x, *args)
         good = (np.abs(step) <= 1e-15 * np.abs(x)) & (x >= 0) & (x <= hi) & np.isfinite(x)
     x -= np.where(good, step, 0.0)
     if good.all():
         return x
     bad = ~good
-    x[bad] = _solve_bracketed(g, dg, target[bad], hi)
+    x[bad] = _solve_bracketed(g, dg, target[bad], np.broadcast_to(hi, shape)[bad],
+                              tuple(np.broadcast_to(a, shape)[bad] for a in args))
     return x
 
 
-def _solve_bracketed(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
-    """solve_monotone's safeguarded Newton (rtsafe), vectorised."""
+def _solve_bracketed(g, dg, target: np.ndarray, hi: np.ndarray, args: tuple) -> np.ndarray:
+    """solve_monotone's safeguarded Newton (rtsafe), vectorised over flat targets, bounds and parameters."""
     lo = np.zeros_like(target)
-    if math.isfinite(hi):
-        up = np.full_like(target, hi)
-    else:  # an upper bracket by doubling (g grows without bound on an unbounded field)
-        up = np.maximum(target, 1.0)
+    bounded = np.isfinite(hi)
+    up = np.where(bounded, hi, np.maximum(target, 1.0))
+    if not bounded.all():  # an upper bracket by doubling (g grows without bound on an unbounded field)
         for _ in range(64):
-            short = g(up) < target
+            short = ~bounded & (g(up, *args) < target)
             if not short.any():
                 break
             up = np.where(short, 2.0 * up, up)
     x = np.minimum(target, up)  # r = theta to first order for every model
-    shape = x.shape
-    x, lo, up, target = x.ravel(), lo.ravel(), up.ravel(), target.ravel()
     act = np.arange(x.size)  # the entries still moving; a converged one is left alone (a bisection
-    xa, la, ua, ta = x, lo, up, target  # step there would throw it back across its old bracket)
+    xa, la, ua, ta, aa = x, lo, up, target, args  # step there would throw it back across its old bracket)
     dx_old = dx = ua - la
     for _ in range(NEWTON_MAX_ITERATIONS):
-        res = g(xa) - ta
+        res = g(xa, *aa) - ta
         la = np.where(res < 0, xa, la)
         ua = np.where(res > 0, xa, ua)
-        d = dg(xa)
+        d = dg(xa, *aa)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             step = xa - res / d
             fast = (step >= la) & (step <= ua) & np.isfinite(step) & (np.abs(2.0 * res) <= np.abs(dx_old * d))
@@ -76,8 +82,9 @@ def _solve_bracketed(g, dg, target: np.ndarray, hi: float) -> np.ndarray:
         if not moving.any():
             break
         act, xa, la, ua, ta = act[moving], new[moving], la[moving], ua[moving], ta[moving]
+        aa = tuple(a[moving] for a in aa)
         dx_old, dx = dx_old[moving], dx[moving]
-    return x.reshape(shape)
+    return x
 
 
 @dataclass(frozen=True)
@@ -127,38 +134,109 @@ class Camera:
         set_(self, "params", params)
         self.check_params()
 
-    # --- what a model defines ---
+    # --- what a model defines: its profile over arrays of parameters ---
+    # Each takes `p`, the PARAMS in order as scalars or arrays that broadcast with the argument (one
+    # camera's tuple, or one entry per camera: datagen.cameras.overlap's `Cameras`); the methods below
+    # call them with the camera's own tuple, so one formula serves one camera and many.
 
-    def check_params(self) -> None:
-        """Refuse parameters the model does not allow (one-line DatagenError)."""
+    @classmethod
+    def params_ok(cls, p) -> np.ndarray:
+        """Where the parameters are allowed (bool, p's shape); `params_problem` says why not."""
+        return np.ones(np.broadcast_shapes(*(np.shape(x) for x in p)), bool)
 
-    def radius(self, theta):
+    @classmethod
+    def params_problem(cls, params: tuple) -> str:
+        return ""
+
+    @classmethod
+    def radius_of(cls, p, theta):
         """Normalised image radius of the ray at incidence angle theta (radians), on the valid field."""
         raise NotImplementedError
 
-    def theta(self, r):
-        """Incidence angle (radians) of the ray seen at normalised radius r < r_max."""
+    @classmethod
+    def theta_of(cls, p, r, bound):
+        """Incidence angle (radians) of the ray seen at normalised radius r < r_max; `bound` is the
+        third entry of `field_of` (what a Newton inverse is bracketed by)."""
         raise NotImplementedError
 
-    def dradius(self, theta):
+    @classmethod
+    def dradius_of(cls, p, theta):
         """d radius / d theta on the valid field (1 at theta = 0): what a tangent of the sphere
         becomes in the image (the fields' Jacobian, `datagen.cameras.fields`)."""
         raise NotImplementedError
 
+    @classmethod
+    def field_of(cls, p) -> tuple:
+        """(theta_max, r_max, bound) as arrays of p's broadcast shape: rays with theta < theta_max
+        (radians) have a pixel, pixels at normalised radius r < r_max a ray (r_max may be inf)."""
+        raise NotImplementedError
+
+    @classmethod
+    def _r_max_of(cls, p, theta_max):
+        """radius(theta_max) where it is finite and >= 0, else inf (a pole: the plane is unbounded)."""
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            r = cls.radius_of(p, theta_max)
+        return np.where(np.isfinite(r) & (r >= 0), r, np.inf)
+
+    @classmethod
+    def rays_of(cls, p, field, fx, fy, cx, cy, u, v):
+        """pixel_to_ray over arrays (every argument broadcasts): (rays (..., 3), valid, r), r the
+        normalised radius."""
+        x, y = (np.asarray(u, np.float64) - cx) / fx, (np.asarray(v, np.float64) - cy) / fy
+        r = np.hypot(x, y)
+        valid = r < field[1]
+        theta = cls.theta_of(p, np.where(valid, r, 0.0), field[2])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(r > 0, np.sin(theta) / r, 1.0)  # sin(theta)/r -> 1 at the centre (slope 1)
+        rays = np.stack(np.broadcast_arrays(x * scale, y * scale, np.cos(theta)), axis=-1)
+        valid = np.broadcast_to(valid, rays.shape[:-1])
+        rays[~valid] = np.nan
+        return rays, valid, r
+
+    @classmethod
+    def pixels_of(cls, p, field, fx, fy, cx, cy, rays):
+        """ray_to_pixel over arrays (p, field and intrinsics broadcast with rays[..., 0])."""
+        d = np.asarray(rays, np.float64)
+        X, Y, Z = d[..., 0], d[..., 1], d[..., 2]
+        rho = np.hypot(X, Y)
+        theta = np.arctan2(rho, Z)
+        valid = (theta < field[0]) & ((rho > 0) | (Z > 0))
+        r = cls.radius_of(p, np.where(valid, theta, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(rho > 0, r / rho, 0.0)
+        u = np.where(valid, fx * X * scale + cx, np.nan)
+        v = np.where(valid, fy * Y * scale + cy, np.nan)
+        return u, v, valid
+
+    # --- one camera ---
+
+    def check_params(self) -> None:
+        """Refuse parameters the model does not allow (one-line DatagenError)."""
+        if not self.params_ok(self.params).all():
+            raise DatagenError(f"{self.model} camera: {self.params_problem(self.params)}")
+
+    @cached_property
+    def _field(self) -> tuple:
+        return tuple(float(x) for x in self.field_of(self.params))
+
+    def radius(self, theta):
+        return self.radius_of(self.params, theta)
+
+    def theta(self, r):
+        return self.theta_of(self.params, r, self._field[2])
+
+    def dradius(self, theta):
+        return self.dradius_of(self.params, theta)
+
     @property
     def theta_max(self) -> float:
         """The valid field: rays with theta < theta_max (radians) have a pixel."""
-        raise NotImplementedError
-
-    # --- derived ---
+        return self._field[0]
 
     @property
     def r_max(self) -> float:
         """The valid field in the image: pixels at normalised radius r < r_max have a ray (may be inf)."""
-        t = self.theta_max
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            r = float(self.radius(np.float64(t)))
-        return r if math.isfinite(r) and r >= 0 else math.inf
+        return self._field[1]
 
     def param(self, name: str) -> float:
         return self.params[self.PARAMS.index(name)]
@@ -168,29 +246,11 @@ class Camera:
 
     def pixel_to_ray(self, u, v):
         """(rays (..., 3) unit float64, valid (...) bool) through pixels (u, v); invalid rays are NaN."""
-        x, y = self.normalized(u, v)
-        r = np.hypot(x, y)
-        valid = r < self.r_max
-        theta = self.theta(np.where(valid, r, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            scale = np.where(r > 0, np.sin(theta) / r, 1.0)  # sin(theta)/r -> 1 at the centre (slope 1)
-        rays = np.stack([x * scale, y * scale, np.cos(theta)], axis=-1)
-        rays[~valid] = np.nan
-        return rays, valid
+        return self.rays_of(self.params, self._field, self.fx, self.fy, self.cx, self.cy, u, v)[:2]
 
     def ray_to_pixel(self, rays):
         """(u, v, valid) of camera-frame directions (..., 3), any length; invalid pixels are NaN."""
-        d = np.asarray(rays, np.float64)
-        X, Y, Z = d[..., 0], d[..., 1], d[..., 2]
-        rho = np.hypot(X, Y)
-        theta = np.arctan2(rho, Z)
-        valid = (theta < self.theta_max) & ((rho > 0) | (Z > 0))
-        r = self.radius(np.where(valid, theta, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            scale = np.where(rho > 0, r / rho, 0.0)
-        u = np.where(valid, self.fx * X * scale + self.cx, np.nan)
-        v = np.where(valid, self.fy * Y * scale + self.cy, np.nan)
-        return u, v, valid
+        return self.pixels_of(self.params, self._field, self.fx, self.fy, self.cx, self.cy, rays)
 
     def pixel_rays(self):
         """(rays (height, width, 3), valid (height, width)) through every pixel centre."""
