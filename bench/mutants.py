@@ -154,6 +154,10 @@ MUTANTS = [
         "return [(c.fx, z, c.cx + 0.0), (-c.fx, z, c.width - 0.5 - c.cx),")], OVERLAP_TESTS),
     m("overlap-grid-unrefined", "the grid takes the boundary's crossings from the linear estimate for every lens",
       [("REFINE_STEPS = 6", "REFINE_STEPS = 0")], OVERLAP_TESTS),
+    m("overlap-lens-params-misaligned", "the grid's per-camera lens parameters shifted by one camera (np.roll)",
+      [("tuple(self.params[:, j][ex] for j in range(self.params.shape[1]))",
+        "tuple(np.roll(self.params[:, j], 1)[ex] for j in range(self.params.shape[1]))")],
+      OVERLAP_TESTS + PAIR_OVERLAP_TESTS),
     m("up-field-sign", "the up vector (and latitude) from gravity rather than its negative",
       [("return -g / n", "return g / n")], FIELD_TESTS),
     m("up-field-azimuthal-sign", "the up field's azimuthal component turned the other way",
@@ -438,8 +442,8 @@ MUTANTS = [
       PAIR_CAMERA_TESTS),
     # --- overlap as fractions in the pair rows, --overlap-by fraction (issue 18, item 4) ---
     m("pair-overlap-fractions-swapped", "a pair row's overlap12 is the share of view 2 inside view 1 (and 21 the reverse)",
-      [('o12[rows], o21[rows] = pair_overlaps(c1, c2, r, method="exact")',
-        'o21[rows], o12[rows] = pair_overlaps(c1, c2, r, method="exact")')], PAIR_OVERLAP_TESTS),
+      [('o12[rows], o21[rows] = pair_overlaps(c1, c2, r_all[rows], method=method)',
+        'o21[rows], o12[rows] = pair_overlaps(c1, c2, r_all[rows], method=method)')], PAIR_OVERLAP_TESTS),
     m("pair-overlap-none-strict", "--overlap-by fraction: none only below T_none, so the default T_none = 0 gives none no pair",
       [("np.where(hi <= none, codes[2], codes[1])", "np.where(hi < none, codes[2], codes[1])")], PAIR_OVERLAP_TESTS),
     # --- the angle-balanced mix (issue 18, item 5) ---

@@ -179,6 +179,37 @@ def test_mixed_lens_pair_and_the_auto_method():
     assert abs(got - p) <= GRID_MAX + MC_SIGMAS * s, (got, p, s)
 
 
+def test_per_camera_parameters_in_one_call():
+    """Cameras of one model with every camera its own parameters and fov (per-view distributions),
+    and pairs of two models, in one call: each pair's shares as when it is alone in its call, and
+    against Monte Carlo through the reference lens (a parameter taken from another camera fails)."""
+    rng = np.random.default_rng(21)
+    m = 4
+    sides = []
+    for model, cls, draw, fovs in (("radial", Radial, lambda: (rng.uniform(-0.2, 0.0), rng.uniform(0.0, 0.03)), (60, 95)),
+                                   ("kb", KannalaBrandt, lambda: (rng.uniform(-0.04, 0.04), rng.uniform(-4e-3, 4e-3),
+                                                                  0.0, 0.0), (100, 190))):
+        ps, fs = [draw() for _ in range(m)], rng.uniform(*fovs, m)
+        sides.append((model, [cls.from_fov(160, 120, f, params=p) for p, f in zip(ps, fs)], ps, fs))
+    r = np.stack([r_rel((0, 0, 0), tuple(x)) for x in rng.normal(0, [40, 20, 15], (m, 3))])
+    (m1, cams1, p1, f1), (m2, cams2, p2, f2) = sides
+    for a, b in ((cams1, cams1[::-1]), (cams2, cams2[::-1]), (cams1, cams2)):
+        c1, c2 = Cameras.from_cameras(a), Cameras.from_cameras(b)
+        fwd, back = pair_overlaps(c1, c2, r, method="grid")
+        alone = [pair_overlaps(c1.take([i]), c2.take([i]), r[i][None], method="grid") for i in range(m)]
+        np.testing.assert_array_equal(fwd, [x[0][0] for x in alone])
+        np.testing.assert_array_equal(back, [x[1][0] for x in alone])
+    # the mixed-model call against Monte Carlo, both ways
+    partial = 0
+    for i in range(m):
+        l1, l2 = ref.lens_for_fov(m1, p1[i], 160, 120, f1[i]), ref.lens_for_fov(m2, p2[i], 160, 120, f2[i])
+        for got, (la, lb, rr, seed) in ((fwd[i], (l1, l2, r[i], i)), (back[i], (l2, l1, r[i].T, 50 + i))):
+            p, s = monte_carlo(la, lb, rr, 20_000, seed)
+            partial += 0.02 < p < 0.98
+            assert abs(got - p) <= GRID_MAX + MC_SIGMAS * s, (i, got, p, s)
+    assert partial >= m
+
+
 def test_bad_input_is_one_line():
     pin = Pinhole.from_fov(64, 64, 90.0)
     with pytest.raises(DatagenError, match="one lens model"):

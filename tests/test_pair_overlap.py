@@ -11,22 +11,28 @@
 (d) the bytes do not depend on the workers or the unit size (both rules);
 (e) the default (--overlap-by angle) writes what main wrote before the fractions, column for column
     (a digest of the rows minus overlap12/overlap21, recorded from main at 3377dec);
-(f) lenses other than pinhole: null fractions under the angle rule, a one-line refusal under the
-    fraction rule; bad option values are one line each.
+(f) lenses other than pinhole (radial, kb: every view its own parameters and fov): each pair's
+    fractions against a Monte-Carlo oracle through tests/reference_renderer.Lens (no datagen code),
+    within 4 sigma plus the grid's measured error; --overlap-by fraction classes them by the
+    thresholds; label rows pairing two different models (and a view without a camera: null) as
+    pair_overlaps gives each pair alone; bad option values are one line each.
 
 Swapping 12 and 21 in fill_fractions, or a large threshold compared with > instead of >=, fails
 (a)/(c) (bench/mutants.py pair-overlap-fractions-swapped, pair-overlap-threshold-strict).
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
+import zlib
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+import reference_renderer as ref
 from conftest import sample_dir
 from datagen import DatagenError
 from datagen.pairs import pair_dataset
@@ -189,16 +195,115 @@ def test_default_rule_writes_what_main_wrote(by_angle):
     assert _digest(by_angle) == MAIN_DIGEST
 
 
-def test_other_lenses(tmp_path):
-    d = tmp_path / "v"
-    render_dataset(sample_dir(), d, views_per_pano=5, size=32, workers=1, progress=False, seed=1, fov=100.0,
-                   lens="radial", lens_params=["k1=uniform:-0.05:0.05"])
-    pair_dataset(d, pairs_per_pano=5, test_pairs=2, shard_size=8, workers=1, progress=False)
+# every view its own lens parameters and fov, portraits and roll: the grid method for each pair
+LENSES = {
+    "radial": dict(lens="radial", lens_params=["k1=uniform:-0.2:0", "k2=uniform:0:0.03"], fov="uniform:60:95",
+                   lens_fit="shrink"),
+    "kb": dict(lens="kb", lens_params=["k1=uniform:0:0.04", "k2=uniform:0:0.004"], fov="uniform:100:180"),
+}
+LENS_MC_POINTS = 12_000
+# The grid's own error (32 cells, against 256) on these rows: max 5.4e-4 (radial, its fold kept
+# outside the frame by lens_fit shrink), 1.0e-3 (kb, black corners). Where a fold cuts the frame the
+# grid converges slowly (docs/renderer.md): 6.5e-3 radial, 1.8e-2 kb on such views.
+GRID_ERR = {"radial": 1.5e-3, "kb": 2.5e-3}
+
+
+@pytest.fixture(scope="module", params=list(LENSES))
+def lens_views(request, tmp_path_factory):
+    d = tmp_path_factory.mktemp("lens") / "v"
+    render_dataset(sample_dir(), d, views_per_pano=5, size=40, workers=1, progress=False, seed=4, roll="uniform:-30:30",
+                   aspect="choice:4/3", portrait=0.5, **LENSES[request.param])
+    return request.param, d
+
+
+@functools.lru_cache(maxsize=None)
+def _ref_lens(model, params, fx, fy, width, height) -> ref.Lens:
+    return ref.Lens(model, params, f=fx, fy=fy, width=width, height=height)
+
+
+@functools.lru_cache(maxsize=None)
+def _ref_rays(key: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Rays of LENS_MC_POINTS uniform points of a view's image through its reference lens (drawn once
+    per view, seeded by the view's camera)."""
+    lens = _ref_lens(*key)
+    rng = np.random.default_rng(zlib.crc32(repr(key).encode()))
+    return lens.rays(rng.uniform(0.0, lens.width, LENS_MC_POINTS), rng.uniform(0.0, lens.height, LENS_MC_POINTS))
+
+
+def _mc_lens(r: dict, one: str, two: str, rot: np.ndarray) -> tuple[float, float]:
+    """(share, sigma) of image `one`'s valid pixels whose rays land inside image `two`, by uniform
+    points through the reference lens (tests/reference_renderer.Lens: no datagen code)."""
+    keys = {}
+    for k in (one, two):
+        assert r[f"cx{k}"] == (r[f"width{k}"] - 1) / 2 and r[f"cy{k}"] == (r[f"height{k}"] - 1) / 2  # Lens's centre
+        keys[k] = (r[f"camera{k}_model"], tuple(r[f"camera{k}_params"]), r[f"fx{k}"], r[f"fy{k}"], r[f"width{k}"],
+                   r[f"height{k}"])
+    d, ok = _ref_rays(keys[one])
+    l2 = _ref_lens(*keys[two])
+    uu, vv, ok2 = l2.project(d @ rot.T)
+    inside = ok & ok2 & (uu >= 0) & (uu < l2.width) & (vv >= 0) & (vv < l2.height)
+    n = int(ok.sum())
+    p = float(inside.sum() / n)
+    return p, math.sqrt(max(p * (1 - p), 1.0 / n) / n)
+
+
+def test_other_lenses_against_monte_carlo(lens_views, tmp_path):
+    model, views = lens_views
+    d = tmp_path / "d"
+    _pair(views, d, pairs_per_pano=10, test_pairs=4, max_translation=None, cross_pairs_per_pano=None)
     rows = _rows(d)
-    assert rows and all(r["overlap12"] is None and r["overlap21"] is None for r in rows)
-    with pytest.raises(DatagenError, match=r"--overlap-by fraction: view .* radial.*use --overlap-by angle"):
-        pair_dataset(d, pairs_per_pano=5, test_pairs=2, workers=1, progress=False, overlap_by="fraction",
-                     overwrite=True)
+    assert {r["camera1_model"] for r in rows} == {model} and len({tuple(r["camera1_params"]) for r in rows}) > 5
+    partial, worst = 0, 0.0
+    for r in rows:
+        rot = np.asarray(r["rotation"], np.float64).reshape(3, 3)
+        for got, (one, two, m) in ((r["overlap12"], ("1", "2", rot)), (r["overlap21"], ("2", "1", rot.T))):
+            p, sigma = _mc_lens(r, one, two, m)
+            assert abs(got - p) <= 4 * sigma + GRID_ERR[model], (r["pair_id"], one, got, p, sigma)
+            partial += 0.02 < p < 0.98
+            worst = max(worst, abs(got - p) / sigma)
+    print(f"{model}: {partial} partial directions of {2 * len(rows)}, max |z| {worst:.2f}")
+    assert partial >= 10, partial
+
+
+def test_other_lenses_by_fraction(lens_views, tmp_path):
+    _, views = lens_views
+    d = tmp_path / "d"
+    _pair(views, d, overlap_by="fraction", overlap_thresholds="large=0.4,none=0.05", pairs_per_pano=10, test_pairs=4,
+          max_translation=None, cross_pairs_per_pano=None)
+    rows = _rows(d)
+    got = [r["overlap"] for r in rows]
+    assert got == [_classes(r, 0.4, 0.05) for r in rows]
+    assert len(set(got)) >= 2, got
+
+
+def test_fractions_of_mixed_lens_pairs():
+    """Label rows pairing different models (and a view without a camera): each pair as pair_overlaps
+    gives it alone, by the exact method for two pinholes and the grid otherwise; null without a camera."""
+    import pyarrow as pa
+    from datagen.cameras import KannalaBrandt, Pinhole, Radial
+    from datagen.cameras.overlap import Cameras, pair_overlaps
+    from datagen.pairs.fractions import pair_fractions
+    cams = [Pinhole.from_fov(48, 36, 80.0), Radial.from_fov(36, 48, 70.0, params=(-0.1, 0.01)),
+            KannalaBrandt.from_fov(40, 40, 170.0, params=(0.02, 0.0, 0.0, 0.0)), Pinhole.from_fov(40, 40, 60.0)]
+    pairs = [(0, 1), (1, 2), (2, 0), (0, 3), (2, 2), (1, None)]
+    rng = np.random.default_rng(3)
+    rot = [np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in pairs]
+    rot = [q * np.sign(np.linalg.det(q)) for q in rot]
+    rot = [np.linalg.matrix_power(q, 1) if q[2, 2] > 0 else -q @ np.diag([1, 1, 1]) for q in rot]
+    cols = {"rotation": pa.array([q.reshape(-1).tolist() for q in rot], pa.list_(pa.float64()))}
+    for k, side in (("1", [p[0] for p in pairs]), ("2", [p[1] for p in pairs])):
+        c = [None if i is None else cams[i] for i in side]
+        cols[f"camera{k}_model"] = pa.array([x and x.model for x in c], pa.string())
+        for n in ("width", "height", "fx", "fy", "cx", "cy"):
+            cols[f"{n}{k}"] = pa.array([x and getattr(x, n) for x in c])
+        cols[f"camera{k}_params"] = pa.array([x and list(x.params) for x in c], pa.list_(pa.float64()))
+    o12, o21, ok = pair_fractions(cols)
+    assert ok.tolist() == [True] * 5 + [False] and np.isnan(o12[5]) and np.isnan(o21[5])
+    for j, (a, b) in enumerate(pairs[:5]):
+        want = pair_overlaps(Cameras.from_cameras([cams[a]]), Cameras.from_cameras([cams[b]]), rot[j][None],
+                             method="exact" if cams[a].model == cams[b].model == "pinhole" else "grid")
+        assert (o12[j], o21[j]) == (want[0][0], want[1][0]), j
+    assert 0 < o12[:5].max() and o12[:5].min() < 1
 
 
 @pytest.mark.parametrize("kw,msg", [

@@ -175,9 +175,8 @@ class Labeller:
                 j = int(np.flatnonzero(~ok)[0])
                 raise DatagenError(
                     f"--overlap-by fraction: view {self.col['view_id'][int(v1[j])].as_py()} or "
-                    f"{self.col['view_id'][int(v2[j])].as_py()} is not a pinhole with a camera (its lens: "
-                    f"{cameras['camera1_model'][j].as_py()}, {cameras['camera2_model'][j].as_py()}); the overlap "
-                    "of other lenses takes the grid method at 15-300 pairs/s: use --overlap-by angle")
+                    f"{self.col['view_id'][int(v2[j])].as_py()} has no camera in views.parquet (rendered before "
+                    "the cameras); rerun datagen render or use --overlap-by angle")
             cls = fraction_classes(o12, o21, self.thresholds)
             fractions = fraction_arrays(o12, o21)
         cut = cls if not self.angle_bins else angle_bins(num["angle_deg"], self.angle_bins)

@@ -63,7 +63,7 @@ TABLE_SCHEMA = pa.schema([*LABEL_SCHEMA, ("shard", _STR), ("index", _I64), *((c,
                           (RUN_COLUMN, _STR)])
 TABLE_COLUMNS = tuple(TABLE_SCHEMA.names)
 # The overlap as fractions (datagen.pairs.fractions): the share of view 1's pixels whose rays land
-# inside view 2's image, and the reverse; null where a lens is not a pinhole or a view has no camera.
+# inside view 2's image, and the reverse (every lens model); null where a view has no camera.
 FRACTION_COLUMNS = ("overlap12", "overlap21")
 # What a reader requires of pairs.parquet: datasets paired before the cameras lack CAMERA_COLUMNS
 # (their samples carry no camera; the loader says so when asked for intrinsics or fields), those
