@@ -27,7 +27,7 @@ def grid_overlap(c1: Cameras, c2: Cameras, r: np.ndarray, g: int = GRID) -> np.n
 
 
 REFINE_STEPS = 6  # Illinois steps per grid edge that the image-2 boundary crosses (lenses other than pinhole pairs)
-REFINE_TOL = 1e-9  # an edge whose estimate moved less than this (a fraction of the edge) is done
+REFINE_TOL = 1e-4  # an edge whose estimate moved less than this (a fraction of the edge) is done
 
 
 def _nodes(c: Cameras, g: int) -> tuple[np.ndarray, np.ndarray]:
@@ -180,13 +180,13 @@ def _area(f, u, v, refine=None) -> np.ndarray:
     """(m,) area, in cells, where a value given at the nodes (m, g + 1, g + 1) is > 0: each cell split
     along its diagonal into two triangles, the boundary crossing each edge at `_crossings`."""
     a, b, c, d = f[:, :-1, :-1], f[:, :-1, 1:], f[:, 1:, :-1], f[:, 1:, 1:]
-    P = [(u[:, :-1, :-1], v[:, :-1, :-1]), (u[:, :-1, 1:], v[:, :-1, 1:]), (u[:, 1:, :-1], v[:, 1:, :-1]),
-         (u[:, 1:, 1:], v[:, 1:, 1:])]
-    tab = _crossings(a, b, *P[0], *P[1], refine)  # top edge
-    tad = _crossings(a, d, *P[0], *P[3], refine)  # the diagonal
-    tac = _crossings(a, c, *P[0], *P[2], refine)  # left edge
-    tbd = _crossings(b, d, *P[1], *P[3], refine)  # right edge
-    tcd = _crossings(c, d, *P[2], *P[3], refine)  # bottom edge
+    # every grid edge once: a cell's bottom edge is the top edge of the cell below it, its right edge
+    # the left edge of the cell to its right (the crossing is a function of the edge alone)
+    across = _crossings(f[:, :, :-1], f[:, :, 1:], u[:, :, :-1], v[:, :, :-1], u[:, :, 1:], v[:, :, 1:], refine)
+    down = _crossings(f[:, :-1, :], f[:, 1:, :], u[:, :-1, :], v[:, :-1, :], u[:, 1:, :], v[:, 1:, :], refine)
+    tad = _crossings(a, d, u[:, :-1, :-1], v[:, :-1, :-1], u[:, 1:, 1:], v[:, 1:, 1:], refine)  # the diagonal
+    tab, tcd = across[:, :-1], across[:, 1:]  # top and bottom edges, left to right
+    tac, tbd = down[:, :, :-1], down[:, :, 1:]  # left and right edges, top to bottom
     return 0.5 * (_triangle_area(a, b, d, tab, tad, tbd) + _triangle_area(a, d, c, tad, tac, 1.0 - tcd)).sum((1, 2))
 
 
