@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import ClassVar
 
 import numpy as np
@@ -34,8 +34,10 @@ def solve_monotone(g, dg, target: np.ndarray, hi, guess: np.ndarray | None = Non
     args = tuple(np.asarray(a, np.float64) for a in args)
     shape = np.broadcast_shapes(target.shape, hi.shape, *(a.shape for a in args),
                                 *(() if guess is None else (np.shape(guess),)))
-    target = np.broadcast_to(target, shape)
-    x = np.array(np.broadcast_to(target if guess is None else guess, shape), np.float64, copy=True)
+    if target.shape != shape:
+        target = np.broadcast_to(target, shape)
+    start = target if guess is None else guess
+    x = np.array(start if np.shape(start) == shape else np.broadcast_to(start, shape), np.float64, copy=True)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for _ in range(PLAIN_NEWTON_STEPS):
             x -= (g(x, *args) - target) / dg(x, *args)
@@ -85,6 +87,13 @@ def _solve_bracketed(g, dg, target: np.ndarray, hi: np.ndarray, args: tuple) -> 
         aa = tuple(a[moving] for a in aa)
         dx_old, dx = dx_old[moving], dx[moving]
     return x
+
+
+@lru_cache(maxsize=1024)
+def _field(cls, params: tuple) -> tuple:
+    """A camera's (theta_max, r_max, bound) as floats, once per model and parameters (a view's
+    camera is made several times over: the probe of its fov, the camera, a narrowed one)."""
+    return tuple(float(x) for x in cls.field_of(params))
 
 
 @dataclass(frozen=True)
@@ -188,8 +197,12 @@ class Camera:
         theta = cls.theta_of(p, np.where(valid, r, 0.0), field[2])
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.where(r > 0, np.sin(theta) / r, 1.0)  # sin(theta)/r -> 1 at the centre (slope 1)
-        rays = np.stack(np.broadcast_arrays(x * scale, y * scale, np.cos(theta)), axis=-1)
-        valid = np.broadcast_to(valid, rays.shape[:-1])
+        parts = (x * scale, y * scale, np.cos(theta))
+        if not parts[0].shape == parts[1].shape == parts[2].shape:  # (parameters of more cameras than pixels)
+            parts = np.broadcast_arrays(*parts)
+        rays = np.stack(parts, axis=-1)
+        if valid.shape != rays.shape[:-1]:
+            valid = np.broadcast_to(valid, rays.shape[:-1])
         rays[~valid] = np.nan
         return rays, valid, r
 
@@ -217,7 +230,7 @@ class Camera:
 
     @cached_property
     def _field(self) -> tuple:
-        return tuple(float(x) for x in self.field_of(self.params))
+        return _field(type(self), self.params)
 
     def radius(self, theta):
         return self.radius_of(self.params, theta)

@@ -192,13 +192,16 @@ def first_positive_root_sqrt(coeffs) -> np.ndarray:
     """sqrt of the smallest positive real root s of the polynomial (highest power first) in s = x^2,
     inf where it has none; each coefficient an array (they broadcast): one polynomial per element.
     The roots are np.roots' (the companion matrix's eigenvalues, leading zeros trimmed), solved for
-    all polynomials of one degree at once, and for each distinct one once."""
+    all polynomials of one degree at once, and for each distinct one once (one polynomial: np.roots)."""
     c = np.stack(np.broadcast_arrays(*(np.asarray(x, np.float64) for x in coeffs)), axis=-1)
     shape, n = c.shape[:-1], c.shape[-1]
-    rows = c.reshape(-1, n)
-    inverse = np.zeros(1, np.int64)
-    if len(rows) > 1:  # (one camera's: no sorting)
-        rows, inverse = np.unique(rows, axis=0, return_inverse=True)
+    if c.ndim == 1:  # one camera's: np.roots itself (the same companion matrix; ~3x less overhead)
+        p = np.trim_zeros(c, "f")
+        roots = np.roots(p) if len(p) > 1 else np.zeros(0)
+        real = roots[np.abs(roots.imag) <= 1e-12 * np.maximum(1.0, np.abs(roots.real))].real
+        pos = real[real > 0]
+        return np.sqrt(pos.min()) if len(pos) else np.float64(np.inf)
+    rows, inverse = np.unique(c.reshape(-1, n), axis=0, return_inverse=True)
     lead = np.argmax(rows != 0, axis=1)  # leading zeros (a row of zeros: none needed, degree 0)
     lead = np.where((rows != 0).any(axis=1), lead, n - 1)
     out = np.full(len(rows), np.inf)
