@@ -25,8 +25,8 @@ Two methods (the details at `_exact` and `_grid`; their measured errors in docs/
 
 Cameras come as `Cameras` (`datagen.cameras.arrays`): one lens model per side, per-pair arrays of
 sizes, intrinsics and parameters; the two sides may be different models. Every step is one array
-call over the pairs, each camera with its own parameters (no loop over cameras): ~600 pairs/s
-both directions for distinct radial or kb cameras (docs/pairs.md), the exact method ~500K pairs/s.
+call over the pairs, each camera with its own parameters (no loop over cameras): ~800-1,500
+pairs/s both directions for distinct kb or radial cameras (docs/pairs.md), the exact ~500K pairs/s.
 """
 from __future__ import annotations
 
