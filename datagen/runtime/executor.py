@@ -222,6 +222,7 @@ def _stop(pool: ProcessPoolExecutor) -> None:
     # The stdlib has no public way to stop busy workers before Python 3.14 (terminate_workers);
     # take them before shutdown forgets them.
     procs = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         with contextlib.suppress(Exception):
@@ -229,6 +230,12 @@ def _stop(pool: ProcessPoolExecutor) -> None:
     for p in procs:
         with contextlib.suppress(Exception):
             p.join(10)
+    # The pool's manager thread closes its wake-up pipe once it sees the workers gone; if that
+    # happens while the interpreter exits, the stdlib's exit hook writes to the closed pipe and
+    # prints "Exception ignored ... Bad file descriptor" (a race fixed in Python 3.12): let it finish.
+    if manager is not None:
+        with contextlib.suppress(Exception):
+            manager.join(10)
 
 
 # ---- Ray ----------------------------------------------------------------------------------------
