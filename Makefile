@@ -23,7 +23,7 @@ demo-train: install
 	$(DATAGEN) demo-train --out $(DEMO)-train --overwrite
 
 test: install
-	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=15  # a process per core, a file per process, longest first (tests/conftest.py)
+	$(PY) -m pytest -q -n auto --dist loadgroup --no-loadscope-reorder --durations=15  # a process per core, a file per process, longest first (tests/conftest.py)
 
 bench: install
 	$(PY) bench/render.py

@@ -33,9 +33,11 @@ def pytest_configure(config):
         one_torch_thread()
 
 
-# The files that run longest, handed out first: `make test` gives whole files to its workers in
-# collection order (--dist loadfile --no-loadscope-reorder), so a long file near the end would
-# leave the other core idle; longest first, the rest in their usual order, evens the finish.
+# How `make test` shares the work (--dist loadgroup --no-loadscope-reorder): a file per worker at a
+# time, in collection order, except the tests on Ray, which all go to one worker (each worker that
+# ran one would start a Ray of its own, ~5 s, whose processes then idle beside the other tests).
+# The files that run longest are handed out first: a long file near the end would leave the other
+# core idle; longest first, the rest in their usual order, evens the finish.
 LONGEST_FIRST = ("test_pair_scale.py", "test_train.py", "test_pair_order.py", "test_index_store.py",
                  "test_executor.py", "test_interrupt.py", "test_camera_views.py", "test_resume.py",
                  "test_disk_full.py", "test_overlap.py", "test_verify.py", "test_storage.py")
@@ -44,6 +46,8 @@ LONGEST_FIRST = ("test_pair_scale.py", "test_train.py", "test_pair_order.py", "t
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group("ray" if "ray_session" in item.fixturenames else item.path.name))
 
 
 def one_torch_thread() -> None:
