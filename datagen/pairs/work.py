@@ -17,6 +17,7 @@ threads' arenas (a draw unit held ~10 MiB more with them).
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import json
 import multiprocessing
@@ -194,16 +195,28 @@ def unit_result(path, reader=None) -> dict:
 
 
 def reset_peak_rss() -> None:
-    """In a worker process, start its peak RSS afresh (Linux: clear_refs 5), so that a unit's peak
-    is its own, not a unit's of an earlier wave on the same worker; where /proc refuses, the peak
-    stays the process's (an upper bound). The driver's (units run in process) is left whole: it is
-    what the run as a whole held. For benchmarks only."""
+    """In a worker process, at a unit's start: hand what earlier units freed back to the system
+    (glibc's malloc_trim; a worker runs every wave's units, and without it the heap they freed stayed
+    in its RSS: +40 MiB a unit at 100K panoramas), then start the peak RSS afresh (Linux:
+    clear_refs 5), so that a unit's peak is its own. Where either is missing, nothing changes but the
+    figure (an upper bound). The driver's (units run in process) is left whole: it is what the run
+    as a whole held. The figure is for benchmarks only."""
     if multiprocessing.parent_process() is None:
         return
+    gc.collect()  # (cycles holding an earlier unit's buffers or mapped files)
+    _malloc_trim()
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
     except OSError:
+        pass
+
+
+def _malloc_trim() -> None:
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
         pass
 
 
