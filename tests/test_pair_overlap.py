@@ -312,6 +312,9 @@ def test_fractions_of_mixed_lens_pairs():
     (dict(overlap_by="fraction", overlap_thresholds="large=0.2,none=0.3"), r"need 0 <= none < large <= 1"),
     (dict(overlap_by="fraction", overlap_thresholds="big=0.2"), r"expected large=T,none=T"),
     (dict(overlap_by="fraction", overlap_thresholds="large=x"), r"not a number"),
+    (dict(overlap_by="fraction", overlap_thresholds="large=0.5,large=0.6"), r"large given twice"),
+    (dict(overlap_mix="large=1,large=2"), r"--overlap-mix 'large=1,large=2': large given twice"),
+    (dict(overlap_mix="big=1"), r"expected natural, balanced, angle:W or large=W,small=W,none=W"),
 ])
 def test_bad_options_are_one_line(tmp_path, kw, msg):
     with pytest.raises(DatagenError, match=msg):

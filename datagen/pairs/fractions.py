@@ -14,7 +14,6 @@ With the angle rule (the default) they are computed for the kept pairs only, by 
 """
 from __future__ import annotations
 
-import math
 from typing import Mapping
 
 import numpy as np
@@ -27,38 +26,7 @@ from datagen.cameras.models import camera_class
 from datagen.cameras.overlap import Cameras, pair_overlaps
 from datagen.shards.pairs import FRACTION_COLUMNS
 
-OVERLAP_BY = ("angle", "fraction")
-# large if min(overlap12, overlap21) >= large, none if max(overlap12, overlap21) <= none, else small.
-# The defaults give the angle rule's classes for the paper's cameras (90 degrees, square, level,
-# pinhole) turned by yaw alone: overlap12 = (1 - tan(yaw - 45 deg)) / 2, 0.5 at 45 deg, 0 at 90 deg.
-THRESHOLDS_DEFAULT = {"large": 0.5, "none": 0.0}
 _CAMERA = ("camera{k}_model", "width{k}", "height{k}", "fx{k}", "fy{k}", "cx{k}", "cy{k}", "camera{k}_params")
-
-
-def parse_thresholds(text) -> tuple[float, float]:
-    """(large, none) from 'large=T,none=T' (either may be left out: its default), 0 <= none < large <= 1."""
-    if text is None or (isinstance(text, str) and not text.strip()):
-        return THRESHOLDS_DEFAULT["large"], THRESHOLDS_DEFAULT["none"]
-    given = dict(text) if isinstance(text, Mapping) else None
-    if given is None:
-        given = {}
-        for part in str(text).split(","):
-            name, eq, value = part.partition("=")
-            name = name.strip()
-            if not eq or name not in THRESHOLDS_DEFAULT or name in given:
-                raise DatagenError(f"--overlap-thresholds {text!r}: expected large=T,none=T (got {part.strip()!r})")
-            given[name] = value
-    bad = set(given) - set(THRESHOLDS_DEFAULT)
-    if bad:
-        raise DatagenError(f"--overlap-thresholds: unknown class(es) {sorted(bad)}; expected large, none")
-    try:
-        large, none = (float(given.get(c, THRESHOLDS_DEFAULT[c])) for c in ("large", "none"))
-    except (TypeError, ValueError):
-        raise DatagenError(f"--overlap-thresholds {text!r}: a threshold is not a number") from None
-    if not (math.isfinite(large) and math.isfinite(none) and 0.0 <= none < large <= 1.0):
-        raise DatagenError(f"--overlap-thresholds {text!r}: need 0 <= none < large <= 1 (got large={large:g}, "
-                           f"none={none:g})")
-    return large, none
 
 
 def fraction_classes(o12: np.ndarray, o21: np.ndarray, thresholds: tuple[float, float]) -> np.ndarray:

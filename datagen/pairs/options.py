@@ -13,7 +13,6 @@ from typing import Mapping
 
 from datagen import DatagenError
 from datagen import geometry as geo
-from datagen.pairs.fractions import OVERLAP_BY, parse_thresholds
 from datagen.runtime import seeding
 
 CANDIDATE_FACTOR = 6  # candidates drawn per wanted pair when the overlap mix is not natural
@@ -36,6 +35,24 @@ def parse_angle_mix(mix) -> int:
     return 180 // int(w)
 
 
+def named_numbers(text: str, option: str, names, expected: str) -> dict[str, float]:
+    """'a=1,b=2' -> {'a': 1.0, 'b': 2.0}, each name one of `names` and given once, each value a
+    number; anything else is one line naming the option, the text and what it expects."""
+    out: dict[str, float] = {}
+    for part in text.split(","):
+        name, eq, value = part.partition("=")
+        name = name.strip()
+        if not eq or name not in names:
+            raise DatagenError(f"{option} {text!r}: expected {expected} (got {part.strip()!r})")
+        if name in out:
+            raise DatagenError(f"{option} {text!r}: {name} given twice")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise DatagenError(f"{option} {text!r}: {name}={value.strip()!r} is not a number") from None
+    return out
+
+
 def parse_overlap_mix(mix: str | Mapping[str, float] | None) -> dict[str, float] | None:
     """None for 'natural' and the angle-balanced mixes (no class weights: parse_angle_mix); otherwise
     weights {large, small, none} summing to 1."""
@@ -44,19 +61,8 @@ def parse_overlap_mix(mix: str | Mapping[str, float] | None) -> dict[str, float]
     if isinstance(mix, str) and mix.strip() == "balanced":
         return {c: 1.0 / 3.0 for c in geo.OVERLAP_CLASSES}
     if isinstance(mix, str):
-        weights: dict[str, float] = {}
-        for part in mix.split(","):
-            name, eq, value = part.partition("=")
-            name = name.strip()
-            if not eq or name not in geo.OVERLAP_CLASSES:
-                raise DatagenError(f"--overlap-mix {mix!r}: expected natural, balanced or "
-                                   f"large=W,small=W,none=W (got {part.strip()!r})")
-            if name in weights:
-                raise DatagenError(f"--overlap-mix {mix!r}: {name} given twice")
-            try:
-                weights[name] = float(value)
-            except ValueError:
-                raise DatagenError(f"--overlap-mix {mix!r}: {name}={value.strip()!r} is not a number") from None
+        weights = named_numbers(mix, "--overlap-mix", geo.OVERLAP_CLASSES,
+                                "natural, balanced, angle:W or large=W,small=W,none=W")
     else:
         weights = {str(k): float(v) for k, v in dict(mix).items()}
         bad = set(weights) - set(geo.OVERLAP_CLASSES)
@@ -148,6 +154,34 @@ def pair_params(*, max_translation=None, min_translation=None, pairs_per_pano=No
                       None if weights is None else tuple(weights[c] for c in geo.OVERLAP_CLASSES),
                       mix_text(overlap_mix), int(test_pairs), seeding.check_seed(seed), thresholds,
                       parse_angle_mix(overlap_mix))
+
+
+OVERLAP_BY = ("angle", "fraction")
+# large if min(overlap12, overlap21) >= large, none if max(overlap12, overlap21) <= none, else small.
+# The defaults give the angle rule's classes for the paper's cameras (90 degrees, square, level,
+# pinhole) turned by yaw alone: overlap12 = (1 - tan(yaw - 45 deg)) / 2, 0.5 at 45 deg, 0 at 90 deg.
+THRESHOLDS_DEFAULT = {"large": 0.5, "none": 0.0}
+
+
+def parse_thresholds(text) -> tuple[float, float]:
+    """(large, none) from 'large=T,none=T' (either may be left out: its default), 0 <= none < large <= 1."""
+    if text is None or (isinstance(text, str) and not text.strip()):
+        return THRESHOLDS_DEFAULT["large"], THRESHOLDS_DEFAULT["none"]
+    if isinstance(text, Mapping):
+        bad = set(text) - set(THRESHOLDS_DEFAULT)
+        if bad:
+            raise DatagenError(f"--overlap-thresholds: unknown class(es) {sorted(bad)}; expected large, none")
+        try:
+            given = {str(k): float(v) for k, v in text.items()}
+        except (TypeError, ValueError):
+            raise DatagenError(f"--overlap-thresholds {text!r}: a threshold is not a number") from None
+    else:
+        given = named_numbers(str(text), "--overlap-thresholds", THRESHOLDS_DEFAULT, "large=T,none=T")
+    large, none = (given.get(c, THRESHOLDS_DEFAULT[c]) for c in ("large", "none"))
+    if not (math.isfinite(large) and math.isfinite(none) and 0.0 <= none < large <= 1.0):
+        raise DatagenError(f"--overlap-thresholds {text!r}: need 0 <= none < large <= 1 (got large={large:g}, "
+                           f"none={none:g})")
+    return large, none
 
 
 def overlap_rule(overlap_by, overlap_thresholds) -> tuple | None:
