@@ -304,6 +304,13 @@ def test_fractions_of_mixed_lens_pairs():
                              method="exact" if cams[a].model == cams[b].model == "pinhole" else "grid")
         assert (o12[j], o21[j]) == (want[0][0], want[1][0]), j
     assert 0 < o12[:5].max() and o12[:5].min() < 1
+    # a row whose model is there but one intrinsic is null: null too, from Arrow (an integer column
+    # with a null reads as float NaN) and from a Python list (objects, compared with None)
+    widths = [None] + cols["width2"].to_pylist()[1:]
+    for width2 in (pa.array(widths, pa.int64()), widths):
+        p12, p21, ok = pair_fractions(dict(cols, width2=width2))
+        assert ok.tolist() == [False] + [True] * 4 + [False] and np.isnan(p12[0]) and np.isnan(p21[0])
+        assert np.array_equal(p12[1:5], o12[1:5]) and np.array_equal(p21[1:5], o21[1:5])
 
 
 @pytest.mark.parametrize("kw,msg", [

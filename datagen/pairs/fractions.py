@@ -93,8 +93,8 @@ def pair_fractions(cols: Mapping) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ok = (code1 >= 0) & (code2 >= 0)
     for c in cam:
         for n in ("width", "height", "fx", "fy", "cx", "cy"):
-            ok &= np.array([v is not None for v in c[n]], bool) if c[n].dtype == object else np.isfinite(
-                c[n].astype(np.float64))
+            # (an integer column with nulls comes out of Arrow as objects: compare them with None in one pass)
+            ok &= np.not_equal(c[n], None) if c[n].dtype == object else np.isfinite(c[n].astype(np.float64))
     o12, o21 = np.full(m, np.nan), np.full(m, np.nan)
     if not ok.any():
         return o12, o21, ok
