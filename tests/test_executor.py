@@ -110,28 +110,10 @@ def test_unknown_executor():
         map_units(abs, [1], executor="spark")
 
 
-STOPPABLE_S = 30  # a unit's "work": the test has failed if it ever ends
-
-
-def fail_while_another_runs(args) -> int:
-    """Unit 0 fails once another unit is running; the others record their pid, then work."""
-    folder, i = args
-    if i == 0:
-        deadline = time.monotonic() + 120  # a hang guard: the event is another unit's start
-        while not list(Path(folder).glob("start-*")) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        raise ValueError("unit 0 is broken")
-    tmp = Path(folder, f".start-{i}")  # written, then renamed: unit 0 may fail (and this worker
-    tmp.write_text(str(os.getpid()))    # be ended) the moment the name appears
-    tmp.rename(Path(folder, f"start-{i}"))
-    time.sleep(STOPPABLE_S)
-    Path(folder, f"ran-{i}").touch()
-    return i
-
-
 def test_local_pool_fails_fast_and_stops_the_running_units(tmp_path):
     """A unit fails while another runs: map_units raises at once, the running unit's worker is
     ended (not left to finish its work), and the queued units never start."""
+    from pool_units import fail_while_another_runs
     units = [(str(tmp_path), i) for i in range(12)]
     with pytest.raises(ValueError, match="unit 0 is broken"):
         list(map_units(fail_while_another_runs, units, workers=2))
@@ -145,18 +127,12 @@ def test_local_pool_fails_fast_and_stops_the_running_units(tmp_path):
 
 # ---- one pool for a stage's waves ----------------------------------------------------------------
 
-def pid_of(n: int) -> tuple[int, int]:
-    time.sleep(0.05)  # long enough that both workers take units
-    if n < 0:
-        raise ValueError("a broken unit")
-    return n, os.getpid()
-
-
 def test_a_shared_pool_starts_its_workers_once_and_a_failure_ends_them():
     """Waves on one LocalPool run on the same two workers (in unit order); a failing unit ends
     them, as map_units's own pool's, and the next wave starts new ones; leaving the block ends
     the rest."""
     from datagen.runtime.executor import LocalPool
+    from pool_units import pid_of  # a small module: the workers import it, not this one
     with LocalPool(2) as pool:
         first = list(map_units(pid_of, range(8), 2, pool=pool))
         second = list(map_units(pid_of, range(8), 2, pool=pool))
@@ -273,20 +249,11 @@ def test_ctrl_c_while_workers_start(tmp_path):
     assert not list((tmp_path / "marks").glob("start-*"))
 
 
-def sigint_state(_) -> tuple[bool, bool]:
-    return (signal.getsignal(signal.SIGINT) == signal.SIG_IGN,
-            signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
-
-
-def stop_signal_state(_) -> list[tuple[bool, bool]]:
-    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
-    return [(signal.getsignal(s) == signal.SIG_IGN, s in blocked) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]
-
-
 def test_local_workers_ignore_sigint():
     """Ctrl-C reaches every process of the group: workers ignore it (the parent stops them),
     and the parent's own SIGINT handling is as before the pool. So with SIGTERM and SIGHUP (a
     scheduler or a closed terminal may signal the whole group)."""
+    from pool_units import sigint_state, stop_signal_state
     before = signal.getsignal(signal.SIGINT)
     assert list(map_units(sigint_state, [0, 1], 2)) == [(True, False)] * 2
     assert list(map_units(stop_signal_state, [0, 1], 2)) == [[(True, False)] * 3] * 2

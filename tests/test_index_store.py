@@ -32,9 +32,10 @@ def cli(*args, check=True):
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory):
     root = tmp_path_factory.mktemp("index")
-    cli("synth", "--out", root / "src", "--n-panos", 8, "--width", 128, "--workers", 2)
+    # one worker each: the worker count is tested elsewhere, and each pool's start costs ~1 s
+    cli("synth", "--out", root / "src", "--n-panos", 8, "--width", 128, "--workers", 1)
     cli("render", "--out", root / "shards", "--panoramas", root / "src" / "catalog.csv", "--views-per-pano", 6,
-        "--size", 32, "--workers", 2, "--panos-per-shard", 3)
+        "--size", 32, "--workers", 1, "--panos-per-shard", 3)
     shutil.copytree(root / "shards", root / "index")
     cli(*PAIR[:1], root / "shards", *PAIR[1:])
     r = cli(*PAIR[:1], root / "index", *PAIR[1:], "--store", "index")
