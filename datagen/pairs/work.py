@@ -17,6 +17,7 @@ threads' arenas (a draw unit held ~10 MiB more with them).
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import hashlib
 import json
@@ -212,12 +213,19 @@ def reset_peak_rss() -> None:
         pass
 
 
-def _malloc_trim() -> None:
+@functools.cache
+def _libc():
+    import ctypes
     try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
+        return ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc
+        return None
+
+
+def _malloc_trim() -> None:
+    trim = getattr(_libc(), "malloc_trim", None)
+    if trim is not None:
+        trim(0)
 
 
 def peak_rss() -> int:

@@ -76,12 +76,14 @@ class LocalPool:
     def __enter__(self) -> "LocalPool":
         return self
 
-    def __exit__(self, kind, value, tb) -> None:
-        if kind is not None:
-            self.stop()
-        elif self._pool is not None:
+    def close(self) -> None:
+        """After the last wave: wait for the workers to exit."""
+        if self._pool is not None:
             pool, self._pool = self._pool, None
-            pool.shutdown(wait=True)
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def __exit__(self, kind, value, tb) -> None:
+        self.stop() if kind is not None else self.close()
 
 
 def _new_pool(workers: int) -> ProcessPoolExecutor:
@@ -109,7 +111,7 @@ def map_units(fn: Callable[[T], R], units: Sequence[T], workers: int = 1,
     return _map_local(fn, units, workers, on_done, pool if pool is not None and pool.workers == workers else None)
 
 
-def _map_local(fn, units, workers, on_done, shared):
+def _map_local(fn, units, workers, on_done, shared: LocalPool | None):
     if workers <= 1 or len(units) <= 1:
         for u in units:
             r = fn(u)
@@ -117,7 +119,8 @@ def _map_local(fn, units, workers, on_done, shared):
                 on_done(r)
             yield r
         return
-    pool = shared.executor() if shared is not None else _new_pool(min(workers, len(units)))
+    local = shared if shared is not None else LocalPool(min(workers, len(units)))  # shared: the stage closes it
+    pool = local.executor()
     try:
         with _signals_blocked():  # the workers start (spawn) inside submit
             futures = [pool.submit(fn, u) for u in units]
@@ -131,14 +134,11 @@ def _map_local(fn, units, workers, on_done, shared):
     except BaseException:
         # Fail fast: a broken unit, Ctrl-C or an abandoned generator stops the queued units and
         # the running ones (their temporaries are removed by the output lock or the next run).
-        if shared is not None:
-            shared.stop()
-        else:
-            _stop(pool)
+        local.stop()
         raise
     finally:
         if shared is None:
-            pool.shutdown(wait=True, cancel_futures=True)
+            local.close()
 
 
 # CPython runs signal handlers in the main thread only, and a signal the kernel hands to another
