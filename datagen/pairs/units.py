@@ -35,7 +35,7 @@ from datagen.pairs.fractions import fill_fractions
 from datagen.pairs.labels import COMPACT, LABEL_ROWS, NUMERIC_VIEW_COLUMNS, Labeller, class_counts, numeric_columns
 from datagen.pairs.options import check_output_options, pair_params
 from datagen.pairs.split import scene_keys, test_rule
-from datagen.pairs.work import RUN_BATCH, Readers, Runs, one_chunk, open_batches, peak_rss, reset_peak_rss, \
+from datagen.pairs.work import RUN_BATCH, Readers, Runs, one_chunk, open_batches, peak_rss, fresh_unit_memory, \
     unit_result, work_path, write_batches
 from datagen.shards.layout import VIEW_CAMERA_COLUMNS, VIEW_COLUMNS
 from datagen.shards.manifest import check_view_columns
@@ -145,7 +145,7 @@ def draw(unit: tuple) -> dict:
     """
     data_dir, u, n_parts, params, rule, bits, out = unit
     c0 = time.process_time()  # CPU time: what a core costs, on a busy machine too
-    reset_peak_rss()  # a worker runs every wave's units: this unit's peak is its own
+    fresh_unit_memory()  # a worker runs every wave's units: this unit's peak is its own
     table = _unit_views(data_dir, u, n_parts)
     n_views = table.num_rows
     t0 = time.process_time()
@@ -203,7 +203,7 @@ def shuffle(unit: tuple) -> dict:
     key range at a time (the units' files are memory-mapped) and written in batches of RUN_BATCH.
     """
     data_dir, b, bits, n_units, keep, seed, out = unit
-    reset_peak_rss()
+    fresh_unit_memory()
     fine = 1 << FINE_BITS
     cols: dict = {k: [] for k in COMPACT}
     layouts, seg_n, schema = [], np.zeros((n_units, fine), np.int64), None

@@ -195,7 +195,7 @@ def unit_result(path, reader=None) -> dict:
         raise DatagenError(f"{path}: work file without its result ({e}); remove {WORK_DIR}/ and rerun") from e
 
 
-def reset_peak_rss() -> None:
+def fresh_unit_memory() -> None:
     """In a worker process, at a unit's start: hand what earlier units freed back to the system
     (glibc's malloc_trim; a worker runs every wave's units, and without it the heap they freed stayed
     in its RSS: +40 MiB a unit at 100K panoramas), then start the peak RSS afresh (Linux:
